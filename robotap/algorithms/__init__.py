@@ -1,0 +1,1 @@
+"""Pure maths: arrays in, arrays out. No I/O, no asyncio, no topic names."""

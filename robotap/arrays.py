@@ -1,0 +1,56 @@
+"""Arrays on the wire and on disk: dtype + shape + raw bytes, decoded without a copy.
+
+Every topic payload and file that carries an array uses `NDArray`; `pack` and `unpack` are
+the only two ways in and out. `unpack` returns a read-only view on the message buffer (1 MB
+in about a microsecond), so a receiver that wants to write must copy.
+"""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+
+# Explicit whitelist: a dtype string from the network must never reach np.dtype() unchecked
+# (object dtypes would make the decoder unsafe).
+ALLOWED_DTYPES = frozenset(
+    {"uint8", "int8", "uint16", "int16", "uint32", "int32", "int64", "uint64",
+     "float16", "float32", "float64", "bool"}
+)
+
+
+class NDArray(msgspec.Struct, frozen=True, array_like=True):
+    """An n-d array: `dtype` name (little-endian), `shape`, C-order `data`."""
+
+    dtype: str
+    shape: tuple[int, ...]
+    data: msgspec.Raw | bytes
+
+
+def pack(array: np.ndarray) -> NDArray:
+    """Wrap a numpy array (any layout) as an `NDArray` (one copy only if not C-contiguous)."""
+    a = np.asarray(array)
+    name = a.dtype.name
+    if name not in ALLOWED_DTYPES:
+        raise ValueError(f"dtype {name!r} cannot travel as an NDArray; allowed: {sorted(ALLOWED_DTYPES)}")
+    if a.dtype.byteorder == ">":
+        a = a.astype(a.dtype.newbyteorder("<"))
+    a = np.ascontiguousarray(a)
+    return NDArray(name, tuple(int(s) for s in a.shape), a.data.cast("B") if a.size else b"")
+
+
+def unpack(value: NDArray, *, what: str = "array") -> np.ndarray:
+    """The numpy view of `value`; raises ValueError naming `what` if dtype/shape/bytes disagree."""
+    if value.dtype not in ALLOWED_DTYPES:
+        raise ValueError(f"{what}: dtype {value.dtype!r} not allowed")
+    if any(s < 0 for s in value.shape):
+        raise ValueError(f"{what}: negative dimension in shape {value.shape}")
+    dtype = np.dtype(value.dtype)
+    buf = value.data
+    if isinstance(buf, msgspec.Raw):
+        buf = memoryview(buf)
+    expected = int(np.prod(value.shape, dtype=np.int64)) * dtype.itemsize
+    if len(buf) != expected:
+        raise ValueError(
+            f"{what}: {len(buf)} bytes for shape {value.shape} of {value.dtype} (expected {expected})"
+        )
+    return np.frombuffer(buf, dtype=dtype).reshape(value.shape)

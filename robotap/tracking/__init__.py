@@ -1,0 +1,1 @@
+"""Point-tracker backends behind one protocol (`protocol.Tracker`)."""

@@ -1,0 +1,76 @@
+#!/usr/bin/env python3
+"""The two set-up commands of the README, idempotent, needing only python3.
+
+    python3 tasks.py demo   # create .venv if missing, install, run the simulated demo
+    python3 tasks.py test   # create .venv if missing, install, run the test suite
+
+Re-running does not reinstall: the install is skipped while pyproject.toml is unchanged
+(its hash is kept in .venv/.setup-stamp).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+STAMP = VENV / ".setup-stamp"
+PY = VENV / "bin" / "python"
+
+
+def _run(cmd: list[str], **kw) -> None:
+    print("+", " ".join(str(c) for c in cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT, **kw)
+
+
+def _wanted_stamp() -> str:
+    h = hashlib.sha256((ROOT / "pyproject.toml").read_bytes())
+    h.update(sys.version.encode())
+    return h.hexdigest()
+
+
+def setup() -> None:
+    if not PY.exists():
+        print(f"creating virtual environment in {VENV}", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    stamp = _wanted_stamp()
+    if STAMP.exists() and STAMP.read_text().strip() == stamp:
+        return
+    _run([str(PY), "-m", "pip", "install", "--quiet", "--upgrade", "pip"])
+    _run([str(PY), "-m", "pip", "install", "--quiet", "-e", ".[dev]"])
+    # Rerun's CLI sends usage analytics unless told not to.
+    subprocess.run([str(VENV / "bin" / "rerun"), "analytics", "disable"], cwd=ROOT,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+    STAMP.write_text(stamp + "\n")
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("PYOPENGL_PLATFORM", env["MUJOCO_GL"])
+    return env
+
+
+def main(argv: list[str]) -> int:
+    if not argv or argv[0] not in ("demo", "test", "setup"):
+        print(__doc__)
+        return 2
+    setup()
+    what, rest = argv[0], argv[1:]
+    if what == "setup":
+        return 0
+    if what == "test":
+        cmd = [str(PY), "-m", "pytest", "-q", *rest]
+    else:
+        cmd = [str(VENV / "bin" / "robotap-runtime"), "--config",
+               str(ROOT / "configs" / "demo.toml"), *rest]
+    return subprocess.run(cmd, cwd=ROOT, env=_env()).returncode
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
