@@ -23,7 +23,8 @@ class NDArray(msgspec.Struct, frozen=True, array_like=True):
 
     dtype: str
     shape: tuple[int, ...]
-    data: msgspec.Raw | bytes
+    # memoryview: msgspec decodes it as a view on the input buffer (no copy).
+    data: memoryview
 
 
 def pack(array: np.ndarray) -> NDArray:
@@ -35,7 +36,8 @@ def pack(array: np.ndarray) -> NDArray:
     if a.dtype.byteorder == ">":
         a = a.astype(a.dtype.newbyteorder("<"))
     a = np.ascontiguousarray(a)
-    return NDArray(name, tuple(int(s) for s in a.shape), a.data.cast("B") if a.size else b"")
+    data = a.data.cast("B") if a.size else memoryview(b"")
+    return NDArray(name, tuple(int(s) for s in a.shape), data)
 
 
 def unpack(value: NDArray, *, what: str = "array") -> np.ndarray:
@@ -46,8 +48,6 @@ def unpack(value: NDArray, *, what: str = "array") -> np.ndarray:
         raise ValueError(f"{what}: negative dimension in shape {value.shape}")
     dtype = np.dtype(value.dtype)
     buf = value.data
-    if isinstance(buf, msgspec.Raw):
-        buf = memoryview(buf)
     expected = int(np.prod(value.shape, dtype=np.int64)) * dtype.itemsize
     if len(buf) != expected:
         raise ValueError(
