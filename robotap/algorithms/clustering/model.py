@@ -1,0 +1,320 @@
+"""The clustering network: 3D point hypotheses P[i, k] and per-frame rigid transforms A[t, k].
+
+Paper, Appendix "Clustering Implementation Details"; layer sizes and initialisation follow
+the official `tapir_clustering.py` as described in `shared/specs/clustering/SPEC.md` (section
+numbers below refer to it). Everything is padded: N points to a bucket with `point_mask`,
+T frames to a bucket with `frame_mask`, clusters to `K` slots of which `active` are in use,
+so that one compiled program serves every split and deletion of one problem size.
+
+Conventions: coordinates are x/W, y/H in [0, 1] (origin top-left); heads carry a leading
+axis of 3: `base`, `fork1`, `fork2` (SPEC section 8).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Params = dict[str, Any]
+BNStats = dict[str, Any]
+
+NUM_CENTROIDS = 384
+POINT_FEATURES = 64
+POINT_BOTTLENECK = 32
+FRAME_FEATURES = 64
+FRAME_HIDDEN = 128
+FRAME_BOTTLENECK = 64
+CONV_TAPS = 128
+BN_DECAY = 0.99
+BN_EPS = 1e-5
+HEADS = 3  # base, fork1, fork2
+
+# BatchNorm layers: name -> (width, which batch axis: "points" or "frames").
+BN_LAYERS = {
+    "bn_conv": (FRAME_FEATURES, "frames"),
+    "bn_point_in": (POINT_FEATURES, "points"),
+    "bn_point_res0": (POINT_BOTTLENECK, "points"),
+    "bn_point_res1": (POINT_BOTTLENECK, "points"),
+    "bn_frame_res0": (FRAME_BOTTLENECK, "frames"),
+    "bn_frame_res1": (FRAME_BOTTLENECK, "frames"),
+}
+
+
+def _trunc_normal(key: jax.Array, shape: tuple[int, ...], std: float) -> jax.Array:
+    """Normal truncated at +-2 std (Haiku's TruncatedNormal)."""
+    return jax.random.truncated_normal(key, -2.0, 2.0, shape, jnp.float32) * std
+
+
+def _linear(key: jax.Array, fan_in: int, fan_out: int) -> dict[str, jax.Array]:
+    return {
+        "w": _trunc_normal(key, (fan_in, fan_out), 1.0 / np.sqrt(fan_in)),
+        "b": jnp.zeros((fan_out,), jnp.float32),
+    }
+
+
+def init_params(
+    key: jax.Array,
+    points: np.ndarray,
+    vis: np.ndarray,
+    centroid_index: np.ndarray,
+    num_slots: int,
+) -> Params:
+    """Initial parameters for padded data.
+
+    points: [N, T, 2] float32 in [0, 1] (padded); vis: [N, T] float32 0/1 (padded with 0).
+    centroid_index: [384] int, track indices drawn with replacement (SPEC 2).
+    num_slots: K, cluster slots (the largest cluster count, rounded up to a bucket).
+    """
+    n, t = vis.shape
+    keys = iter(jax.random.split(key, 32))
+    masked = points * vis[..., None]
+    params: Params = {
+        # [C, T, 2] and [C, T]; the weight used is |raw| / 100 (SPEC 2).
+        "centroid_pos": jnp.asarray(masked[centroid_index]),
+        "centroid_tw_raw": jnp.asarray(100.0 * vis[centroid_index]),
+        "point_state": jnp.zeros((n, POINT_FEATURES), jnp.float32),
+        "enc_in": _linear(next(keys), NUM_CENTROIDS, POINT_FEATURES),
+        "point_lin": _linear(next(keys), POINT_FEATURES, POINT_FEATURES),
+        "point_res": [
+            {
+                "down": _linear(next(keys), POINT_FEATURES, POINT_BOTTLENECK),
+                "up": _linear(next(keys), POINT_BOTTLENECK, POINT_FEATURES),
+            }
+            for _ in range(2)
+        ],
+        "frame_state": _trunc_normal(next(keys), (t, FRAME_FEATURES), 1.0),
+        "conv": {
+            "w": _trunc_normal(next(keys), (CONV_TAPS, FRAME_FEATURES), 1.0 / np.sqrt(CONV_TAPS)),
+            "b": jnp.zeros((FRAME_FEATURES,), jnp.float32),
+        },
+        "frame_lin": _linear(next(keys), FRAME_FEATURES, FRAME_HIDDEN),
+        "frame_res": [
+            {
+                "down": _linear(next(keys), FRAME_HIDDEN, FRAME_BOTTLENECK),
+                "up": _linear(next(keys), FRAME_BOTTLENECK, FRAME_HIDDEN),
+            }
+            for _ in range(2)
+        ],
+        "bn": {
+            name: {"scale": jnp.ones((w,), jnp.float32), "offset": jnp.zeros((w,), jnp.float32)}
+            for name, (w, _) in BN_LAYERS.items()
+        },
+    }
+    # Point head: one 64x3 matrix per (point, cluster); forks start as base + 1e-4 noise.
+    base = _trunc_normal(next(keys), (n, num_slots, POINT_FEATURES, 3), 1.0)
+    forks = [base + 1e-4 * _trunc_normal(next(keys), base.shape, 1.0) for _ in range(2)]
+    params["point_head"] = jnp.stack([base, *forks])  # [3, N, K, 64, 3]
+    # Transform head: the three heads are drawn independently (SPEC 4).
+    params["transform_head"] = _trunc_normal(
+        next(keys), (HEADS, FRAME_HIDDEN, num_slots, 12), 1.0
+    )  # [3, 128, K, 12]
+    return params
+
+
+def init_bn_stats() -> BNStats:
+    """Zero-debiased moving averages (Haiku EMA): hidden values and a step counter."""
+    return {
+        name: {
+            "mean": jnp.zeros((w,), jnp.float32),
+            "var": jnp.zeros((w,), jnp.float32),
+        }
+        for name, (w, _) in BN_LAYERS.items()
+    } | {"count": jnp.zeros((), jnp.float32)}
+
+
+def _batch_norm(
+    x: jax.Array,
+    mask: jax.Array,
+    affine: dict[str, jax.Array],
+    stats: dict[str, jax.Array],
+    count: jax.Array,
+    training: bool,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """BatchNorm over the leading axis, counting only rows where `mask` [B] is 1."""
+    if training:
+        weight = mask[:, None] / jnp.maximum(mask.sum(), 1.0)
+        mean = (x * weight).sum(0)
+        var = jnp.maximum((x * x * weight).sum(0) - mean * mean, 0.0)
+        new_stats = {
+            "mean": BN_DECAY * stats["mean"] + (1 - BN_DECAY) * mean,
+            "var": BN_DECAY * stats["var"] + (1 - BN_DECAY) * var,
+        }
+    else:
+        debias = 1.0 - BN_DECAY ** jnp.maximum(count, 1.0)
+        mean, var = stats["mean"] / debias, stats["var"] / debias
+        new_stats = stats
+    y = (x - mean) * jax.lax.rsqrt(var + BN_EPS) * affine["scale"] + affine["offset"]
+    return y, new_stats
+
+
+def _dense(layer: dict[str, jax.Array], x: jax.Array) -> jax.Array:
+    return x @ layer["w"] + layer["b"]
+
+
+def encode_points(params: Params, points: jax.Array, vis: jax.Array) -> jax.Array:
+    """Soft assignment of each track to the centroid bank, e [N, 384] (SPEC 2).
+
+    D[i, j] = sum_t v[i,t] (w[t,j]^2 (|p|^2 + |c|^2) - 2 w[t,j] <p, c>); e = L1-normalised
+    exp(-10 D).
+    """
+    c = params["centroid_pos"]  # [C, T, 2]
+    w = jnp.abs(params["centroid_tw_raw"]) / 100.0  # [C, T]
+    masked = points * vis[..., None]
+    sq = (masked * masked).sum(-1)  # [N, T]: v |p|^2 for binary v
+    dist = (
+        sq @ (w * w).T
+        + vis @ (w * w * (c * c).sum(-1)).T
+        - 2.0 * masked.reshape(masked.shape[0], -1) @ (c * w[..., None]).reshape(c.shape[0], -1).T
+    )
+    kernel = jnp.exp(-10.0 * dist)
+    return kernel / jnp.maximum(kernel.sum(-1, keepdims=True), 1e-8)
+
+
+def point_features(
+    params: Params, encoding: jax.Array, point_mask: jax.Array, bn: BNStats, training: bool
+) -> tuple[jax.Array, BNStats]:
+    """Point MLP (SPEC 2): encoding [N, 384] -> features s [N, 64]."""
+    new_bn = dict(bn)
+    h = params["point_state"] + _dense(params["enc_in"], encoding)
+    h, new_bn["bn_point_in"] = _batch_norm(
+        h, point_mask, params["bn"]["bn_point_in"], bn["bn_point_in"], bn["count"], training
+    )
+    s = jax.nn.relu(_dense(params["point_lin"], h))
+    for j, block in enumerate(params["point_res"]):
+        name = f"bn_point_res{j}"
+        z, new_bn[name] = _batch_norm(
+            _dense(block["down"], s), point_mask, params["bn"][name], bn[name], bn["count"],
+            training,
+        )
+        s = s + _dense(block["up"], jax.nn.relu(z))
+    return s, new_bn
+
+
+def _episode_conv(
+    params: Params, frame_state: jax.Array, episode: jax.Array
+) -> jax.Array:
+    """Depthwise 128-tap conv, zero 'SAME' padding, never across episode boundaries.
+
+    frame_state: [T, 64]; episode: [T] int, episode id per frame (-1 for padded frames).
+    out[t] = b + sum_m w[m] * in[t - 63 + m] over taps inside t's episode.
+    """
+    t = frame_state.shape[0]
+    source = jnp.arange(t)[:, None] - (CONV_TAPS // 2 - 1) + jnp.arange(CONV_TAPS)[None, :]
+    inside = (source >= 0) & (source < t)
+    source = jnp.clip(source, 0, t - 1)
+    same = inside & (episode[source] == episode[:, None]) & (episode[:, None] >= 0)
+    gathered = frame_state[source] * same[..., None]  # [T, taps, 64]
+    return jnp.einsum("tmc,mc->tc", gathered, params["conv"]["w"]) + params["conv"]["b"]
+
+
+def frame_features(
+    params: Params, episode: jax.Array, frame_mask: jax.Array, bn: BNStats, training: bool
+) -> tuple[jax.Array, BNStats]:
+    """Smooth temporal latent (SPEC 3): frame_state [T, 64] -> u [T, 128]."""
+    new_bn = dict(bn)
+    u = _episode_conv(params, params["frame_state"], episode)
+    u, new_bn["bn_conv"] = _batch_norm(
+        u, frame_mask, params["bn"]["bn_conv"], bn["bn_conv"], bn["count"], training
+    )
+    u = jax.nn.relu(_dense(params["frame_lin"], u))
+    for j, block in enumerate(params["frame_res"]):
+        name = f"bn_frame_res{j}"
+        z, new_bn[name] = _batch_norm(
+            jax.nn.relu(_dense(block["down"], u)), frame_mask, params["bn"][name], bn[name],
+            bn["count"], training,
+        )
+        u = u + _dense(block["up"], z)
+    return 0.01 * u, new_bn
+
+
+@jax.custom_vjp
+def _clip_gradient(x: jax.Array) -> jax.Array:
+    return x
+
+
+def _clip_gradient_fwd(x: jax.Array) -> tuple[jax.Array, None]:
+    return x, None
+
+
+def _clip_gradient_bwd(_: None, g: jax.Array) -> tuple[jax.Array]:
+    return (jnp.clip(g, -100.0, 100.0),)
+
+
+_clip_gradient.defvjp(_clip_gradient_fwd, _clip_gradient_bwd)
+
+
+def in_plane_transforms(raw: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """In-plane-rotation transforms from the head's 12 numbers per (frame, cluster) (SPEC 4).
+
+    raw: [..., 12] (a row-major 3x4 matrix m). Returns (cos, sin, translation [..., 3]) of
+    A = [[a, -b, 0 | tx], [b, a, 0 | ty], [0, 0, 1 | tz]] with (a, b) = unit(m[1,0], m[1,1]).
+    This is a proper rotation; the reference builds the reflection [[-b, a], [a, b]] instead,
+    which the free 3D points absorb (SPEC 4), so the fit is the same.
+    """
+    m = _clip_gradient(raw)
+    a, b = m[..., 4], m[..., 5]
+    inv = jax.lax.rsqrt(jnp.maximum(a * a + b * b, 1e-12))
+    return a * inv, b * inv, jnp.stack([m[..., 3], m[..., 7], m[..., 11]], -1)
+
+
+def project(
+    points3d: jax.Array,
+    cos: jax.Array,
+    sin: jax.Array,
+    trans: jax.Array,
+    noise: jax.Array,
+    focal: float,
+) -> tuple[jax.Array, jax.Array]:
+    """Reprojection R(A_{t,k} P_{i,k}) (SPEC 5) for every point, frame and cluster.
+
+    points3d: [N, K, 3]; cos, sin: [T, K]; trans: [T, K, 3]; noise: [N, T, K] standard normal.
+    Returns predicted (x, y), each [N, T, K], in [0, 1] image units.
+    depth = clip(Z + 1, 0.5, 2); an out-of-range Z adds 0.1 * noise * (distance out of
+    [0.5, 2]), pushing Z into range (the reference's interval, kept as it is).
+    """
+    px, py, pz = points3d[:, None, :, 0], points3d[:, None, :, 1], points3d[:, None, :, 2]
+    x = cos * px - sin * py + trans[..., 0]
+    y = sin * px + cos * py + trans[..., 1]
+    z = pz + trans[..., 2]
+    depth = jnp.clip(z + 1.0, 0.5, 2.0)
+    oob = jax.nn.relu(z - 2.0) + jax.nn.relu(0.5 - z)
+    jitter = 0.1 * noise * oob
+    return focal * x / depth + jitter, focal * y / depth + jitter
+
+
+def reprojection_errors(
+    params: Params,
+    points: jax.Array,
+    vis: jax.Array,
+    encoding: jax.Array,
+    episode: jax.Array,
+    point_mask: jax.Array,
+    frame_mask: jax.Array,
+    bn: BNStats,
+    key: jax.Array,
+    focal: float,
+    training: bool,
+    heads: int = HEADS,
+) -> tuple[jax.Array, BNStats]:
+    """E[h, i, k] = sum_t v[i,t] ||p[i,t] - R(A_{t,k} P_{i,k})||^2 for the first `heads` heads.
+
+    points: [N, T, 2]; vis: [N, T]; encoding: [N, 384]. Returns ([heads, N, K], new BN stats).
+    """
+    s, bn = point_features(params, encoding, point_mask, bn, training)
+    u, bn = frame_features(params, episode, frame_mask, bn, training)
+    if training:
+        bn = bn | {"count": bn["count"] + 1.0}
+    errors = []
+    keys = jax.random.split(key, heads)
+    for h in range(heads):
+        p3 = 0.01 * jnp.einsum("nf,nkfo->nko", s, params["point_head"][h])
+        raw = jnp.einsum("tf,fkj->tkj", u, params["transform_head"][h])
+        cos, sin, trans = in_plane_transforms(raw)
+        noise = jax.random.normal(keys[h], (points.shape[0], points.shape[1], cos.shape[1]))
+        x, y = project(p3, cos, sin, trans, noise, focal)
+        sq = (points[:, :, None, 0] - x) ** 2 + (points[:, :, None, 1] - y) ** 2
+        errors.append(jnp.einsum("ntk,nt->nk", sq, vis))
+    return jnp.stack(errors), bn

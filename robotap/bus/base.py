@@ -1,0 +1,211 @@
+"""What every bus offers: typed publish, typed bounded subscriptions, request/reply.
+
+Delivery rules, the same for every implementation:
+- decode is validation: a payload that is not valid msgpack of the topic's type is dropped,
+  counted in `decode_errors` and logged with the topic; the subscriber never sees it;
+- `latest` subscriptions hold one sample (a slow reader gets the newest, older ones count as
+  `dropped`); `queue` subscriptions hold up to `depth` and drop the oldest when full;
+- samples are handed to the asyncio loop in one hop and read from the loop only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+from abc import ABC, abstractmethod
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+import msgspec
+
+from robotap.topics import Topic
+
+T = TypeVar("T")
+log = logging.getLogger("robotap.bus")
+
+
+@dataclass
+class TopicStats:
+    published: int = 0
+    received: int = 0
+    dropped: int = 0
+    decode_errors: int = 0
+
+
+@dataclass
+class _Counters:
+    by_key: dict[str, TopicStats] = field(default_factory=dict)
+
+    def of(self, key: str) -> TopicStats:
+        stats = self.by_key.get(key)
+        if stats is None:
+            stats = self.by_key[key] = TopicStats()
+        return stats
+
+
+class Subscription(Generic[T]):
+    """A bounded, typed inbox on the asyncio loop.
+
+    `await sub.recv()` waits for the next sample; `sub.latest()` returns the newest without
+    waiting (or None); `async for msg in sub` iterates forever.
+    """
+
+    def __init__(self, topic: Topic[T], stats: TopicStats, loop: asyncio.AbstractEventLoop) -> None:
+        self.topic = topic
+        self._stats = stats
+        self._loop = loop
+        self._buf: collections.deque[T] = collections.deque()
+        self._depth = 1 if topic.delivery == "latest" else topic.depth
+        self._waiter: asyncio.Future[None] | None = None
+        self._newest: T | None = None
+        self.closed = False
+
+    # Called on the loop thread only.
+    def _put(self, msg: T) -> None:
+        if self.closed:
+            return
+        self._stats.received += 1
+        if len(self._buf) >= self._depth:
+            self._buf.popleft()
+            self._stats.dropped += 1
+        self._buf.append(msg)
+        self._newest = msg
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    async def recv(self) -> T:
+        while not self._buf:
+            if self.closed:
+                raise asyncio.CancelledError(f"subscription {self.topic.key} closed")
+            self._waiter = self._loop.create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
+        return self._buf.popleft()
+
+    def poll(self) -> T | None:
+        """Next unread sample without waiting, or None."""
+        return self._buf.popleft() if self._buf else None
+
+    def latest(self) -> T | None:
+        """The newest sample ever received (read or not), or None. Does not consume."""
+        return self._newest
+
+    def __aiter__(self) -> Subscription[T]:
+        return self
+
+    async def __anext__(self) -> T:
+        return await self.recv()
+
+    def _close(self) -> None:
+        self.closed = True
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+
+QueryHandler = Callable[[bytes], Awaitable[msgspec.Struct] | msgspec.Struct]
+
+
+class Bus(ABC):
+    """Typed pub/sub + request/reply under one namespace."""
+
+    def __init__(self, namespace: str) -> None:
+        self.namespace = namespace
+        self._counters = _Counters()
+        self._decoders: dict[type, msgspec.msgpack.Decoder] = {}
+        self._encoder = msgspec.msgpack.Encoder()
+        self._subs: dict[str, list[Subscription[Any]]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def full_key(self, key: str) -> str:
+        return f"robotap/{self.namespace}/{key}"
+
+    def _decoder(self, typ: type) -> msgspec.msgpack.Decoder:
+        dec = self._decoders.get(typ)
+        if dec is None:
+            dec = self._decoders[typ] = msgspec.msgpack.Decoder(typ)
+        return dec
+
+    def encode(self, msg: msgspec.Struct) -> bytes:
+        return self._encoder.encode(msg)
+
+    def _decode_or_count(self, topic: Topic[T], payload: bytes | memoryview) -> T | None:
+        try:
+            return self._decoder(topic.type).decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
+            self._counters.of(topic.key).decode_errors += 1
+            log.warning("dropped payload on %s: not a valid %s (%s)",
+                        self.full_key(topic.key), topic.type.__name__, exc)
+            return None
+
+    def _loop_or_running(self) -> asyncio.AbstractEventLoop:
+        if self._loop is None:
+            self._loop = asyncio.get_running_loop()
+        return self._loop
+
+    def subscribe(self, topic: Topic[T]) -> Subscription[T]:
+        """A new inbox for `topic` (call from the loop)."""
+        loop = self._loop_or_running()
+        sub: Subscription[T] = Subscription(topic, self._counters.of(topic.key), loop)
+        first = topic.key not in self._subs
+        self._subs.setdefault(topic.key, []).append(sub)
+        if first:
+            self._declare_subscriber(topic)
+        return sub
+
+    def unsubscribe(self, sub: Subscription[Any]) -> None:
+        """Stop delivering to `sub` (the zenoh subscriber stays declared for the others)."""
+        subs = self._subs.get(sub.topic.key, [])
+        if sub in subs:
+            subs.remove(sub)
+        sub._close()
+
+    def _dispatch(self, topic: Topic[T], msg: T) -> None:
+        for sub in self._subs.get(topic.key, ()):
+            sub._put(msg)
+
+    def publish(self, topic: Topic[T], msg: T) -> None:
+        """Send `msg` (must be a `topic.type`). Never blocks the loop."""
+        if type(msg) is not topic.type:
+            raise TypeError(f"publish on {topic.key}: got {type(msg).__name__}, "
+                            f"topic carries {topic.type.__name__}")
+        self._counters.of(topic.key).published += 1
+        self._put(topic, self.encode(msg))
+
+    def stats(self) -> dict[str, TopicStats]:
+        return dict(self._counters.by_key)
+
+    @abstractmethod
+    def _declare_subscriber(self, topic: Topic[Any]) -> None: ...
+
+    @abstractmethod
+    def _put(self, topic: Topic[Any], payload: bytes) -> None: ...
+
+    @abstractmethod
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        """Answer queries on `key` with `handler(request_payload) -> Struct` (run on the loop)."""
+
+    @abstractmethod
+    async def query(self, key: str, reply_type: type[T], *, payload: bytes = b"",
+                    timeout_s: float = 1.0) -> list[T]:
+        """Ask every server of `key`; returns the decoded replies that arrived in time."""
+
+    @abstractmethod
+    async def close(self) -> None:
+        """Undeclare everything and close; idempotent."""
+
+    def _close_subscriptions(self) -> None:
+        for subs in self._subs.values():
+            for sub in subs:
+                sub._close()
+        self._subs.clear()
+
+    async def __aenter__(self) -> Bus:
+        self._loop_or_running()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()

@@ -1,0 +1,152 @@
+"""`ZenohBus`: the bus over eclipse-zenoh 1.x.
+
+zenoh runs subscriber and queryable callbacks on its own threads. A callback copies the
+payload out of zenoh once (`ZBytes.to_bytes`), decodes it there (zero-copy views into those
+bytes), and hands the decoded message to the asyncio loop with one `call_soon_threadsafe`:
+the only hop. Sessions are always closed (`close()` or `async with`): a callback subscriber
+on an unclosed session keeps the process from exiting.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import json
+import logging
+from typing import Any, TypeVar
+
+import zenoh
+
+from robotap.bus.base import Bus, QueryHandler
+from robotap.bus.config import BusConfig
+from robotap.topics import Topic
+
+T = TypeVar("T")
+log = logging.getLogger("robotap.bus.zenoh")
+
+
+def zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """The explicit zenoh config for `cfg`: never zenoh's defaults (all interfaces + multicast)."""
+    zc = zenoh.Config()
+    zc.insert_json5("mode", json.dumps(cfg.mode))
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    zc.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    if cfg.mode == "client" and not cfg.connect:
+        raise ValueError("bus.mode = 'client' needs at least one bus.connect endpoint")
+    return zc
+
+
+class ZenohBus(Bus):
+    def __init__(self, session: zenoh.Session, cfg: BusConfig) -> None:
+        super().__init__(cfg.namespace)
+        self.cfg = cfg
+        self._session = session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._zsubs: list[zenoh.Subscriber] = []
+        self._queryables: list[zenoh.Queryable] = []
+        self._closed = False
+
+    @classmethod
+    async def open(cls, cfg: BusConfig) -> ZenohBus:
+        zc = zenoh_config(cfg)
+        try:
+            session = await asyncio.to_thread(zenoh.open, zc)
+        except zenoh.ZError as exc:
+            raise RuntimeError(
+                f"cannot open zenoh session (mode={cfg.mode}, listen={cfg.listen}, "
+                f"connect={cfg.connect}): {exc}"
+            ) from exc
+        bus = cls(session, cfg)
+        bus._loop_or_running()
+        return bus
+
+    def zid(self) -> str:
+        return str(self._session.zid())
+
+    def peers(self) -> list[str]:
+        return [str(z) for z in self._session.info.peers_zid()]
+
+    def _declare_subscriber(self, topic: Topic[Any]) -> None:
+        loop = self._loop_or_running()
+        dispatch = self._dispatch
+        decode = self._decode_or_count
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = decode(topic, sample.payload.to_bytes())
+            if msg is None:
+                return
+            try:
+                loop.call_soon_threadsafe(dispatch, topic, msg)
+            except RuntimeError:  # loop already closed: the process is shutting down
+                pass
+
+        self._zsubs.append(self._session.declare_subscriber(self.full_key(topic.key), on_sample))
+
+    def _publisher(self, topic: Topic[Any]) -> zenoh.Publisher:
+        pub = self._publishers.get(topic.key)
+        if pub is None:
+            # Sensors may drop under congestion (a newer sample follows); events may not.
+            congestion = (zenoh.CongestionControl.DROP if topic.delivery == "latest"
+                          else zenoh.CongestionControl.BLOCK)
+            pub = self._session.declare_publisher(
+                self.full_key(topic.key), congestion_control=congestion, express=True)
+            self._publishers[topic.key] = pub
+        return pub
+
+    def _put(self, topic: Topic[Any], payload: bytes) -> None:
+        if self._closed:
+            raise RuntimeError(f"publish on {topic.key} after the bus was closed")
+        self._publisher(topic).put(payload)
+
+    def serve(self, key: str, handler: QueryHandler) -> None:
+        loop = self._loop_or_running()
+
+        async def answer(request: bytes) -> bytes:
+            reply = handler(request)
+            if inspect.isawaitable(reply):
+                reply = await reply
+            return self.encode(reply)
+
+        def on_query(query: zenoh.Query) -> None:
+            request = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                fut = asyncio.run_coroutine_threadsafe(answer(request), loop)
+                query.reply(query.key_expr, fut.result(timeout=5.0))
+            except Exception as exc:  # a failing handler must not kill zenoh's thread
+                log.warning("query on %s failed: %s", key, exc)
+                query.reply_err(str(exc).encode())
+
+        self._queryables.append(
+            self._session.declare_queryable(self.full_key(key), on_query))
+
+    async def query(self, key: str, reply_type: type[T], *, payload: bytes = b"",
+                    timeout_s: float = 1.0) -> list[T]:
+        def blocking() -> list[bytes]:
+            out = []
+            replies = self._session.get(self.full_key(key), payload=payload or None,
+                                        timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    out.append(reply.ok.payload.to_bytes())
+            return out
+
+        raw = await asyncio.to_thread(blocking)
+        dec = self._decoder(reply_type)
+        return [dec.decode(r) for r in raw]
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._close_subscriptions()
+
+        def blocking() -> None:
+            for ent in [*self._zsubs, *self._queryables, *self._publishers.values()]:
+                try:
+                    ent.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._session.close()
+
+        await asyncio.to_thread(blocking)

@@ -1,0 +1,204 @@
+"""The one schema of every topic payload.
+
+Every message carries `stamp_ns` (monotonic ns when it was made) and `frame_seq`, the sequence
+number of the camera frame it derives from (-1 if none), plus `capture_ns` of that frame where
+it matters, so end-to-end latency (capture -> arm command) can be read off any message.
+
+Arrays travel as `robotap.arrays.NDArray` (dtype + shape + bytes) and decode without a copy.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from robotap.arrays import NDArray, pack, unpack
+
+NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+
+
+class Message(msgspec.Struct, frozen=True, kw_only=True):
+    """Common header. `source` names the actor that published the message."""
+
+    stamp_ns: int
+    frame_seq: int = -1
+    source: str = ""
+
+
+ImageEncoding = Literal["rgb8", "bgr8", "mono8"]
+_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+
+
+class CameraFrame(Message, frozen=True, kw_only=True):
+    """One camera image. `frame_seq` is this frame's own sequence number."""
+
+    capture_ns: int
+    height: NonNegInt
+    width: NonNegInt
+    encoding: ImageEncoding = "rgb8"
+    pixels: memoryview
+
+    def image(self) -> np.ndarray:
+        """[H, W, C] uint8 read-only view on the message buffer."""
+        c = _CHANNELS[self.encoding]
+        expected = self.height * self.width * c
+        if len(self.pixels) != expected:
+            raise ValueError(
+                f"CameraFrame {self.frame_seq}: {len(self.pixels)} pixel bytes for "
+                f"{self.height}x{self.width} {self.encoding} (expected {expected})"
+            )
+        return np.frombuffer(self.pixels, np.uint8).reshape(self.height, self.width, c)
+
+    @staticmethod
+    def from_image(image: np.ndarray, *, frame_seq: int, capture_ns: int, stamp_ns: int,
+                   source: str = "", encoding: ImageEncoding = "rgb8") -> CameraFrame:
+        """image: [H, W, 3] (or [H, W] for mono8) uint8."""
+        img = np.ascontiguousarray(image, dtype=np.uint8)
+        return CameraFrame(stamp_ns=stamp_ns, frame_seq=frame_seq, source=source,
+                           capture_ns=capture_ns, height=img.shape[0], width=img.shape[1],
+                           encoding=encoding, pixels=img.data.cast("B"))
+
+
+class PointTracks(Message, frozen=True, kw_only=True):
+    """Tracker output on one frame.
+
+    points: [N, 2] float32, (x, y) pixels; visibility: [N] float32 in [0, 1];
+    point_ids: [N] int32, ids of the points in the active stage's point set.
+    """
+
+    capture_ns: int
+    stage: int = -1
+    points: NDArray
+    visibility: NDArray
+    point_ids: NDArray
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pts = unpack(self.points, what="PointTracks.points")
+        vis = unpack(self.visibility, what="PointTracks.visibility")
+        ids = unpack(self.point_ids, what="PointTracks.point_ids")
+        n = pts.shape[0]
+        if pts.shape != (n, 2) or vis.shape != (n,) or ids.shape != (n,):
+            raise ValueError(f"PointTracks shapes disagree: points {pts.shape}, "
+                             f"visibility {vis.shape}, point_ids {ids.shape}")
+        return pts, vis, ids
+
+    @staticmethod
+    def build(points: np.ndarray, visibility: np.ndarray, point_ids: np.ndarray, *,
+              stamp_ns: int, frame_seq: int, capture_ns: int, stage: int = -1,
+              source: str = "") -> PointTracks:
+        return PointTracks(stamp_ns=stamp_ns, frame_seq=frame_seq, capture_ns=capture_ns,
+                           source=source, stage=stage,
+                           points=pack(np.asarray(points, np.float32)),
+                           visibility=pack(np.asarray(visibility, np.float32)),
+                           point_ids=pack(np.asarray(point_ids, np.int32)))
+
+
+ServoPhase = Literal["follow", "final"]
+
+
+class ServoTarget(Message, frozen=True, kw_only=True):
+    """Where the active points should go. goal: [N, 2] float32 (x, y) pixels;
+    weight: [N] float32 visibility of each goal point in the demo; point_ids: [N] int32."""
+
+    stage: int
+    phase: ServoPhase
+    demo: int = -1
+    demo_frame: int = -1
+    goal: NDArray
+    weight: NDArray
+    point_ids: NDArray
+
+
+Frame = Literal["camera", "ee", "base"]
+
+
+class VelocityCommand(Message, frozen=True, kw_only=True):
+    """A twist for the arm. 4 DoF: [vx, vy, vz, wz]; 6 DoF: [vx, vy, vz, wx, wy, wz].
+    m/s and rad/s in `frame`. `capture_ns` is the capture time of the frame it derives from."""
+
+    twist: Annotated[list[float], msgspec.Meta(min_length=4, max_length=6)]
+    frame: Frame = "camera"
+    capture_ns: int = -1
+    # Why the twist is what it is ("servo", "no_points", "clamped", "watchdog: tracks stale"...).
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.twist) not in (4, 6):
+            raise ValueError(f"VelocityCommand.twist has {len(self.twist)} entries (4 or 6)")
+
+
+GripperAction = Literal["open", "close", "width"]
+
+
+class GripperCommand(Message, frozen=True, kw_only=True):
+    action: GripperAction
+    width_m: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    stage: int = -1
+
+
+class GripperState(Message, frozen=True, kw_only=True):
+    width_m: float
+    opening: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+    holding: bool = False
+    moving: bool = False
+
+
+class Wrench(Message, frozen=True, kw_only=True):
+    """Force [fx, fy, fz] N and torque [tx, ty, tz] N m in the sensor frame."""
+
+    force: Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+    torque: Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+
+
+class ForceCommand(Message, frozen=True, kw_only=True):
+    """Force-phase output: while `active`, `vz` replaces the servo's vertical velocity."""
+
+    active: bool
+    vz: float = 0.0
+    target_n: float = 0.0
+    measured_n: float = 0.0
+    within_tolerance: bool = False
+    stage: int = -1
+
+
+Outcome = Literal["running", "succeeded", "failed", "idle"]
+
+
+class StageStatus(Message, frozen=True, kw_only=True):
+    stage: int
+    name: str
+    kind: str
+    phase: str = ""
+    demo: int = -1
+    demo_frame: int = -1
+    error_px: float = float("nan")
+    threshold_px: float = float("nan")
+    outcome: Outcome = "running"
+    reason: str = ""
+
+
+ActorState = Literal["starting", "running", "stopping", "failed"]
+
+
+class Heartbeat(Message, frozen=True, kw_only=True):
+    actor: str
+    seq: NonNegInt
+    state: ActorState = "running"
+    period_ns: int = 0
+
+
+class ProtectiveStop(Message, frozen=True, kw_only=True):
+    """A software protective stop: the arm stops and stays stopped while `engaged`.
+    Releasing (`engaged=False`) is an explicit act, never a timeout."""
+
+    engaged: bool = True
+    reason: str
+
+
+class RunEvent(Message, frozen=True, kw_only=True):
+    """Lifecycle events (episode start/end, actor restarts) for logs and the summary."""
+
+    kind: str
+    detail: str = ""
