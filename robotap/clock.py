@@ -58,13 +58,18 @@ class FakeClock:
         """Move time forward by `dt_ns`, waking each sleeper at its deadline in turn and letting
         the woken tasks run before time moves on."""
         target = self._now + dt_ns
+        await _let_tasks_run()  # tasks created just before register their sleeps first
         while self._sleepers and self._sleepers[0][0] <= target:
             t, _, fut = heapq.heappop(self._sleepers)
             self._now = max(self._now, t)
             if not fut.done():
                 fut.set_result(None)
-            for _ in range(20):  # let woken tasks run to their next await
-                await asyncio.sleep(0)
+            await _let_tasks_run()
         self._now = target
-        for _ in range(20):
-            await asyncio.sleep(0)
+        await _let_tasks_run()
+
+
+async def _let_tasks_run(rounds: int = 20) -> None:
+    """Give ready tasks a few loop iterations to reach their next await."""
+    for _ in range(rounds):
+        await asyncio.sleep(0)

@@ -1,0 +1,113 @@
+"""The actor base: declared inputs and outputs, a `run()` coroutine, paced ticks, heartbeats.
+
+An actor is wiring: it subscribes to its inputs, calls algorithms, publishes its outputs.
+It may publish only on topics it declares in `outputs` and subscribe only to `inputs`, so the
+class header is the actor's line in the dataflow diagram.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+from robotap import messages as m
+from robotap import topics
+from robotap.bus.base import Bus, Subscription
+from robotap.clock import Clock
+from robotap.topics import Topic
+
+T = TypeVar("T")
+
+
+@dataclass
+class ActorContext:
+    """What every actor gets: the bus, the clock, its logger."""
+
+    bus: Bus
+    clock: Clock
+    log: logging.Logger = field(default_factory=lambda: logging.getLogger("robotap.actor"))
+
+
+@dataclass
+class TickStats:
+    ticks: int = 0
+    overruns: int = 0  # ticks that started more than one period late (skipped ahead)
+
+
+class Actor:
+    """Subclass, set `inputs`/`outputs`, implement `run()`.
+
+    `run()` returning means the actor is done; raising means it failed (the supervisor
+    decides whether to restart it). `on_stop()` runs on every exit path, including
+    cancellation, so an actor that owns hardware puts it in a safe state there.
+    """
+
+    inputs: ClassVar[tuple[Topic[Any], ...]] = ()
+    outputs: ClassVar[tuple[Topic[Any], ...]] = ()
+
+    def __init__(self, name: str, ctx: ActorContext) -> None:
+        self.name = name
+        self.ctx = ctx
+        self.bus = ctx.bus
+        self.clock = ctx.clock
+        self.log = logging.getLogger(f"robotap.actor.{name}")
+        self.tick_stats = TickStats()
+        self._subs: list[Subscription[Any]] = []
+
+    async def run(self) -> None:
+        raise NotImplementedError
+
+    async def on_stop(self) -> None:
+        """Called once after `run()` ends for any reason."""
+
+    def subscribe(self, topic: Topic[T]) -> Subscription[T]:
+        if topic not in self.inputs and topic is not topics.PROTECTIVE_STOP:
+            raise ValueError(f"actor {self.name}: {topic.key} is not among its declared inputs")
+        sub = self.bus.subscribe(topic)
+        self._subs.append(sub)
+        return sub
+
+    def publish(self, topic: Topic[T], msg: T) -> None:
+        if topic not in self.outputs and topic not in _ALWAYS_ALLOWED:
+            raise ValueError(f"actor {self.name}: {topic.key} is not among its declared outputs")
+        self.bus.publish(topic, msg)
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    async def ticks(self, period_ns: int) -> AsyncIterator[int]:
+        """Yield tick indices every `period_ns` on the actor's clock, drift-free.
+
+        A tick that starts more than a period late is counted as an overrun and the schedule
+        skips ahead instead of bursting to catch up (a burst of stale control ticks is worse
+        than a missed one).
+        """
+        if period_ns <= 0:
+            raise ValueError(f"actor {self.name}: tick period must be > 0 ns, got {period_ns}")
+        deadline = self.clock.now_ns()
+        index = 0
+        while True:
+            deadline += period_ns
+            await self.clock.sleep_until(deadline)
+            late = self.clock.now_ns() - deadline
+            if late >= period_ns:
+                self.tick_stats.overruns += 1
+                deadline += (late // period_ns) * period_ns
+            self.tick_stats.ticks += 1
+            yield index
+            index += 1
+
+    def _release_subscriptions(self) -> None:
+        for sub in self._subs:
+            self.bus.unsubscribe(sub)
+        self._subs.clear()
+
+    def heartbeat(self, seq: int, state: m.ActorState, period_ns: int) -> m.Heartbeat:
+        return m.Heartbeat(stamp_ns=self.now_ns(), source=self.name, actor=self.name, seq=seq,
+                           state=state, period_ns=period_ns)
+
+
+# Every actor may report health and raise a protective stop.
+_ALWAYS_ALLOWED = (topics.HEARTBEAT, topics.PROTECTIVE_STOP, topics.EVENTS)

@@ -1,0 +1,168 @@
+"""The supervisor: one task group owns every actor of this process.
+
+Each actor runs under a restart policy: a crash is logged and the actor restarted after a
+backoff, up to `max_restarts` within `window_s`; past that budget the supervisor raises a
+protective stop (the arm stops and stays stopped) and, by default, ends the run. Heartbeats
+for each actor are published from here so a silent (crashed or hung) actor is visible to
+the arm watchdog and the monitor. SIGINT/SIGTERM end the run gracefully: every actor is
+cancelled and its `on_stop()` runs (the arm actor commands zero velocity there).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from dataclasses import dataclass, field
+from typing import Annotated, Literal
+
+import msgspec
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import Actor
+from robotap.bus.base import Bus
+from robotap.clock import Clock
+
+log = logging.getLogger("robotap.supervisor")
+
+
+class RestartPolicy(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The `[supervisor]` table."""
+
+    max_restarts: Annotated[int, msgspec.Meta(ge=0)] = 3
+    window_s: Annotated[float, msgspec.Meta(gt=0)] = 60.0
+    backoff_s: Annotated[float, msgspec.Meta(ge=0)] = 0.2
+    backoff_max_s: Annotated[float, msgspec.Meta(ge=0)] = 5.0
+    # What happens when an actor exhausts its budget: a protective stop always; then either
+    # end the whole run ("stop_run") or keep the other actors running ("keep_running").
+    on_exhausted: Literal["stop_run", "keep_running"] = "stop_run"
+    heartbeat_s: Annotated[float, msgspec.Meta(gt=0)] = 0.5
+
+
+@dataclass
+class ActorRecord:
+    actor: Actor
+    restarts: int = 0
+    failures: list[str] = field(default_factory=list)
+    state: m.ActorState = "starting"
+    finished: bool = False
+
+
+class Supervisor:
+    def __init__(self, bus: Bus, clock: Clock, actors: list[Actor],
+                 policy: RestartPolicy | None = None) -> None:
+        names = [a.name for a in actors]
+        if len(set(names)) != len(names):
+            raise ValueError(f"actor names must be unique, got {names}")
+        self.bus = bus
+        self.clock = clock
+        self.policy = policy or RestartPolicy()
+        self.records = {a.name: ActorRecord(a) for a in actors}
+        self._stop = asyncio.Event()
+        self.stop_reason = ""
+        self.protective_stops: list[str] = []
+
+    def request_stop(self, reason: str = "requested") -> None:
+        if not self._stop.is_set():
+            self.stop_reason = reason
+            self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self.request_stop, f"signal {signal.Signals(sig).name}")
+
+    def remove_signal_handlers(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+
+    def protective_stop(self, reason: str, source: str = "supervisor") -> None:
+        self.protective_stops.append(reason)
+        log.error("PROTECTIVE STOP: %s", reason)
+        self.bus.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(
+            stamp_ns=self.clock.now_ns(), source=source, engaged=True, reason=reason))
+
+    async def _supervise(self, rec: ActorRecord) -> None:
+        actor = rec.actor
+        failure_times: list[int] = []
+        backoff = self.policy.backoff_s
+        while True:
+            rec.state = "running"
+            try:
+                await actor.run()
+                rec.finished = True
+                rec.state = "stopping"
+                log.info("actor %s finished", actor.name)
+                return
+            except asyncio.CancelledError:
+                rec.state = "stopping"
+                raise
+            except Exception as exc:
+                now = self.clock.now_ns()
+                reason = f"{type(exc).__name__}: {exc}"
+                rec.failures.append(reason)
+                log.exception("actor %s failed: %s", actor.name, reason)
+                window_ns = int(self.policy.window_s * 1e9)
+                failure_times = [t for t in failure_times if now - t <= window_ns] + [now]
+                if len(failure_times) > self.policy.max_restarts:
+                    rec.state = "failed"
+                    self.protective_stop(
+                        f"actor {actor.name} failed {len(failure_times)} times in "
+                        f"{self.policy.window_s:g} s (last: {reason})")
+                    if self.policy.on_exhausted == "stop_run":
+                        self.request_stop(f"actor {actor.name} exhausted its restart budget")
+                    return
+                rec.restarts += 1
+                self.bus.publish(topics.EVENTS, m.RunEvent(
+                    stamp_ns=now, source="supervisor", kind="restart",
+                    detail=f"{actor.name}: {reason}"))
+                await self.clock.sleep_until(now + int(backoff * 1e9))
+                backoff = min(max(backoff * 2, 1e-3), self.policy.backoff_max_s)
+            finally:
+                actor._release_subscriptions()
+                try:
+                    await actor.on_stop()
+                except Exception:
+                    log.exception("actor %s: on_stop failed", actor.name)
+
+    async def _heartbeats(self) -> None:
+        period_ns = int(self.policy.heartbeat_s * 1e9)
+        seq = 0
+        deadline = self.clock.now_ns()
+        while True:
+            for rec in self.records.values():
+                if rec.state in ("running", "starting"):
+                    self.bus.publish(topics.HEARTBEAT, rec.actor.heartbeat(seq, rec.state, period_ns))
+            seq += 1
+            deadline += period_ns
+            await self.clock.sleep_until(deadline)
+
+    async def run(self, duration_s: float | None = None) -> str:
+        """Run every actor until all finish, a stop is requested, or `duration_s` passes.
+        Returns the stop reason."""
+        tasks = [asyncio.create_task(self._supervise(r), name=f"actor:{n}")
+                 for n, r in self.records.items()]
+        helpers = [asyncio.create_task(self._heartbeats(), name="heartbeats")]
+        if duration_s is not None:
+            async def deadline() -> None:
+                await self.clock.sleep_until(self.clock.now_ns() + int(duration_s * 1e9))
+                self.request_stop(f"duration {duration_s:g} s reached")
+            helpers.append(asyncio.create_task(deadline(), name="deadline"))
+
+        async def all_done() -> None:
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.request_stop(self.stop_reason or "all actors finished")
+
+        helpers.append(asyncio.create_task(all_done(), name="all-done"))
+        try:
+            await self._stop.wait()
+        finally:
+            for t in tasks + helpers:
+                t.cancel()
+            await asyncio.gather(*tasks, *helpers, return_exceptions=True)
+        return self.stop_reason
+
+    def restarts(self) -> dict[str, int]:
+        return {n: r.restarts for n, r in self.records.items()}

@@ -1,0 +1,39 @@
+"""The runtime config: one Struct per TOML table, composed from the structs that live next to
+the code they configure. `robotap-runtime --config FILE` decodes a file into `RuntimeConfig`."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+
+from robotap.actors.supervisor import RestartPolicy
+from robotap.bus.config import BusConfig
+
+Seconds = Annotated[float, msgspec.Meta(gt=0)]
+
+
+class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The `[runtime]` table."""
+
+    # Actors this process starts (before `--only` narrows it).
+    actors: list[str] = msgspec.field(default_factory=lambda: ["camera", "arm"])
+    # Stop after this long (None: run until the task ends or a signal).
+    duration_s: Seconds | None = None
+    # Print a status line this often.
+    status_period_s: Seconds = 2.0
+    log_level: str = "INFO"
+    # Folder for run artefacts (recordings, summaries); one subfolder per run.
+    runs_dir: str = "runs"
+
+    def __post_init__(self) -> None:
+        if len(set(self.actors)) != len(self.actors):
+            raise ValueError(f"actors listed twice in {self.actors}")
+        if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+            raise ValueError(f"log_level {self.log_level!r}: one of DEBUG, INFO, WARNING, ERROR")
+
+
+class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    runtime: RunSection = RunSection()
+    bus: BusConfig = BusConfig()
+    supervisor: RestartPolicy = RestartPolicy()
