@@ -1,0 +1,63 @@
+"""The `[sim]` configuration section: which task, which seed, camera, rendering and physics.
+
+Self-contained so the runtime config can embed it as one table. Example (`configs/sim_pick_place.toml`):
+
+    [sim]
+    task = "pick_place"
+    seed = 0
+    camera_width = 640
+    camera_height = 480
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+TaskName = Literal["pick_place", "stack", "insert", "press_slide"]
+
+
+class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Simulator settings.
+
+    task: which task to build.
+    seed: first episode seed; demo `i` of a recording uses `seed + i`.
+    camera_width, camera_height: wrist camera image size in pixels.
+    camera_fovy_deg: vertical field of view of the wrist camera.
+    shadows: render shadows (costs 60-150 ms a frame on CPU).
+    multisamples: MSAA samples (0 = off; also costly on CPU).
+    timestep: physics step in seconds.
+    control_hz: rate of the end-effector velocity interface (the paper's 10 Hz).
+    """
+
+    task: TaskName = "pick_place"
+    seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    camera_width: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 640
+    camera_height: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 480
+    camera_fovy_deg: Annotated[float, msgspec.Meta(gt=10.0, lt=150.0)] = 58.0
+    shadows: bool = False
+    multisamples: Annotated[int, msgspec.Meta(ge=0, le=16)] = 0
+    timestep: Annotated[float, msgspec.Meta(ge=0.0002, le=0.01)] = 0.002
+    control_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 10.0
+
+
+class _SimFile(msgspec.Struct, forbid_unknown_fields=False):
+    sim: SimConfig = msgspec.field(default_factory=SimConfig)
+
+
+def load_sim_config(path: str | Path) -> SimConfig:
+    """Read the `[sim]` table of a TOML file (other tables are ignored); errors name the file."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"sim config {path}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"sim config {path}: invalid TOML: {e}") from None
+    try:
+        return msgspec.convert(raw, _SimFile).sim
+    except msgspec.ValidationError as e:
+        raise ValueError(f"sim config {path}: {e}") from None

@@ -1,0 +1,335 @@
+"""The simulated world: build it with MjSpec (table, lights, textured background, robot, task
+objects), step it, read the robot's state and render the wrist camera.
+
+`Physics` owns the MjModel/MjData; a `Task` (robotap/sim/tasks) only adds its objects to the
+spec, resets their poses by seed and scores. Nothing outside `robotap/sim` touches MuJoCo.
+
+Headless rendering: MUJOCO_GL must be chosen before mujoco is imported. We default it to
+`egl` (works on Mesa llvmpipe) and fall back to `osmesa`; `ensure_gl()` explains what to
+install when neither works.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from robotap.sim import robot, textures  # noqa: E402
+from robotap.sim.config import SimConfig  # noqa: E402
+
+CAMERA = "wrist_cam"
+
+
+def add_textured_material(spec: mujoco.MjSpec, name: str, image: np.ndarray,
+                          texrepeat: tuple[float, float] = (1.0, 1.0),
+                          specular: float = 0.1, cube: bool = False) -> str:
+    """Register `image` ([H, W, 3] uint8) as a texture + material called `name`."""
+    image = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w = image.shape[:2]
+    if cube:
+        # One image on all six faces: MuJoCo reads a cube texture as 6 stacked square faces.
+        image = np.ascontiguousarray(np.concatenate([image] * 6, axis=0))
+    tex = spec.add_texture(
+        name=name,
+        type=mujoco.mjtTexture.mjTEXTURE_CUBE if cube else mujoco.mjtTexture.mjTEXTURE_2D,
+        width=w, height=image.shape[0], nchannel=3,
+    )
+    tex.data = image.tobytes()
+    mat = spec.add_material(name=name, specular=specular, shininess=0.2)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = name
+    mat.texrepeat = list(texrepeat)
+    if not cube:
+        mat.texuniform = False
+    return name
+
+
+def build_world(config: SimConfig, add_objects: Callable[[mujoco.MjSpec], None]) -> Physics:
+    """The table scene with the robot, plus whatever `add_objects` adds (a task's objects)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = f"robotap_{config.task}"
+    spec.option.timestep = config.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    vis = spec.visual
+    vis.quality.shadowsize = 4096 if config.shadows else 0
+    vis.quality.offsamples = config.multisamples
+    vis.global_.offwidth = max(640, config.camera_width)
+    vis.global_.offheight = max(480, config.camera_height)
+    vis.headlight.ambient = [0.35, 0.35, 0.35]
+    vis.headlight.diffuse = [0.35, 0.35, 0.35]
+    vis.map.znear = 0.01
+
+    add_textured_material(spec, "table", textures.table_texture(1, size=1024))
+    floor_img = (textures.value_noise(np.random.default_rng(2), 256, 16) * 90 + 40).astype(np.uint8)
+    add_textured_material(spec, "floor", np.repeat(floor_img[..., None], 3, axis=2), (6, 6))
+    add_textured_material(spec, "robot_body", np.full((8, 8, 3), 70, np.uint8))
+    finger = np.full((32, 32, 3), 40, np.uint8)
+    finger[::8] = 200  # stripes: fingertips are trackable too (the paper tracks them)
+    add_textured_material(spec, "finger", finger, cube=True)
+
+    world = spec.worldbody
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1],
+                   pos=[0, 0, -0.75], material="floor")
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.6, 0.5, 0.02],
+                   pos=[0, 0, -0.02], material="table", friction=[0.8, 0.005, 0.0001])
+    world.add_light(name="key", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1],
+                    type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=config.shadows,
+                    diffuse=[0.6, 0.6, 0.6], specular=[0.1, 0.1, 0.1])
+    robot.add_robot(spec, finger_material="finger", body_material="robot_body")
+    add_objects(spec)
+    model = spec.compile()
+    return Physics(model, config)
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integer + 0.5 edges)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+class Physics:
+    """MjModel + MjData + the robot's controller. Time advances only through `step`."""
+
+    def __init__(self, model: mujoco.MjModel, config: SimConfig) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.config = config
+        self.controller = robot.ImpedanceController(model)
+        self._arm_qadr = np.array([model.jnt_qposadr[model.joint(j).id] for j in robot.ARM_JOINTS])
+        self._arm_dadr = np.array([model.jnt_dofadr[model.joint(j).id] for j in robot.ARM_JOINTS])
+        self._finger_qadr = [model.jnt_qposadr[model.joint(f"finger_{s}").id]
+                             for s in ("left", "right")]
+        self._gripper_act = model.actuator("gripper").id
+        self._gripper_body = model.body("gripper").id
+        self._cam = model.camera(CAMERA).id
+        self._ft_force = model.sensor_adr[model.sensor("ft_force").id]
+        self._ft_torque = model.sensor_adr[model.sensor("ft_torque").id]
+        self._ft_bias = np.zeros(6)
+        self._grip_target = robot.MAX_WIDTH / 2
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
+
+    # --- time -------------------------------------------------------------------------------
+    @property
+    def time_ns(self) -> int:
+        return round(self.data.time * 1e9)
+
+    def step(self, n: int = 1) -> None:
+        """Advance `n` physics steps, moving the setpoint and the gripper each step."""
+        dt = self.model.opt.timestep
+        ctrl = self.data.ctrl
+        g = self._gripper_act
+        max_dq = robot.FINGER_SPEED / 2 * dt
+        for _ in range(n):
+            self.controller.apply(self.data, dt)
+            dq = self._grip_target - ctrl[g]
+            ctrl[g] += max(-max_dq, min(max_dq, dq))
+            mujoco.mj_step(self.model, self.data)
+
+    def step_until(self, t_ns: int) -> None:
+        """Step until `time_ns >= t_ns` (to the nearest physics step)."""
+        dt_ns = self.model.opt.timestep * 1e9
+        n = math.ceil((t_ns - self.time_ns) / dt_ns - 1e-6)
+        if n > 0:
+            self.step(n)
+
+    # --- robot state ------------------------------------------------------------------------
+    def reset_robot(self, ee_pos: np.ndarray, yaw: float = 0.0, width: float = robot.MAX_WIDTH
+                    ) -> None:
+        """Teleport the wrist to an EE (camera) pose with zero velocity and open the gripper."""
+        wrist = robot.wrist_from_ee(ee_pos, yaw)
+        self.data.qpos[self._arm_qadr] = (*wrist, yaw)
+        self.data.qvel[self._arm_dadr] = 0.0
+        half = float(np.clip(width, 0, robot.MAX_WIDTH)) / 2
+        self.data.qpos[self._finger_qadr] = half
+        self.data.ctrl[self._gripper_act] = half
+        self._grip_target = half
+        self.controller.reset(ee_pos, yaw)
+        mujoco.mj_forward(self.model, self.data)
+
+    def settle_and_tare(self, seconds: float = 0.3) -> None:
+        """Let objects settle with the robot still, then zero the force-torque sensor (as one
+        biases a real FT sensor with the empty gripper)."""
+        self.controller.command = np.zeros(4)
+        n = max(1, round(seconds / self.model.opt.timestep))
+        self.step(n)
+        samples = []
+        for _ in range(10):
+            self.step(1)
+            samples.append(self._raw_wrench())
+        self._ft_bias = np.mean(samples, axis=0)
+
+    def set_ee_velocity(self, command: np.ndarray) -> None:
+        """Hold EE-frame velocity [vx, vy, vz, wz] (m/s, rad/s) until the next command."""
+        c = np.asarray(command, dtype=float)
+        if c.shape != (4,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"EE velocity command must be 4 finite numbers, got {command!r}")
+        self.controller.command = c
+
+    def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Camera (EE) frame in world: position [3] m, rotation matrix [3, 3] (R_world_ee)."""
+        pos = self.data.cam_xpos[self._cam].copy()
+        r_world_mjcam = self.data.cam_xmat[self._cam].reshape(3, 3)
+        return pos, r_world_mjcam * np.array([1.0, -1.0, -1.0])[None, :]
+
+    def ee_yaw(self) -> float:
+        return float(self.data.qpos[self._arm_qadr[3]])
+
+    def ee_velocity(self) -> np.ndarray:
+        """Measured EE twist [vx, vy, vz, wx, wy, wz] in the EE frame (m/s, rad/s)."""
+        vel = np.zeros(6)
+        # object_velocity gives [angular, linear] in the object's (MuJoCo camera) frame.
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_CAMERA, self._cam,
+                                 vel, 1)
+        flip = np.array([1.0, -1.0, -1.0])
+        return np.concatenate([vel[3:] * flip, vel[:3] * flip])
+
+    def tcp_position(self) -> np.ndarray:
+        return self.data.site("tcp").xpos.copy()
+
+    def _raw_wrench(self) -> np.ndarray:
+        s = self.data.sensordata
+        return np.concatenate([s[self._ft_force:self._ft_force + 3],
+                               s[self._ft_torque:self._ft_torque + 3]])
+
+    def wrench(self) -> np.ndarray:
+        """[fx, fy, fz, tx, ty, tz] (N, N m) that the arm applies to the tool through the sensor,
+        in the sensor frame (axes = EE axes, origin at the flange), minus the tare.
+        Holding a mass m: fz ~ -m g (the arm holds it up, against +z = down).
+        Pressing the tool onto the table with force F: fz ~ +F."""
+        return self._raw_wrench() - self._ft_bias
+
+    def gripper_width(self) -> float:
+        return float(self.data.qpos[self._finger_qadr[0]] + self.data.qpos[self._finger_qadr[1]])
+
+    def gripper_target(self) -> float:
+        return 2.0 * self._grip_target
+
+    def set_gripper_width(self, width: float) -> None:
+        if not math.isfinite(width):
+            raise ValueError(f"gripper width must be finite, got {width!r}")
+        self._grip_target = float(np.clip(width, 0.0, robot.MAX_WIDTH)) / 2
+
+    def gripper_holding(self) -> bool:
+        """Commanded to close past where the fingers stand, and stopped on something."""
+        w = self.gripper_width()
+        return self.gripper_target() < w - 0.004 and w > 0.004 and self.finger_contacts() > 0
+
+    def finger_contacts(self) -> int:
+        """Number of contacts between the fingers and any body not part of the robot."""
+        d, m = self.data, self.model
+        fingers = {m.body("finger_left").id, m.body("finger_right").id}
+        n = 0
+        for i in range(d.ncon):
+            b1, b2 = m.geom_bodyid[d.contact.geom1[i]], m.geom_bodyid[d.contact.geom2[i]]
+            if (b1 in fingers) != (b2 in fingers):
+                other = b2 if b1 in fingers else b1
+                if other != 0:  # the table is on the world body; only objects count
+                    n += 1
+        return n
+
+    def body_contact_force(self, body_a: str, body_b: str | None = None) -> np.ndarray:
+        """Total contact force (world frame, N) exerted on `body_a` by `body_b` (by anything
+        if None). Used by tasks and tests as ground truth, not by controllers."""
+        m, d = self.model, self.data
+        a = m.body(body_a).id
+        b = None if body_b is None else (0 if body_b == "world" else m.body(body_b).id)
+        total = np.zeros(3)
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if a not in (b1, b2) or (b is not None and b not in (b1, b2)) or b1 == b2:
+                continue
+            mujoco.mj_contactForce(m, d, i, f6)
+            f_world = c.frame.reshape(3, 3).T @ f6[:3]  # force on geom2 from geom1... see below
+            # MuJoCo: the contact force acts from geom1 onto geom2 along the frame's normal.
+            total += f_world if b2 == a else -f_world
+        return total
+
+    # --- objects ----------------------------------------------------------------------------
+    def set_free_body_pose(self, body: str, pos: np.ndarray, yaw: float = 0.0) -> None:
+        j = self.model.body(body).jntadr[0]
+        adr = self.model.jnt_qposadr[j]
+        dadr = self.model.jnt_dofadr[j]
+        self.data.qpos[adr:adr + 3] = pos
+        self.data.qpos[adr + 3:adr + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        self.data.qvel[dadr:dadr + 6] = 0.0
+
+    def body_position(self, body: str) -> np.ndarray:
+        return self.data.body(body).xpos.copy()
+
+    def body_rotation(self, body: str) -> np.ndarray:
+        return self.data.body(body).xmat.reshape(3, 3).copy()
+
+    def body_yaw(self, body: str) -> float:
+        r = self.data.body(body).xmat.reshape(3, 3)
+        return math.atan2(r[1, 0], r[0, 0])
+
+    # --- camera -----------------------------------------------------------------------------
+    def intrinsics(self, width: int | None = None, height: int | None = None) -> Intrinsics:
+        w = width or self.config.camera_width
+        h = height or self.config.camera_height
+        fovy = math.radians(self.model.cam_fovy[self._cam])
+        f = 0.5 * h / math.tan(fovy / 2)
+        return Intrinsics(f, f, w / 2, h / 2, w, h)
+
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        key = (width, height)
+        if key not in self._renderers:
+            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+        return self._renderers[key]
+
+    def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """Wrist camera RGB [H, W, 3] uint8."""
+        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
+        r.update_scene(self.data, camera=CAMERA)
+        return r.render()
+
+    def render_depth(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """Wrist camera depth [H, W] float32, metres along the optical axis."""
+        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
+        r.enable_depth_rendering()
+        try:
+            r.update_scene(self.data, camera=CAMERA)
+            return r.render().copy()
+        finally:
+            r.disable_depth_rendering()
+
+    def render_segmentation(self, width: int | None = None, height: int | None = None
+                            ) -> np.ndarray:
+        """Body id seen at each pixel [H, W] int32 (-1 where nothing is seen)."""
+        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
+        r.enable_segmentation_rendering()
+        try:
+            r.update_scene(self.data, camera=CAMERA)
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        geom, kind = seg[..., 0], seg[..., 1]
+        body = np.full(geom.shape, -1, np.int32)
+        is_geom = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (geom >= 0)
+        body[is_geom] = self.model.geom_bodyid[geom[is_geom]]
+        return body
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    def qpos(self) -> np.ndarray:
+        return self.data.qpos.copy()

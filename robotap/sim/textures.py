@@ -1,0 +1,80 @@
+"""Procedural textures (numpy), so every object is trackable and looks unlike the others.
+
+A point tracker needs local structure at several scales: these textures mix smooth colour
+noise (coarse structure, helps after blur or at distance) with random high-contrast marks
+(corners and blobs to lock onto). Each texture is a pure function of its seed.
+All textures are [H, W, 3] uint8 RGB.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
+    """Smooth noise in [0, 1]: a random `cells` x `cells` grid, bilinearly upsampled to `size`."""
+    grid = rng.random((cells + 1, cells + 1))
+    u = np.linspace(0.0, cells, size, endpoint=False)
+    i = u.astype(int)
+    f = u - i
+    f = f * f * (3 - 2 * f)  # smoothstep: no visible grid lines
+    top = grid[i][:, i] * (1 - f)[None, :] + grid[i][:, i + 1] * f[None, :]
+    bot = grid[i + 1][:, i] * (1 - f)[None, :] + grid[i + 1][:, i + 1] * f[None, :]
+    return top * (1 - f)[:, None] + bot * f[:, None]
+
+
+def object_texture(seed: int, base_rgb: tuple[float, float, float], size: int = 128) -> np.ndarray:
+    """A saturated base colour with multi-scale noise and random dark/light marks."""
+    rng = np.random.default_rng(seed)
+    noise = 0.5 * value_noise(rng, size, 4) + 0.3 * value_noise(rng, size, 12) + 0.2 * rng.random(
+        (size, size)
+    )
+    img = np.asarray(base_rgb)[None, None, :] * (0.55 + 0.6 * noise[..., None])
+    yy, xx = np.mgrid[0:size, 0:size]
+    for _ in range(14):
+        cx, cy = rng.integers(0, size, 2)
+        r = rng.integers(size // 24, size // 9)
+        shade = rng.choice([0.08, 0.95])
+        if rng.random() < 0.5:
+            mask = (xx - cx) ** 2 + (yy - cy) ** 2 < r * r
+        else:
+            mask = (np.abs(xx - cx) < r) & (np.abs(yy - cy) < r // 2 + 1)
+        img[mask] = shade * (0.6 + 0.4 * rng.random(3))
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def target_texture(seed: int, size: int = 128) -> np.ndarray:
+    """A target pad: concentric rings, a cross and noise, bright and unlike any object."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size]
+    r = np.hypot(xx - size / 2 + 0.5, yy - size / 2 + 0.5) / (size / 2)
+    rings = (np.floor(r * 5) % 2).astype(float)
+    noise = value_noise(rng, size, 8)
+    img = np.stack([0.95 - 0.5 * rings, 0.85 - 0.1 * noise, 0.2 + 0.6 * rings * noise], axis=-1)
+    cross = (np.abs(xx - size / 2) < size / 40) | (np.abs(yy - size / 2) < size / 40)
+    img[cross] = (0.1, 0.1, 0.6)
+    img[r > 0.97] = (0.05, 0.05, 0.05)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def table_texture(seed: int, size: int = 512) -> np.ndarray:
+    """Light wood-like surface: low contrast grain plus sparse specks (trackable, not busy)."""
+    rng = np.random.default_rng(seed)
+    grain = value_noise(rng, size, 48)[:, :1] * np.ones((1, size))  # stripes along x
+    noise = 0.6 * value_noise(rng, size, 24) + 0.4 * grain
+    img = np.array([0.72, 0.6, 0.45])[None, None, :] * (0.8 + 0.3 * noise[..., None])
+    specks = rng.random((size, size)) < 0.004
+    img[specks] *= 0.5
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def path_board_texture(seed: int, size: int = 256, stripe_halfwidth: float = 0.04) -> np.ndarray:
+    """A grey board with a dark stripe along its x axis (the press_slide path), and noise.
+
+    `stripe_halfwidth` is a fraction of the board's extent in y (texture rows)."""
+    rng = np.random.default_rng(seed)
+    noise = value_noise(rng, size, 10)
+    img = (0.55 + 0.3 * noise)[..., None] * np.array([0.8, 0.9, 1.0])[None, None, :]
+    rows = np.abs(np.arange(size) - size / 2 + 0.5) / size < stripe_halfwidth
+    img[rows, size // 8 : size - size // 8] = (0.15, 0.1, 0.35)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
