@@ -1,0 +1,151 @@
+"""Classical tracker: accuracy on generated videos with exact tracks, cross-video queries,
+occlusion, and the protocol's contract."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from robotap.algorithms.tapvid_metrics import compute_tapvid_metrics, visible_from_logits
+from robotap.tracking.classical import (
+    ClassicalTracker,
+    ClassicalTrackerConfig,
+    logits_from_visibility,
+)
+from robotap.tracking.protocol import QueryFeatures, Tracker
+from robotap.tracking.video_io import plane_texture, synthetic_plane_video
+
+
+def _metrics(queries, gt_tracks, gt_occluded, tracks, occluded, mode="first"):
+    m = compute_tapvid_metrics(queries[None], gt_occluded[None], gt_tracks[None], occluded[None],
+                               tracks[None], mode)
+    return {k: float(v[0]) for k, v in m.items()}
+
+
+def _first_visible_queries(video):
+    n = video.tracks.shape[0]
+    first = np.argmax(~video.occluded, axis=1)
+    idx = np.arange(n)
+    return np.stack([first, video.tracks[idx, first, 1], video.tracks[idx, first, 0]],
+                    axis=-1).astype(np.float32)
+
+
+def test_is_a_tracker():
+    tracker = ClassicalTracker()
+    assert isinstance(tracker, Tracker)
+    assert tracker.name == "classical"
+    assert tracker.fingerprint() == ClassicalTracker().fingerprint()
+    assert tracker.fingerprint() != ClassicalTracker(ClassicalTrackerConfig(patch_radius_px=6)).fingerprint()
+
+
+@pytest.fixture(scope="module")
+def plane_video():
+    return synthetic_plane_video(num_frames=16, height=192, width=192, num_points=24, seed=3)
+
+
+def test_offline_tracks_a_moving_plane_through_an_occluder(plane_video):
+    v = plane_video
+    assert v.occluded.any() and (~v.occluded).any()
+    q = _first_visible_queries(v)
+    tracks, occ_logits, expd_logits = ClassicalTracker().track_offline(v.frames, q)
+    assert tracks.shape == v.tracks.shape and occ_logits.shape == v.occluded.shape
+    predicted_occluded = ~visible_from_logits(occ_logits, expd_logits)
+    m = _metrics(q, v.tracks, v.occluded, tracks, predicted_occluded)
+    assert m["pts_within_4"] > 0.9, m
+    assert m["occlusion_accuracy"] > 0.9, m
+    assert m["average_jaccard"] > 0.75, m
+    # Frames the occluder bar hides must mostly be called occluded (LK alone would follow it).
+    hidden = v.occluded[:, 1:]
+    assert predicted_occluded[:, 1:][hidden].mean() > 0.7
+    # At its query frame a point is exactly where it was asked for and visible.
+    t0 = q[:, 0].astype(int)
+    np.testing.assert_allclose(tracks[np.arange(len(q)), t0], q[:, [2, 1]], atol=1e-4)
+    assert not predicted_occluded[np.arange(len(q)), t0].any()
+
+
+def test_online_cross_video_queries_are_found_in_another_video():
+    # The same plane filmed twice: the demo (other motion, darker, noisy) gives the queries, the
+    # live video is tracked frame by frame from its first frame on.
+    texture = plane_texture(384, np.random.default_rng(7))
+    demo = synthetic_plane_video(12, 192, 192, 24, seed=11, texture=texture, gain=0.8,
+                                 noise_std=3.0, occluder=False)
+    live = synthetic_plane_video(12, 192, 192, seed=12, texture=texture, occluder=False,
+                                 plane_points=demo.plane_points, motion=1.5)
+    t_demo = 6
+    keep = ~demo.occluded[:, t_demo]
+    q = np.stack([np.full(keep.sum(), t_demo), demo.tracks[keep, t_demo, 1],
+                  demo.tracks[keep, t_demo, 0]], axis=-1).astype(np.float32)
+    tracker = ClassicalTracker()
+    features = tracker.query_features(demo.frames, q)
+    tracker.set_queries(features)
+    points, visibility = zip(*(tracker.step(frame) for frame in live.frames), strict=True)
+    tracks = np.stack(points, axis=1)
+    visible = np.stack(visibility, axis=1) > 0.5
+    gt, gt_occ = live.tracks[keep], live.occluded[keep]
+    err = np.linalg.norm(tracks - gt, axis=-1)
+    both = visible & ~gt_occ
+    assert both.sum() > 0.8 * (~gt_occ).sum()
+    assert np.mean(err[both] < 2.0) > 0.9
+    # Not a trivial pass: live and demo differ by far more than the tolerance.
+    assert np.median(np.linalg.norm(live.tracks[keep, 0] - q[:, [2, 1]], axis=-1)) > 10
+
+
+@pytest.mark.parametrize(("angle_deg", "scale"), [(30.0, 1.2), (-60.0, 0.8)])
+def test_acquisition_under_rotation_and_scale(angle_deg, scale):
+    image = plane_texture(224, np.random.default_rng(5))
+    m = cv2.getRotationMatrix2D((111.5, 111.5), angle_deg, scale)  # pixel-centre coordinates
+    live = cv2.warpAffine(image, m, (224, 224), borderValue=(40, 40, 40))
+    xy = np.random.default_rng(1).uniform(80, 144, (12, 2))  # raster (x, y)
+    q = np.c_[np.zeros(12), xy[:, 1], xy[:, 0]].astype(np.float32)
+    gt = np.c_[xy - 0.5, np.ones(12)] @ m.T + 0.5
+    tracker = ClassicalTracker()
+    tracker.set_queries(tracker.query_features(image[None], q))
+    points, visibility = tracker.step(live)
+    found = visibility > 0.5
+    assert found.sum() >= 10
+    assert np.max(np.linalg.norm(points[found] - gt[found], axis=1)) < 1.0
+
+
+def test_logits_reproduce_the_visibility_decision():
+    v = np.array([0.02, 0.2, 0.40, 0.55, 0.7, 0.98], np.float32)
+    occ, expd = logits_from_visibility(v)
+    np.testing.assert_array_equal(visible_from_logits(occ, expd), v > 0.5)
+    assert np.all(np.diff(occ) < 0)  # more visible -> lower occlusion logit
+    np.testing.assert_allclose(1 / (1 + np.exp(occ)), v, rtol=1e-5)
+
+
+def test_contract_errors():
+    tracker = ClassicalTracker()
+    frame = np.zeros((64, 64, 3), np.uint8)
+    with pytest.raises(RuntimeError, match="set_queries"):
+        tracker.step(frame)
+    with pytest.raises(ValueError, match=r"\[N, 3\]"):
+        tracker.query_features(frame[None], np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="frame index"):
+        tracker.query_features(frame[None], np.array([[3.0, 10.0, 10.0]]))
+    features = tracker.query_features(frame[None], np.array([[0.0, 10.0, 10.0]]))
+    other = ClassicalTracker(ClassicalTrackerConfig(context_keypoints=8))
+    with pytest.raises(ValueError, match="recompute"):
+        other.set_queries(features)
+    with pytest.raises(ValueError, match="backend 'tapir'"):
+        tracker.set_queries(QueryFeatures("tapir", "x", 1, {}))
+    tracker.set_queries(features)
+    with pytest.raises(ValueError, match="uint8"):
+        tracker.step(frame.astype(np.float32))
+
+
+def test_set_queries_resets_state(plane_video):
+    v = plane_video
+    q = _first_visible_queries(v)[:4]
+    q[:, 0] = 0
+    tracker = ClassicalTracker()
+    features = tracker.query_features(v.frames, q)
+    tracker.set_queries(features)
+    for frame in v.frames[:8]:
+        tracker.step(frame)
+    tracker.set_queries(features)
+    points, visibility = tracker.step(v.frames[0])
+    # Back on the query frame after a reset: found again exactly where the queries are.
+    assert np.all(visibility > 0.5)
+    np.testing.assert_allclose(points, q[:, [2, 1]], atol=0.3)
