@@ -1,0 +1,116 @@
+"""The arm actor: owns the `Arm` driver and decides, every command and every period, what
+velocity may reach it (`algorithms.arm_watchdog.arm_command`).
+
+Servo commands are forwarded the moment they arrive (capture-to-command latency is the
+servo's, not a multiple of the control period). If nothing arrives for one period, the
+watchdog tick re-evaluates: a command that has gone stale, stale tracks, a silent required
+actor or a latched protective stop all send zero at once, and the arm stays at zero until
+fresh commands flow again. A protective stop latches until an explicit release.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import Actor, ActorContext
+from robotap.algorithms.arm_watchdog import (
+    ForceOverride,
+    Twist,
+    WatchdogConfig,
+    WatchdogDecision,
+    arm_command,
+)
+from robotap.algorithms.limits import ControlLimits
+from robotap.drivers.protocols import Arm
+
+
+class ArmActor(Actor):
+    inputs = (topics.SERVO_COMMAND, topics.FORCE_COMMAND, topics.HEARTBEAT, topics.PROTECTIVE_STOP)
+    outputs = (topics.ARM_COMMAND,)
+
+    def __init__(self, name: str, ctx: ActorContext, arm: Arm, watchdog: WatchdogConfig,
+                 limits: ControlLimits, dof: int = 4) -> None:
+        super().__init__(name, ctx)
+        self.arm = arm
+        self.cfg = watchdog
+        self.limits = limits
+        self.dof = dof
+        self.stop_reason = ""
+        self.previous = np.zeros(dof)
+        self.last_decision: WatchdogDecision | None = None
+        self.sent = 0
+        self.stops_sent = 0
+
+    async def run(self) -> None:
+        servo_sub = self.subscribe(topics.SERVO_COMMAND)
+        force_sub = self.subscribe(topics.FORCE_COMMAND)
+        beat_sub = self.subscribe(topics.HEARTBEAT)
+        stop_sub = self.subscribe(topics.PROTECTIVE_STOP)
+        period_ns = int(self.cfg.period_s * 1e9)
+        heartbeats: dict[str, int] = {}
+        servo: Twist | None = None
+        waiters: dict[str, asyncio.Task] = {}
+        deadline = self.now_ns() + period_ns
+        try:
+            while True:
+                if "servo" not in waiters:
+                    waiters["servo"] = asyncio.create_task(servo_sub.recv())
+                if "stop" not in waiters:
+                    waiters["stop"] = asyncio.create_task(stop_sub.recv())
+                sleeper = asyncio.create_task(self.clock.sleep_until(deadline))
+                done, _ = await asyncio.wait({*waiters.values(), sleeper},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                sleeper.cancel()
+                if waiters["stop"] in done:
+                    self._on_stop_message(waiters.pop("stop").result())
+                if waiters["servo"] in done:
+                    cmd: m.VelocityCommand = waiters.pop("servo").result()
+                    servo = Twist(np.asarray(cmd.twist), cmd.stamp_ns, cmd.capture_ns)
+                while (beat := beat_sub.poll()) is not None:
+                    heartbeats[beat.actor] = beat.stamp_ns
+                force_msg = force_sub.latest()
+                force = (ForceOverride(force_msg.active, force_msg.vz, force_msg.stamp_ns)
+                         if force_msg is not None else None)
+                now = self.now_ns()
+                decision = arm_command(now, servo, force, heartbeats, self.stop_reason,
+                                       self.previous, self.cfg, self.limits, self.dof)
+                await self._send(decision, servo, now)
+                deadline = now + period_ns
+        finally:
+            for task in waiters.values():
+                task.cancel()
+
+    def _on_stop_message(self, msg: m.ProtectiveStop) -> None:
+        if msg.engaged:
+            if not self.stop_reason:
+                self.log.error("protective stop from %s: %s", msg.source, msg.reason)
+            self.stop_reason = f"{msg.reason} (from {msg.source})"
+        elif self.stop_reason:
+            self.log.warning("protective stop released by %s: %s", msg.source, msg.reason)
+            self.stop_reason = ""
+
+    async def _send(self, decision: WatchdogDecision, servo: Twist | None, now: int) -> None:
+        was_moving = self.last_decision is not None and self.last_decision.moving
+        if decision.moving:
+            await self.arm.command_velocity(decision.velocity)
+        else:
+            await self.arm.stop()
+            self.stops_sent += 1
+            if was_moving:
+                self.log.warning("arm stopped: %s", decision.reason)
+        self.previous = decision.velocity
+        self.last_decision = decision
+        self.sent += 1
+        self.publish(topics.ARM_COMMAND, m.VelocityCommand(
+            stamp_ns=now, source=self.name, twist=[float(x) for x in decision.velocity],
+            frame="camera", capture_ns=servo.capture_ns if servo and decision.moving else -1,
+            reason=decision.reason if decision.reason else "servo"))
+
+    async def on_stop(self) -> None:
+        # Every exit path, cancellation included, leaves the arm commanded to rest.
+        await self.arm.stop()
+        self.previous = np.zeros(self.dof)

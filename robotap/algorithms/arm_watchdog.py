@@ -1,0 +1,102 @@
+"""The arm's last line of defence: which command, if any, may reach the robot this period.
+
+Pure: the arm actor feeds it the newest servo and force commands, the newest heartbeats and
+the stop latch, and sends what it returns. Zero velocity is the answer whenever anything is
+stale, silent or stopped; the rate limiter is bypassed for that zero (a protective stop must
+not ramp), and the arm stays stopped until every input is fresh again.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, NamedTuple
+
+import msgspec
+import numpy as np
+
+from robotap.algorithms.limits import ControlLimits, clamp_velocity
+
+_Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+
+
+class WatchdogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """period_s: arm control period (the paper: 10 Hz).
+    command_timeout_s: a servo command older than this (by its stamp) is not used.
+    max_track_age_s: a command derived from a camera frame captured longer ago than this is
+        not used (stale tracks: a slow or dead tracker).
+    heartbeat_timeout_s: an actor in `required_actors` silent for longer is taken as dead.
+    """
+
+    period_s: _Positive = 0.1
+    command_timeout_s: _Positive = 0.15
+    max_track_age_s: _Positive = 0.5
+    heartbeat_timeout_s: _Positive = 1.5
+    required_actors: list[str] = msgspec.field(default_factory=list)
+
+
+class Twist(NamedTuple):
+    """A command as the watchdog sees it: values [dof], stamp ns, capture ns of its frame."""
+
+    values: np.ndarray
+    stamp_ns: int
+    capture_ns: int
+
+
+class ForceOverride(NamedTuple):
+    active: bool
+    vz: float
+    stamp_ns: int
+
+
+class WatchdogDecision(NamedTuple):
+    velocity: np.ndarray  # [dof], what to send
+    moving: bool          # False: the zero is a stop, not a servo output of zero
+    reason: str           # why it stopped ("" when moving), or what the clamp changed
+
+
+def arm_command(now_ns: int, servo: Twist | None, force: ForceOverride | None,
+                last_heartbeat_ns: dict[str, int], stop_reason: str,
+                previous: np.ndarray | None, cfg: WatchdogConfig, limits: ControlLimits,
+                dof: int = 4) -> WatchdogDecision:
+    """Decide the command for this control period.
+
+    servo: newest servo twist (camera frame) or None; force: newest force-phase override;
+    last_heartbeat_ns: actor name -> stamp of its newest heartbeat; stop_reason: non-empty
+    while a protective stop is latched; previous: [dof] last command sent (for the rate limit).
+    """
+    zero = np.zeros(dof)
+    if stop_reason:
+        return WatchdogDecision(zero, False, f"protective stop: {stop_reason}")
+    for actor in cfg.required_actors:
+        seen = last_heartbeat_ns.get(actor)
+        if seen is None:
+            return WatchdogDecision(zero, False, f"actor {actor} has not reported")
+        if now_ns - seen > cfg.heartbeat_timeout_s * 1e9:
+            return WatchdogDecision(
+                zero, False, f"actor {actor} silent for {(now_ns - seen) / 1e9:.2f} s")
+    if servo is None:
+        return WatchdogDecision(zero, False, "no servo command yet")
+    age = (now_ns - servo.stamp_ns) / 1e9
+    if age > cfg.command_timeout_s:
+        return WatchdogDecision(zero, False, f"servo command stale ({age:.3f} s old)")
+    if servo.capture_ns >= 0:
+        track_age = (now_ns - servo.capture_ns) / 1e9
+        if track_age > cfg.max_track_age_s:
+            return WatchdogDecision(zero, False, f"tracks stale ({track_age:.3f} s since capture)")
+    v = np.asarray(servo.values, np.float64)
+    if v.shape != (dof,):
+        return WatchdogDecision(zero, False, f"servo command has {v.shape[0]} axes, arm takes {dof}")
+    if force is not None and force.active:
+        if (now_ns - force.stamp_ns) / 1e9 > cfg.command_timeout_s:
+            return WatchdogDecision(zero, False, "force command stale during a force phase")
+        v = v.copy()
+        v[2] = force.vz  # the paper's force phase replaces the vertical servo component
+    prev = zero if previous is None else previous
+    out, report = clamp_velocity(v, prev, cfg.period_s, limits)
+    if report.reason:
+        return WatchdogDecision(zero, False, report.reason)
+    notes = []
+    if report.speed_limited.any():
+        notes.append("speed-limited")
+    if report.accel_limited.any():
+        notes.append("rate-limited")
+    return WatchdogDecision(out, True, ", ".join(notes))
