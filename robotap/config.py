@@ -3,12 +3,16 @@ the code they configure. `robotap-runtime --config FILE` decodes a file into `Ru
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 
+from robotap.actors.devices import CameraActorConfig, ForceTorqueActorConfig, GripperActorConfig
 from robotap.actors.supervisor import RestartPolicy
+from robotap.algorithms.arm_watchdog import WatchdogConfig
+from robotap.algorithms.limits import ControlLimits
 from robotap.bus.config import BusConfig
+from robotap.sim.config import SimConfig
 
 Seconds = Annotated[float, msgspec.Meta(gt=0)]
 
@@ -18,9 +22,10 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
     # Actors this process starts (before `--only` narrows it).
     actors: list[str] = msgspec.field(default_factory=lambda: ["camera", "arm"])
-    # Stop after this long (None: run until the task ends or a signal).
+    # Stop after this long (None: run until the task ends or a signal). Simulated seconds
+    # when devices.backend = "sim".
     duration_s: Seconds | None = None
-    # Print a status line this often.
+    # Print a status line this often (wall-clock seconds).
     status_period_s: Seconds = 2.0
     log_level: str = "INFO"
     # Folder for run artefacts (recordings, summaries); one subfolder per run.
@@ -33,7 +38,27 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             raise ValueError(f"log_level {self.log_level!r}: one of DEBUG, INFO, WARNING, ERROR")
 
 
+class DevicesSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The `[devices]` table: where the drivers come from. `sim` uses the `[sim]` table."""
+
+    backend: Literal["sim"] = "sim"
+
+
+class ArmSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The `[arm]` table: the watchdog and the limits every command passes through."""
+
+    dof: Literal[4, 6] = 4
+    watchdog: WatchdogConfig = WatchdogConfig()
+    limits: ControlLimits = ControlLimits()
+
+
 class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     runtime: RunSection = RunSection()
     bus: BusConfig = BusConfig()
     supervisor: RestartPolicy = RestartPolicy()
+    devices: DevicesSection = DevicesSection()
+    sim: SimConfig = SimConfig()
+    camera: CameraActorConfig = CameraActorConfig()
+    gripper: GripperActorConfig = GripperActorConfig()
+    ft: ForceTorqueActorConfig = ForceTorqueActorConfig()
+    arm: ArmSection = ArmSection()

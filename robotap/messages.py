@@ -152,6 +152,15 @@ class Wrench(Message, frozen=True, kw_only=True):
     torque: Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
 
+class ForcePhase(Message, frozen=True, kw_only=True):
+    """From the sequencer: whether a force stage is running and the force it wants (N,
+    positive = pressing into the scene along the camera's optical axis)."""
+
+    active: bool
+    target_n: float = 0.0
+    stage: int = -1
+
+
 class ForceCommand(Message, frozen=True, kw_only=True):
     """Force-phase output: while `active`, `vz` replaces the servo's vertical velocity."""
 

@@ -41,6 +41,9 @@ TRACKS = Topic("tracker/tracks", m.PointTracks)
 SERVO_TARGET = Topic("sequencer/target", m.ServoTarget)
 STAGE_STATUS = Topic("sequencer/status", m.StageStatus, "queue", 64)
 SERVO_COMMAND = Topic("servo/command", m.VelocityCommand)
+FORCE_PHASE = Topic("sequencer/force_phase", m.ForcePhase)
+# Open-loop twists of the plan (constant-motion stages, holding still during gripper stages).
+MOTION_COMMAND = Topic("sequencer/motion", m.VelocityCommand)
 FORCE_COMMAND = Topic("force/command", m.ForceCommand)
 ARM_COMMAND = Topic("arm/command", m.VelocityCommand)
 GRIPPER_COMMAND = Topic("gripper/command", m.GripperCommand, "queue", 16)
@@ -51,6 +54,7 @@ PROTECTIVE_STOP = Topic("safety/stop", m.ProtectiveStop, "queue", 16)
 EVENTS = Topic("run/events", m.RunEvent, "queue", 64)
 
 ALL: tuple[Topic, ...] = (
-    CAMERA_FRAME, TRACKS, SERVO_TARGET, STAGE_STATUS, SERVO_COMMAND, FORCE_COMMAND,
+    CAMERA_FRAME, TRACKS, SERVO_TARGET, STAGE_STATUS, SERVO_COMMAND, FORCE_PHASE,
+    MOTION_COMMAND, FORCE_COMMAND,
     ARM_COMMAND, GRIPPER_COMMAND, GRIPPER_STATE, WRENCH, HEARTBEAT, PROTECTIVE_STOP, EVENTS,
 )

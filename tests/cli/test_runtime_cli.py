@@ -1,0 +1,46 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+def runtime(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "robotap.cli.runtime", *args], cwd=REPO,
+                          env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+def test_demo_config_runs_the_sim_actors_and_prints_a_summary():
+    p = runtime("--config", "configs/demo.toml", "--duration", "1.0",
+                "--set", "sim.camera_width=160", "--set", "sim.camera_height=120")
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    assert "run ended after" in out and "duration 1 s reached" in out
+    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines()
+            if line.startswith(("camera/frame", "arm/command", "ft/wrench"))}
+    assert 9 <= int(rows["camera/frame"][0]) <= 11      # 10 fps for 1 simulated second
+    assert 45 <= int(rows["ft/wrench"][0]) <= 51        # 50 Hz
+    assert int(rows["arm/command"][0]) >= 9             # the watchdog ticks at 10 Hz
+
+
+def test_bad_config_exits_2_with_one_line_per_problem(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[runtime]\nactors = ['camera', 'teleporter']\n[arm.limits]\nmax_linear_speed = -1\n")
+    p = runtime("--config", str(bad))
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert any("$.arm.limits.max_linear_speed: Expected `float` > 0.0" in ln for ln in lines)
+    p = runtime("--config", str(tmp_path / "missing.toml"))
+    assert p.returncode == 2 and "config file not found" in p.stderr
+
+
+def test_unknown_actor_and_bad_only_are_config_errors(tmp_path):
+    cfg = tmp_path / "a.toml"
+    cfg.write_text("[runtime]\nactors = ['camera', 'teleporter']\n")
+    p = runtime("--config", str(cfg))
+    assert p.returncode == 2 and "$.runtime.actors[1]: unknown actor 'teleporter'" in p.stderr
+    p = runtime("--config", "configs/demo.toml", "--only", "tracker")
+    assert p.returncode == 2 and "--only: 'tracker' is not among runtime.actors" in p.stderr
