@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from robotap.demo_format import CameraIntrinsics, Demo, make_metadata
 from robotap.sim import robot
 from robotap.sim.physics import Physics
 from robotap.sim.tasks.base import Task, wrap_angle
@@ -326,3 +327,26 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
         yield from demo.hold(0.3)
     else:
         raise ValueError(f"no scripted demonstrator for task {task.name!r}")
+
+
+def episode_to_demo(result: EpisodeResult, physics: Physics) -> Demo:
+    """Pack a rendered episode into robotap's demo format (robotap/demo_format.py)."""
+    steps = result.steps
+    if not steps or any(s.frame is None for s in steps):
+        raise ValueError("episode_to_demo needs an episode run with render=True")
+    frames = np.stack([s.frame for s in steps])
+    k = physics.intrinsics(frames.shape[2], frames.shape[1])
+    meta = make_metadata(
+        task=result.task, control_hz=physics.config.control_hz,
+        timestamps_ns=np.array([s.t_ns for s in steps]),
+        ee_pose=np.array([np.concatenate([s.ee_position, s.ee_quat]) for s in steps]),
+        ee_velocity=np.array([s.ee_velocity for s in steps]),
+        gripper_opening=np.array([s.gripper_width / robot.MAX_WIDTH for s in steps]).clip(0, 1),
+        gripper_width=np.array([s.gripper_width for s in steps]),
+        wrench=np.array([s.wrench for s in steps]),
+        commanded_velocity=np.array([s.command for s in steps]),
+        sim_qpos=np.array([s.qpos for s in steps]),
+        source="sim", seed=result.seed, success=result.success, score=result.score,
+        camera_intrinsics=CameraIntrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
+    )
+    return Demo(meta, frames)

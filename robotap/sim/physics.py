@@ -294,29 +294,32 @@ class Physics:
             self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
         return self._renderers[key]
 
-    def render(self, width: int | None = None, height: int | None = None) -> np.ndarray:
+    def render(self, width: int | None = None, height: int | None = None,
+               data: mujoco.MjData | None = None) -> np.ndarray:
         """Wrist camera RGB [H, W, 3] uint8."""
         r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
-        r.update_scene(self.data, camera=CAMERA)
+        r.update_scene(self.data if data is None else data, camera=CAMERA)
         return r.render()
 
-    def render_depth(self, width: int | None = None, height: int | None = None) -> np.ndarray:
-        """Wrist camera depth [H, W] float32, metres along the optical axis."""
+    def render_depth(self, width: int | None = None, height: int | None = None,
+                     data: mujoco.MjData | None = None) -> np.ndarray:
+        """Wrist camera depth [H, W] float32, metres along the optical axis (of `data`'s state,
+        default the live one)."""
         r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
         r.enable_depth_rendering()
         try:
-            r.update_scene(self.data, camera=CAMERA)
+            r.update_scene(self.data if data is None else data, camera=CAMERA)
             return r.render().copy()
         finally:
             r.disable_depth_rendering()
 
-    def render_segmentation(self, width: int | None = None, height: int | None = None
-                            ) -> np.ndarray:
+    def render_segmentation(self, width: int | None = None, height: int | None = None,
+                            data: mujoco.MjData | None = None) -> np.ndarray:
         """Body id seen at each pixel [H, W] int32 (-1 where nothing is seen)."""
         r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
         r.enable_segmentation_rendering()
         try:
-            r.update_scene(self.data, camera=CAMERA)
+            r.update_scene(self.data if data is None else data, camera=CAMERA)
             seg = r.render()
         finally:
             r.disable_segmentation_rendering()
@@ -333,3 +336,14 @@ class Physics:
 
     def qpos(self) -> np.ndarray:
         return self.data.qpos.copy()
+
+    def scratch_data(self, qpos: np.ndarray) -> mujoco.MjData:
+        """A separate MjData posed at `qpos` (kinematics only): for rendering or projecting a
+        recorded state without touching the live simulation."""
+        d = mujoco.MjData(self.model)
+        if np.shape(qpos) != (self.model.nq,):
+            raise ValueError(f"qpos has shape {np.shape(qpos)}, model has nq={self.model.nq}")
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(self.model, d)
+        mujoco.mj_camlight(self.model, d)
+        return d

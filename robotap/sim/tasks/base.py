@@ -108,9 +108,11 @@ class Task(ABC):
 
     def after_reset(self, physics: Physics) -> None:
         """Hook for tasks that keep per-episode state."""
+        return None
 
     def observe(self, physics: Physics) -> None:
         """Called after every control step (tasks whose score depends on the path use it)."""
+        return None
 
     @abstractmethod
     def success(self, physics: Physics) -> bool:

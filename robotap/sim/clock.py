@@ -1,0 +1,66 @@
+"""A clock whose time is the physics time, so a run is deterministic and as fast as the CPU.
+
+`SimClock` implements `robotap.clock.Clock`. Sleepers register a deadline; `run()` (one task in
+the runtime's task group) repeatedly lets every ready task run, then steps the physics to the
+earliest deadline and wakes that sleeper. Nothing ever waits on the wall clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+
+from robotap.sim.physics import Physics
+
+
+class SimClock:
+    """`now_ns()` = physics time (+ `offset_ns`); `sleep_until` waits until the physics is
+    stepped past the deadline by `run()` or `advance_to()`."""
+
+    def __init__(self, physics: Physics, offset_ns: int = 0) -> None:
+        self.physics = physics
+        self.offset_ns = offset_ns
+        self._sleepers: list[tuple[int, int, asyncio.Future[None]]] = []
+        self._order = itertools.count()
+
+    def now_ns(self) -> int:
+        return self.physics.time_ns + self.offset_ns
+
+    async def sleep_until(self, t_ns: int) -> None:
+        if t_ns <= self.now_ns():
+            await asyncio.sleep(0)
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._sleepers, (t_ns, next(self._order), fut))
+        await fut
+
+    def advance_to(self, t_ns: int) -> None:
+        """Step physics (synchronously) until `now_ns() >= t_ns`; wakes nobody."""
+        self.physics.step_until(t_ns - self.offset_ns)
+
+    async def _drain(self) -> None:
+        for _ in range(20):  # let woken tasks run to their next await
+            await asyncio.sleep(0)
+
+    async def run(self, until_ns: int | None = None) -> None:
+        """Drive time: wake sleepers in deadline order, stepping physics in between. Returns at
+        `until_ns` (or runs until cancelled). Physics with no sleeper waiting stops moving."""
+        while True:
+            await self._drain()
+            self._sleepers = [s for s in self._sleepers if not s[2].done()]
+            heapq.heapify(self._sleepers)
+            if not self._sleepers:
+                if until_ns is not None and self.now_ns() < until_ns:
+                    self.advance_to(until_ns)
+                if until_ns is not None:
+                    return
+                await asyncio.sleep(0)
+                continue
+            t, _, fut = heapq.heappop(self._sleepers)
+            if until_ns is not None and t > until_ns:
+                heapq.heappush(self._sleepers, (t, next(self._order), fut))
+                self.advance_to(until_ns)
+                return
+            self.advance_to(t)
+            fut.set_result(None)

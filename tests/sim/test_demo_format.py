@@ -1,0 +1,43 @@
+"""The demo format round-trips exactly and a truncated file gives an error naming it."""
+
+import numpy as np
+import pytest
+
+from robotap.demo_format import Demo, DemoFormatError, make_metadata, read_demo, write_demo
+
+
+def _demo(t=5):
+    rng = np.random.default_rng(0)
+    meta = make_metadata(
+        task="pick_place", control_hz=10.0, timestamps_ns=np.arange(t) * 100_000_000,
+        ee_pose=rng.normal(size=(t, 7)), ee_velocity=rng.normal(size=(t, 6)),
+        gripper_opening=rng.random(t), gripper_width=rng.random(t) * 0.085,
+        wrench=rng.normal(size=(t, 6)), commanded_velocity=rng.normal(size=(t, 4)),
+        seed=7, score={"placement_error_mm": 2.5}, success=True)
+    return Demo(meta, rng.integers(0, 255, (t, 12, 16, 3), dtype=np.uint8))
+
+
+def test_round_trip(tmp_path):
+    demo = _demo()
+    path = write_demo(tmp_path / "d.npz", demo)
+    back = read_demo(path)
+    np.testing.assert_array_equal(back.frames, demo.frames)
+    assert back.metadata == demo.metadata
+    np.testing.assert_array_equal(back.array("ee_pose"), demo.array("ee_pose"))
+    assert back.array("timestamps_ns").dtype == np.int64
+    assert not list(tmp_path.glob(".*tmp"))  # no temp file left behind
+
+
+def test_truncated_file_names_the_file(tmp_path):
+    path = write_demo(tmp_path / "cut.npz", _demo())
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DemoFormatError, match="cut.npz"):
+        read_demo(path)
+
+
+def test_mismatched_lengths_rejected(tmp_path):
+    demo = _demo()
+    bad = Demo(demo.metadata, demo.frames[:3])
+    with pytest.raises(DemoFormatError, match="timestamps_ns has 5 steps, frames have 3"):
+        write_demo(tmp_path / "bad.npz", bad)

@@ -1,0 +1,52 @@
+"""Tasks reset deterministically per seed; the scripted demonstrator solves each task."""
+
+import numpy as np
+import pytest
+
+from robotap.sim.config import SimConfig
+from robotap.sim.demonstrator import run_episode
+from robotap.sim.physics import build_world
+from robotap.sim.tasks import TASKS, make_task
+
+
+def _world(name: str):
+    task = make_task(name)
+    return task, build_world(SimConfig(task=name, camera_width=64, camera_height=48),
+                             task.add_objects)
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_reset_is_deterministic_per_seed(name):
+    task, ph = _world(name)
+    task.reset(ph, 3)
+    a = ph.qpos()
+    ph.step(100)
+    task.reset(ph, 3)
+    b = ph.qpos()
+    task.reset(ph, 4)
+    c = ph.qpos()
+    np.testing.assert_array_equal(a, b)
+    assert np.max(np.abs(a - c)) > 0.01  # another seed moves the objects
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_demonstrator_succeeds_on_19_of_20_seeds(name):
+    task, ph = _world(name)
+    results = [run_episode(ph, task, seed, record=False) for seed in range(20)]
+    ok = sum(r.success for r in results)
+    failed = {r.seed: r.score for r in results if not r.success}
+    assert ok >= 19, f"{name}: {ok}/20 successes; failures {failed}"
+
+
+def test_pick_place_score_is_placement_error_in_mm():
+    task, ph = _world("pick_place")
+    task.reset(ph, 0)
+    pad = ph.body_position("pad")
+    ph.set_free_body_pose("cube", pad + np.array([0.006, -0.008, 0.0225 + 0.002]), 0.0)
+    ph.step(200)
+    assert task.score(ph)["placement_error_mm"] == pytest.approx(10.0, abs=0.5)
+    assert task.success(ph)
+    ph.set_free_body_pose("cube", pad + np.array([0.03, 0.0, 0.0225 + 0.002]), 0.0)
+    ph.step(200)
+    assert not task.success(ph)
