@@ -312,7 +312,7 @@ class _PointSet:
         position (offline mode), verified by definition."""
         cfg = self.cfg
         h, w = gray.shape
-        margin = cfg.patch_radius_px
+        r = cfg.patch_radius_px
         if self.prev_gray is not None and self.prev_gray.shape != gray.shape:
             raise ValueError(f"frame size changed from {self.prev_gray.shape} to {gray.shape}")
         motion = np.zeros_like(self.xy)
@@ -326,8 +326,10 @@ class _PointSet:
             p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **lk)
             p1 = p1.reshape(-1, 2)
             fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
-            inside = ((p1[:, 0] >= margin) & (p1[:, 0] < w - 1 - margin)
-                      & (p1[:, 1] >= margin) & (p1[:, 1] < h - 1 - margin))
+            # Visible up to the image's edge (TAP-Vid's ground truth is), i.e. the pixel
+            # centres' range widened by half a pixel.
+            inside = ((p1[:, 0] >= -0.5) & (p1[:, 0] < w - 0.5)
+                      & (p1[:, 1] >= -0.5) & (p1[:, 1] < h - 0.5))
             ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.forward_backward_max_px) & inside
             good = tracked[ok]
             motion[good] = p1[ok] - self.xy[good]
@@ -341,7 +343,12 @@ class _PointSet:
             if good.size:
                 self.ncc[good] = _ncc(_patches(gray, self.xy[good], cfg.patch_radius_px),
                                       self.reference[good])
-                drifted = good[self.ncc[good] < cfg.track_min_ncc]
+                # Near the edge the patch is partly replicated border and cannot correlate;
+                # there the forward-backward check alone decides.
+                p = self.xy[good]
+                interior = ((p[:, 0] >= r) & (p[:, 0] < w - 1 - r)
+                            & (p[:, 1] >= r) & (p[:, 1] < h - 1 - r))
+                drifted = good[(self.ncc[good] < cfg.track_min_ncc) & interior]
                 self.visible[drifted] = False
 
         if start is not None and start.any():
@@ -369,25 +376,9 @@ class _PointSet:
         self.prev_gray = gray
 
     def _correct_drift(self, gray: np.ndarray, idx: np.ndarray) -> None:
-        """Re-align points with the patch they had when acquired (frame-to-frame LK drifts).
-
-        One LK call on two tall images: the acquisition patches stacked, and the patches around
-        the current estimates stacked; the flow at each tile centre is the drift.
-        """
-        cfg = self.cfg
-        big = self.reference_big.shape[1]
-        r2 = big // 2
-        ref = np.clip(np.round(self.reference_big[idx]), 0, 255).astype(np.uint8).reshape(-1, big)
-        cur = np.concatenate([cv2.getRectSubPix(gray, (big, big), (float(x), float(y)))
-                              for x, y in self.xy[idx]], axis=0)
-        centres = np.stack([np.full(idx.size, r2, np.float32),
-                            r2 + big * np.arange(idx.size, dtype=np.float32)], axis=-1)
-        win = cfg.patch_radius_px * 2 - 1
-        found, status, _ = cv2.calcOpticalFlowPyrLK(
-            ref, cur, centres.reshape(-1, 1, 2), None, winSize=(win, win), maxLevel=0,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001))
-        shift = found.reshape(-1, 2) - centres
-        ok = (status.ravel() == 1) & (np.linalg.norm(shift, axis=1) < cfg.drift_correction_max_px)
+        """Re-align points with the patch they had when acquired (frame-to-frame LK drifts)."""
+        shift, ok = _lk_align(gray, self.reference_big[idx], self.xy[idx],
+                              self.cfg.patch_radius_px, self.cfg.drift_correction_max_px)
         self.xy[idx[ok]] += shift[ok]
 
     def _carry_with_neighbours(self, lost: np.ndarray, motion: np.ndarray, moved: np.ndarray) -> None:
@@ -411,7 +402,9 @@ class _PointSet:
             xy, score = found
             self.ncc[i] = score
             if score >= cfg.reacquire_min_ncc:
-                self.xy[i] = xy
+                shift, ok = _lk_align(gray, self.reference_big[i][None], xy[None],
+                                      cfg.patch_radius_px, 2.0)
+                self.xy[i] = xy + shift[0] if ok[0] else xy
                 self.visible[i] = True
 
     def _global_search(self, gray: np.ndarray, lost: np.ndarray) -> None:
@@ -466,6 +459,12 @@ class _PointSet:
                 continue
             xy, score = found
             if score >= cfg.acquire_min_ncc:
+                # Correlation peaks of smooth patches are broad; LK against the warped query
+                # patch puts the point to a fraction of a pixel.
+                big = _warp_patch(self.f["patches"][i], sim_scale, sim_angle, r2, r2)
+                shift, ok = _lk_align(gray, big[None], xy[None], cfg.patch_radius_px, 2.0)
+                if ok[0]:
+                    xy = xy + shift[0]
                 self.xy[i] = xy
                 self.visible[i] = True
                 self.acquired[i] = True
@@ -476,6 +475,41 @@ class _PointSet:
 
 
 # -- Image helpers (OpenCV pixel-centre coordinates) --------------------------------------------
+
+
+def _lk_align(gray: np.ndarray, references: np.ndarray, xy: np.ndarray, radius: int,
+              max_shift: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where each reference patch [n, B, B] (centred on its point) lies near `xy` [n, 2].
+
+    One LK call on two tall images, the reference patches stacked and the patches of `gray`
+    around `xy` stacked; the flow at each tile centre is the correction. Returns shift [n, 2]
+    and ok [n] (converged and shorter than `max_shift`).
+    """
+    n, big = references.shape[0], references.shape[1]
+    centre = big // 2
+    # Each tile normalised to the same mean and contrast: LK minimises squared differences, so
+    # a gain change between videos (other lighting) would otherwise bias the shift.
+    ref = _normalised_tiles(np.asarray(references, np.float32)).reshape(-1, big)
+    cur = _normalised_tiles(np.stack([
+        cv2.getRectSubPix(gray, (big, big), (float(x), float(y)), patchType=cv2.CV_32F)
+        for x, y in xy])).reshape(-1, big)
+    centres = np.stack([np.full(n, centre, np.float32),
+                        centre + big * np.arange(n, dtype=np.float32)], axis=-1)
+    win = 2 * radius - 1
+    found, status, _ = cv2.calcOpticalFlowPyrLK(
+        ref, cur, centres.reshape(-1, 1, 2), None, winSize=(win, win), maxLevel=0,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001))
+    shift = found.reshape(-1, 2) - centres
+    ok = (status.ravel() == 1) & (np.linalg.norm(shift, axis=1) < max_shift)
+    return shift, ok
+
+
+def _normalised_tiles(tiles: np.ndarray) -> np.ndarray:
+    """[n, B, B] float -> uint8 tiles with mean 128 and standard deviation 40 each."""
+    mean = tiles.mean(axis=(1, 2), keepdims=True)
+    std = tiles.std(axis=(1, 2), keepdims=True)
+    out = (tiles - mean) * (40.0 / np.maximum(std, 1.0)) + 128.0
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
 def _gray(frame: np.ndarray) -> np.ndarray:
@@ -519,7 +553,8 @@ def _match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
                     exclusion: int = 3) -> tuple[np.ndarray, float] | None:
     """Best normalised-correlation position of `template` within `search_radius` of `centre`.
 
-    Returns (xy sub-pixel, score) or None if the window leaves no room inside the image.
+    Returns (xy sub-pixel, score), or None if the window leaves no room inside the image or
+    the best correlation lies on the window's border.
     The score is lowered to the best correlation farther than `exclusion` px from the peak
     when that one is within `margin` of the peak (an ambiguous match scores as ambiguous).
     """
@@ -536,12 +571,17 @@ def _match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
     best = float(score[iy, ix])
     # A smooth patch correlates almost as well a few pixels off as on target: such a peak is
     # no evidence of where the point is. Ask for a margin over everything outside the peak.
+    if not (0 < iy < score.shape[0] - 1 and 0 < ix < score.shape[1] - 1):
+        # The best value on the window's border is the slope of a peak outside the window
+        # (or of the image's border), not a location.
+        return None
     rest = score.copy()
     rest[max(iy - exclusion, 0):iy + exclusion + 1, max(ix - exclusion, 0):ix + exclusion + 1] = -1.0
     if rest.size and best - float(rest.max()) < margin:
         best = min(best, float(rest.max()))
-    dx = _parabola_peak(score[iy, ix - 1], best, score[iy, ix + 1]) if 0 < ix < score.shape[1] - 1 else 0.0
-    dy = _parabola_peak(score[iy - 1, ix], best, score[iy + 1, ix]) if 0 < iy < score.shape[0] - 1 else 0.0
+    peak = float(score[iy, ix])
+    dx = _parabola_peak(score[iy, ix - 1], peak, score[iy, ix + 1])
+    dy = _parabola_peak(score[iy - 1, ix], peak, score[iy + 1, ix])
     return np.array([x0 + ix + r + dx, y0 + iy + r + dy], np.float32), best
 
 
