@@ -20,6 +20,7 @@ from robotap.algorithms.tapir.refinement import (
     CausalState,
     Iterate,
     QueryFeatureLevel,
+    refine_step,
     refine_tracks,
     zero_causal_state,
 )
@@ -190,9 +191,7 @@ def online_step(
     grid = feature_grid(params, preprocess_frames(frame[None]))
     init = initial_estimate(params["heads"], query.lowres, grid.lowres, config.softmax_temperature)
     first = Iterate(init.positions, init.occlusion, init.expected_dist)
-    result = refine_tracks(
-        params, config, [grid, grid], [query, query], first, [INITIAL_RESOLUTION], state
-    )
+    result = refine_step(params, config, grid, query, first, state)
     last = result.iterates[-1]
     return OnlineStep(last.positions[:, 0], last.occlusion[:, 0], last.expected_dist[:, 0], result.iterates, result.state)
 

@@ -112,11 +112,28 @@ def split_key(key: str) -> tuple[str, str]:
     return module, name
 
 
+def group_major(a: jnp.ndarray) -> jnp.ndarray:
+    """Reorder the last axis of a mixer's 2048-wide channels from 4c+m to m*512+c.
+
+    Between the x4 depthwise conv and the group sum every op is per channel, so the order is
+    free; group-major keeps the 512 channels innermost, which vectorises on CPU. `ungroup`
+    restores the checkpoint's order (used for the causal state in the reference layout).
+    """
+    lead = a.shape[:-1]
+    return a.reshape(*lead, MIXER_HIDDEN_DIM, MIXER_EXPANSION).swapaxes(-1, -2).reshape(*lead, -1)
+
+
+def ungroup(a):
+    """Inverse of `group_major` (works on numpy and jax arrays)."""
+    lead = a.shape[:-1]
+    return a.reshape(*lead, MIXER_EXPANSION, MIXER_HIDDEN_DIM).swapaxes(-1, -2).reshape(*lead, -1)
+
+
 def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32) -> dict:
     """The pytree the model functions take, from a validated checkpoint tree.
 
     Mixer blocks are stacked on a leading axis of 12 for `lax.scan`; depthwise kernels
-    (3, 1, C) become (3, C). With `dtype=bfloat16`, only conv and linear kernels are cast
+    (3, 1, C) become (3, C) in group-major channel order (`group_major`). With `dtype=bfloat16`, only conv and linear kernels are cast
     (matmul operands); norms, biases and depthwise kernels stay float32.
     """
 
@@ -145,10 +162,10 @@ def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32
         entries = {
             "ln0_scale": get(p + "layer_norm", "scale"),
             "ln1_scale": get(p + "layer_norm_1", "scale"),
-            "dw1_w": get(p + "mlp1_up", "w")[:, 0, :],
-            "dw1_b": get(p + "mlp1_up", "b"),
-            "dw2_w": get(p + "mlp1_up_1", "w")[:, 0, :],
-            "dw2_b": get(p + "mlp1_up_1", "b"),
+            "dw1_w": group_major(get(p + "mlp1_up", "w")[:, 0, :]),
+            "dw1_b": group_major(get(p + "mlp1_up", "b")),
+            "dw2_w": group_major(get(p + "mlp1_up_1", "w")[:, 0, :]),
+            "dw2_b": group_major(get(p + "mlp1_up_1", "b")),
             "up_w": get(p + "mlp2_up", "w", cast=True),
             "up_b": get(p + "mlp2_up", "b"),
             "down_w": get(p + "mlp2_down", "w", cast=True),

@@ -1,8 +1,8 @@
 """PIPs-style iterative refinement: local correlations and the temporal MLP-mixer (SPEC §10, §12).
 
 Points are a batch; the mixer mixes information only along time, through depthwise temporal
-convs. Causal models pad those convs with 2 past frames, which online come from an explicit
-`CausalState` instead of zeros.
+convs. Causal models pad those convs with 2 past frames: zeros offline, and online the frames
+kept in an explicit `CausalState`.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from robotap.algorithms.tapir.backbone import FeatureGrid
@@ -22,6 +23,7 @@ from robotap.algorithms.tapir.config import (
     TapirConfig,
 )
 from robotap.algorithms.tapir.layers import gelu, layer_norm, linear
+from robotap.algorithms.tapir.parameters import mixer_block_name, ungroup
 from robotap.algorithms.tapir.sampling import average_pool_2x2, local_correlations
 
 CAUSAL_CONTEXT = 2  # past frames each causal temporal conv (kernel 3) sees
@@ -30,22 +32,32 @@ CAUSAL_CONTEXT = 2  # past frames each causal temporal conv (kernel 3) sees
 class CausalState(NamedTuple):
     """The causal context of every temporal conv for N points (SPEC §12).
 
-    conv1: [I, 12, N, 2, 512], the last 2 frames of each block's LayerNorm'd input.
-    conv2: [I, 12, N, 2, 2048], the last 2 frames of each block's GELU output.
-    I = num_pips_iter * R refinement iterations; axis 3 is time, oldest first.
+    conv1_t2, conv1_t1: [I, 12, N, 512], each block's LayerNorm'd input at frames t-2, t-1.
+    conv2_t2, conv2_t1: [I, 12, N, 2048], each block's GELU output at frames t-2, t-1, channels
+        in group-major order (`parameters.group_major`).
+    I = num_pips_iter refinement iterations (one resolution, 256x256). Keeping the two frames
+    in separate buffers makes a step's shift free: the new t-2 buffer is the old t-1 buffer,
+    and only the new frame (half the state) is written. `causal_state_to_reference` gives the
+    reference's layout.
     """
 
-    conv1: jax.Array
-    conv2: jax.Array
+    conv1_t2: jax.Array
+    conv1_t1: jax.Array
+    conv2_t2: jax.Array
+    conv2_t1: jax.Array
 
 
 def zero_causal_state(num_iterations: int, num_points: int, dtype=jnp.float32) -> CausalState:
     """The initial state: zeros, as the reference helper builds it."""
-    wide = MIXER_HIDDEN_DIM * MIXER_EXPANSION
-    return CausalState(
-        jnp.zeros((num_iterations, NUM_MIXER_BLOCKS, num_points, CAUSAL_CONTEXT, MIXER_HIDDEN_DIM), dtype),
-        jnp.zeros((num_iterations, NUM_MIXER_BLOCKS, num_points, CAUSAL_CONTEXT, wide), dtype),
-    )
+    narrow = (num_iterations, NUM_MIXER_BLOCKS, num_points, MIXER_HIDDEN_DIM)
+    wide = (num_iterations, NUM_MIXER_BLOCKS, num_points, MIXER_HIDDEN_DIM * MIXER_EXPANSION)
+    return CausalState(jnp.zeros(narrow, dtype), jnp.zeros(narrow, dtype), jnp.zeros(wide, dtype), jnp.zeros(wide, dtype))
+
+
+def reset_points(state: CausalState, reset: jax.Array) -> CausalState:
+    """Zero the context of the points where reset [N] bool is True; other points keep theirs."""
+    keep = jnp.where(reset, 0.0, 1.0)[:, None]
+    return CausalState(*(a * keep.astype(a.dtype) for a in state))
 
 
 class QueryFeatureLevel(NamedTuple):
@@ -63,74 +75,82 @@ class Iterate(NamedTuple):
     expected_dist: jax.Array
 
 
-def _temporal_context(
-    h: jax.Array, state: jax.Array | None, causal: bool
-) -> tuple[jax.Array, jax.Array | None]:
-    """h: [N, T, C] -> (sequence [N, T + 2, C] for a VALID conv, new state [N, 2, C] or None)."""
+def _temporal_context(h: jax.Array, past: jax.Array | None, causal: bool) -> jax.Array:
+    """h: [N, T, C] -> [N, T + 2, C], the input of a VALID kernel-3 temporal conv.
+
+    Non-causal: one zero frame on each side (SAME). Causal: the 2 past frames `past`
+    [N, 2, C] (oldest first), or zeros when there is no past.
+    """
     if not causal:
-        return jnp.pad(h, ((0, 0), (1, 1), (0, 0))), None
-    seq = jnp.concatenate([state.astype(h.dtype), h], axis=1)
-    return seq, seq[:, -CAUSAL_CONTEXT:]
+        return jnp.pad(h, ((0, 0), (1, 1), (0, 0)))
+    if past is None:
+        return jnp.pad(h, ((0, 0), (CAUSAL_CONTEXT, 0), (0, 0)))
+    return jnp.concatenate([past.astype(h.dtype), h], axis=1)
 
 
 def depthwise_temporal_conv(seq: jax.Array, w: jax.Array, b: jax.Array, multiplier: int) -> jax.Array:
-    """VALID kernel-3 depthwise conv over time; output channel j reads input channel j // multiplier.
+    """VALID kernel-3 depthwise conv over time, output channels in group-major order.
 
-    seq: [N, T + 2, C_in]; w: [3, C_in * multiplier]; b: [C_in * multiplier] -> [N, T, C_out].
+    Output channel m * C_in + c reads input channel c (the checkpoint's order is c * mult + m;
+    see `parameters.group_major`). seq: [N, T + 2, C_in]; w: [3, mult * C_in];
+    b: [mult * C_in] -> [N, T, mult * C_in].
     """
     n, t_pad, c_in = seq.shape
     t_len = t_pad - 2
-    w3 = w.reshape(3, c_in, multiplier)
-    out = sum(seq[:, k : k + t_len, :, None] * w3[k] for k in range(3))
-    return out.reshape(n, t_len, c_in * multiplier) + b
+    w3 = w.reshape(3, multiplier, c_in)
+    out = sum(seq[:, k : k + t_len, None, :] * w3[k] for k in range(3))
+    return out.reshape(n, t_len, multiplier * c_in) + b
 
 
 def _mixer_block(
-    x: jax.Array, p: dict, causal: bool, s1: jax.Array | None, s2: jax.Array | None
-) -> tuple[jax.Array, jax.Array | None, jax.Array | None]:
+    x: jax.Array, p: dict, causal: bool, past1: jax.Array | None = None, past2: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One mixer block on x [N, T, 512]; returns (x, h, z): the block output and the inputs of
+    its two temporal convs (h [N, T, 512] LayerNorm'd input, z [N, T, 2048] GELU output)."""
     h = layer_norm(x, p["ln0_scale"])
-    seq, s1 = _temporal_context(h, s1, causal)
-    z = gelu(depthwise_temporal_conv(seq, p["dw1_w"], p["dw1_b"], MIXER_EXPANSION))
-    seq, s2 = _temporal_context(z, s2, causal)
-    z = depthwise_temporal_conv(seq, p["dw2_w"], p["dw2_b"], 1)
-    # 2048 -> 512 by summing groups of 4 consecutive channels (the bias enters 4 times).
-    y = z.reshape(*z.shape[:-1], MIXER_HIDDEN_DIM, MIXER_EXPANSION).sum(-1)
-    x = x + y
-    h = layer_norm(x, p["ln1_scale"])
-    h = linear(gelu(linear(h, p["up_w"], p["up_b"])), p["down_w"], p["down_b"])
-    return x + h, s1, s2
+    z = gelu(depthwise_temporal_conv(_temporal_context(h, past1, causal), p["dw1_w"], p["dw1_b"], MIXER_EXPANSION))
+    y = depthwise_temporal_conv(_temporal_context(z, past2, causal), p["dw2_w"], p["dw2_b"], 1)
+    # 2048 -> 512 by summing each channel's 4 copies (the second bias enters 4 times).
+    x = x + y.reshape(*y.shape[:-1], MIXER_EXPANSION, MIXER_HIDDEN_DIM).sum(-2)
+    g = layer_norm(x, p["ln1_scale"])
+    g = linear(gelu(linear(g, p["up_w"], p["up_b"])), p["down_w"], p["down_b"])
+    return x + g, h, z
 
 
-def pips_mixer(
-    mixer: dict,
-    inputs: jax.Array,
-    causal: bool,
-    state: tuple[jax.Array, jax.Array] | None = None,
-) -> tuple[jax.Array, tuple[jax.Array, jax.Array] | None]:
-    """The temporal MLP-mixer.
+def pips_mixer(mixer: dict, inputs: jax.Array, causal: bool) -> jax.Array:
+    """The temporal MLP-mixer over whole clips (zero causal context).
 
-    inputs: [N, T, D_in] (535 or 486 wide). state: ([12, N, 2, 512], [12, N, 2, 2048]) causal
-    context of this iteration (required when causal). Returns [N, T, 388] and the new state.
+    inputs: [N, T, D_in] (535 or 486 wide) -> [N, T, 388] (dx, dy, d_occ, d_expd, d_feat).
     """
+
+    def body(x, p):
+        return _mixer_block(x, p, causal)[0], None
+
     x = linear(inputs, mixer["linear_w"], mixer["linear_b"])
-    if causal:
+    x, _ = lax.scan(body, x, mixer["blocks"])
+    return linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"])
 
-        def body(x, xs):
-            p, s1, s2 = xs
-            x, s1, s2 = _mixer_block(x, p, True, s1, s2)
-            return x, (s1, s2)
 
-        x, new_state = lax.scan(body, x, (mixer["blocks"], state[0], state[1]))
-    else:
+def pips_mixer_step(
+    mixer: dict, inputs: jax.Array, past: tuple[jax.Array, ...]
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The causal mixer on one new frame.
 
-        def body(x, p):
-            x, _, _ = _mixer_block(x, p, False, None, None)
-            return x, None
+    inputs: [N, 1, D_in]; past: this iteration's (conv1_t2, conv1_t1, conv2_t2, conv2_t1),
+    each [12, N, C]. Returns the output [N, 1, 388] and this frame's conv inputs
+    h [12, N, 512] and z [12, N, 2048] (the next step's t-1 context).
+    """
 
-        x, _ = lax.scan(body, x, mixer["blocks"])
-        new_state = None
-    x = layer_norm(x, mixer["ln_scale"])
-    return linear(x, mixer["out_w"], mixer["out_b"]), new_state
+    def body(x, xs):
+        p, c1_t2, c1_t1, c2_t2, c2_t1 = xs
+        x, h, z = _mixer_block(
+            x, p, True, jnp.stack([c1_t2, c1_t1], axis=1), jnp.stack([c2_t2, c2_t1], axis=1)
+        )
+        return x, (h[:, 0].astype(c1_t1.dtype), z[:, 0].astype(c2_t1.dtype))
+
+    x = linear(inputs, mixer["linear_w"], mixer["linear_b"])
+    x, (h, z) = lax.scan(body, x, (mixer["blocks"], *past))
+    return linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"]), h, z
 
 
 def pips_correlations(
@@ -161,12 +181,30 @@ def mixer_input(occlusion: jax.Array, expected_dist: jax.Array, feat: jax.Array,
 class RefinementResult(NamedTuple):
     """iterates: initial estimate then one entry per PIPs iteration (4R + 1 entries).
 
-    mixer_inputs: the mixer input of every iteration [N, T, D_in]; state: new causal state.
+    mixer_inputs: [4R, N, T, D_in], every iteration's mixer input; state: the new causal
+    state (online step only).
     """
 
     iterates: list[Iterate]
-    mixer_inputs: list[jax.Array]
+    mixer_inputs: jax.Array
     state: CausalState | None
+
+
+def _static_features(q: QueryFeatureLevel, t_len: int) -> jax.Array:
+    """[hires | lowres] query features broadcast over time: [N, T, 384]."""
+    f = jnp.concatenate([q.hires, q.lowres], axis=-1)
+    return jnp.broadcast_to(f[:, None, :], (f.shape[0], t_len, f.shape[1]))
+
+
+def _update(carry: tuple, out: jax.Array, step_scale: jax.Array) -> tuple:
+    """Apply the mixer's output (SPEC §10.5): out[0] is dx, out[1] dy, in the level's pixels."""
+    positions, occ, expd, feat = carry
+    return (
+        positions + out[..., :2] * step_scale,
+        occ + out[..., 2],
+        expd + out[..., 3],
+        feat + out[..., 4:],
+    )
 
 
 def refine_tracks(
@@ -176,45 +214,82 @@ def refine_tracks(
     query_features: list[QueryFeatureLevel],
     initial: Iterate,
     refinement_sizes: list[tuple[int, int]],
-    state: CausalState | None = None,
 ) -> RefinementResult:
-    """Run num_pips_iter iterations per refinement resolution (SPEC §10.1, §10.5).
+    """num_pips_iter iterations per refinement resolution over a whole clip (SPEC §10.1, §10.5).
 
     grids / query_features: index 0 is the initial 256 level, index r + 1 refinement level r.
-    refinement_sizes: [(H, W)] image size of each refinement level.
-    state: causal context (causal models; zeros if None).
+    refinement_sizes: [(H, W)] image size of each refinement level. Causal models run with a
+    zero context (equal to the online loop from a zero state).
     """
     n, t_len = initial.occlusion.shape
-    num_iter = config.num_pips_iter * len(refinement_sizes)
     causal = config.use_causal_conv
-    if causal and state is None:
-        state = zero_causal_state(num_iter, n)
+    positions = initial.positions
     iterates = [initial]
     mixer_inputs = []
-    new_conv1, new_conv2 = [], []
-    positions = initial.positions
-    occ = expd = feat = None
-    for i in range(num_iter):
-        lvl = i // config.num_pips_iter + 1
-        if i % config.num_pips_iter == 0:
-            q = query_features[lvl]
-            feat = jnp.broadcast_to(
-                jnp.concatenate([q.hires, q.lowres], axis=-1)[:, None, :], (n, t_len, q.hires.shape[-1] + q.lowres.shape[-1])
-            )
-            occ, expd = initial.occlusion, initial.expected_dist
-        corr = pips_correlations(grids[lvl], feat, positions, config.pyramid_level)
-        x = mixer_input(occ, expd, feat, corr)
-        mixer_inputs.append(x)
-        iter_state = (state.conv1[i], state.conv2[i]) if causal else None
-        out, iter_state = pips_mixer(params["mixer"], x, causal, iter_state)
-        if causal:
-            new_conv1.append(iter_state[0])
-            new_conv2.append(iter_state[1])
-        height, width = refinement_sizes[lvl - 1]
-        positions = positions + out[..., :2] * jnp.array([256.0 / width, 256.0 / height], out.dtype)
-        occ = occ + out[..., 2]
-        expd = expd + out[..., 3]
-        feat = feat + out[..., 4:]
-        iterates.append(Iterate(positions, occ, expd))
-    new_state = CausalState(jnp.stack(new_conv1), jnp.stack(new_conv2)) if causal else None
-    return RefinementResult(iterates, mixer_inputs, new_state)
+    for r, (height, width) in enumerate(refinement_sizes):
+        grid = grids[r + 1]
+        step_scale = jnp.array([256.0 / width, 256.0 / height], jnp.float32)
+
+        def body(carry, _, grid=grid, step_scale=step_scale):
+            positions, occ, expd, feat = carry
+            x = mixer_input(occ, expd, feat, pips_correlations(grid, feat, positions, config.pyramid_level))
+            carry = _update(carry, pips_mixer(params["mixer"], x, causal), step_scale)
+            return carry, (Iterate(*carry[:3]), x)
+
+        # Each resolution restarts from the static query features and the initial logits;
+        # only the positions carry over.
+        carry = (positions, initial.occlusion, initial.expected_dist, _static_features(query_features[r + 1], t_len))
+        carry, (its, xin) = lax.scan(body, carry, None, length=config.num_pips_iter)
+        positions = carry[0]
+        iterates.extend(Iterate(*(a[k] for a in its)) for k in range(config.num_pips_iter))
+        mixer_inputs.append(xin)
+    return RefinementResult(iterates, jnp.concatenate(mixer_inputs), None)
+
+
+def refine_step(
+    params: dict,
+    config: TapirConfig,
+    grid: FeatureGrid,
+    query: QueryFeatureLevel,
+    initial: Iterate,
+    state: CausalState,
+) -> RefinementResult:
+    """The online refinement of one new frame at 256x256 (one resolution), causal models.
+
+    grid: the frame's grids [1, ...]; initial: its initial estimate [N, 1, ...];
+    state: the context left by the previous frame.
+    """
+    step_scale = jnp.ones((2,), jnp.float32)
+
+    def body(tracks, past):
+        positions, occ, expd, feat = tracks
+        x = mixer_input(occ, expd, feat, pips_correlations(grid, feat, positions, config.pyramid_level))
+        out, h, z = pips_mixer_step(params["mixer"], x, past)
+        tracks = _update(tracks, out, step_scale)
+        return tracks, (Iterate(*tracks[:3]), x, h, z)
+
+    tracks = (initial.positions, initial.occlusion, initial.expected_dist, _static_features(query, 1))
+    _, (its, xin, h, z) = lax.scan(body, tracks, tuple(state))
+    # Shift by one frame: the old t-1 buffers become t-2 untouched.
+    new_state = CausalState(state.conv1_t1, h, state.conv2_t1, z)
+    iterates = [initial, *(Iterate(*(a[k] for a in its)) for k in range(config.num_pips_iter))]
+    return RefinementResult(iterates, xin, new_state)
+
+
+def causal_state_to_reference(state: CausalState, batch_index: bool = True) -> list[dict[str, np.ndarray]]:
+    """The reference's layout: a list of I dicts `tapir/~/pips_mlp_mixer/<blk>_causal_{1,2}`.
+
+    Each value is (1, N, 2, C) (B = 1), time oldest first, conv2 channels in the checkpoint's
+    order.
+    """
+    conv1 = np.stack([np.asarray(state.conv1_t2), np.asarray(state.conv1_t1)], axis=3)
+    conv2 = ungroup(np.stack([np.asarray(state.conv2_t2), np.asarray(state.conv2_t1)], axis=3))
+    out = []
+    for i in range(conv1.shape[0]):
+        d = {}
+        for b in range(NUM_MIXER_BLOCKS):
+            key = f"tapir/~/pips_mlp_mixer/{mixer_block_name(b)}"
+            d[key + "_causal_1"] = conv1[i, b][None] if batch_index else conv1[i, b]
+            d[key + "_causal_2"] = conv2[i, b][None] if batch_index else conv2[i, b]
+        out.append(d)
+    return out
