@@ -146,6 +146,7 @@ def write_demo(path: str | Path, demo: Demo) -> Path:
             np.savez_compressed(fh, frames=demo.frames, metadata=meta)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; demos are ordinary files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

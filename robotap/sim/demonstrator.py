@@ -281,8 +281,7 @@ def run_episode(physics: Physics, task: Task, seed: int, *, render: bool = False
         physics.step(physics.substeps)
         task.observe(physics)
     physics.set_ee_velocity(np.zeros(4))
-    physics.step(physics.substeps)
-    if record:
+    if record:  # the state the last action led to, one control period after it
         steps.append(record_step(physics, np.zeros(4), render))
     return EpisodeResult(task.name, seed, steps, task.success(physics), task.score(physics))
 

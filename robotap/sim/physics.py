@@ -126,7 +126,10 @@ class Physics:
     # --- time -------------------------------------------------------------------------------
     @property
     def time_ns(self) -> int:
-        return round(self.data.time * 1e9)
+        """Physics time in ns, an exact multiple of the timestep (no float drift: 10 Hz
+        records are exactly 100 ms apart)."""
+        dt_ns = round(self.model.opt.timestep * 1e9)
+        return round(self.data.time * 1e9 / dt_ns) * dt_ns
 
     def step(self, n: int = 1) -> None:
         """Advance `n` physics steps, moving the setpoint and the gripper each step."""
