@@ -8,11 +8,14 @@ from typing import Annotated, Literal
 import msgspec
 
 from robotap.actors.devices import CameraActorConfig, ForceTorqueActorConfig, GripperActorConfig
+from robotap.actors.sequencer import SequencerConfig
 from robotap.actors.supervisor import RestartPolicy
 from robotap.algorithms.arm_watchdog import WatchdogConfig
-from robotap.algorithms.limits import ControlLimits
+from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.bus.config import BusConfig
+from robotap.rerun_view import RerunConfig
 from robotap.sim.config import SimConfig
+from robotap.tracking.factory import TrackerSection
 
 Seconds = Annotated[float, msgspec.Meta(gt=0)]
 
@@ -45,11 +48,17 @@ class DevicesSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class ArmSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """The `[arm]` table: the watchdog and the limits every command passes through."""
+    """The `[arm]` table: the watchdog every command passes through (the velocity limits are
+    `[control.limits]`, one set for the stage machine and the arm)."""
 
     dof: Literal[4, 6] = 4
     watchdog: WatchdogConfig = WatchdogConfig()
-    limits: ControlLimits = ControlLimits()
+
+
+class PlanSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """The `[plan]` table: the motion plan the sequencer, tracker and servo run."""
+
+    path: str = ""
 
 
 class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -62,3 +71,8 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     gripper: GripperActorConfig = GripperActorConfig()
     ft: ForceTorqueActorConfig = ForceTorqueActorConfig()
     arm: ArmSection = ArmSection()
+    plan: PlanSection = PlanSection()
+    tracker: TrackerSection = TrackerSection()
+    control: StageMachineParams = StageMachineParams()
+    sequencer: SequencerConfig = SequencerConfig()
+    monitor: RerunConfig = RerunConfig()

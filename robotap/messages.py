@@ -25,6 +25,10 @@ class Message(msgspec.Struct, frozen=True, kw_only=True):
     stamp_ns: int
     frame_seq: int = -1
     source: str = ""
+    # Wall-clock monotonic ns at which the camera frame this message derives from was read.
+    # Equal in spirit to capture_ns on a robot; in simulation stamps are simulated time, and
+    # this is what end-to-end latency is measured with.
+    wall_ns: int = -1
 
 
 ImageEncoding = Literal["rgb8", "bgr8", "mono8"]
@@ -70,6 +74,8 @@ class PointTracks(Message, frozen=True, kw_only=True):
 
     capture_ns: int
     stage: int = -1
+    # Wall-clock ns the tracker spent on this frame (so latency can exclude it).
+    compute_ns: int = 0
     points: NDArray
     visibility: NDArray
     point_ids: NDArray
@@ -87,15 +93,21 @@ class PointTracks(Message, frozen=True, kw_only=True):
     @staticmethod
     def build(points: np.ndarray, visibility: np.ndarray, point_ids: np.ndarray, *,
               stamp_ns: int, frame_seq: int, capture_ns: int, stage: int = -1,
-              source: str = "") -> PointTracks:
+              source: str = "", compute_ns: int = 0) -> PointTracks:
         return PointTracks(stamp_ns=stamp_ns, frame_seq=frame_seq, capture_ns=capture_ns,
-                           source=source, stage=stage,
+                           source=source, stage=stage, compute_ns=compute_ns,
                            points=pack(np.asarray(points, np.float32)),
                            visibility=pack(np.asarray(visibility, np.float32)),
                            point_ids=pack(np.asarray(point_ids, np.int32)))
 
 
-ServoPhase = Literal["follow", "final"]
+class QuerySelection(Message, frozen=True, kw_only=True):
+    """Which plan stage's query set the tracker should run (-1: none)."""
+
+    stage: int
+
+
+ServoPhase = Literal["select", "follow", "final"]
 
 
 class ServoTarget(Message, frozen=True, kw_only=True):
@@ -121,6 +133,8 @@ class VelocityCommand(Message, frozen=True, kw_only=True):
     twist: Annotated[list[float], msgspec.Meta(min_length=4, max_length=6)]
     frame: Frame = "camera"
     capture_ns: int = -1
+    # Tracker compute (wall ns) inside the latency of this command, so it can be excluded.
+    compute_ns: int = 0
     # Why the twist is what it is ("servo", "no_points", "clamped", "watchdog: tracks stale"...).
     reason: str = ""
 

@@ -39,6 +39,7 @@ class Topic(Generic[T]):
 CAMERA_FRAME = Topic("camera/frame", m.CameraFrame)
 TRACKS = Topic("tracker/tracks", m.PointTracks)
 SERVO_TARGET = Topic("sequencer/target", m.ServoTarget)
+TRACKER_QUERY = Topic("sequencer/query", m.QuerySelection)
 STAGE_STATUS = Topic("sequencer/status", m.StageStatus, "queue", 64)
 SERVO_COMMAND = Topic("servo/command", m.VelocityCommand)
 FORCE_PHASE = Topic("sequencer/force_phase", m.ForcePhase)
@@ -54,7 +55,7 @@ PROTECTIVE_STOP = Topic("safety/stop", m.ProtectiveStop, "queue", 16)
 EVENTS = Topic("run/events", m.RunEvent, "queue", 64)
 
 ALL: tuple[Topic, ...] = (
-    CAMERA_FRAME, TRACKS, SERVO_TARGET, STAGE_STATUS, SERVO_COMMAND, FORCE_PHASE,
+    CAMERA_FRAME, TRACKS, SERVO_TARGET, TRACKER_QUERY, STAGE_STATUS, SERVO_COMMAND, FORCE_PHASE,
     MOTION_COMMAND, FORCE_COMMAND,
     ARM_COMMAND, GRIPPER_COMMAND, GRIPPER_STATE, WRENCH, HEARTBEAT, PROTECTIVE_STOP, EVENTS,
 )

@@ -10,13 +10,14 @@ fresh commands flow again. A protective stop latches until an explicit release.
 
 from __future__ import annotations
 
-import asyncio
+import collections
+import time
 
 import numpy as np
 
 from robotap import messages as m
 from robotap import topics
-from robotap.actors.base import Actor, ActorContext
+from robotap.actors.base import Actor, ActorContext, Select
 from robotap.algorithms.arm_watchdog import (
     ForceOverride,
     Twist,
@@ -44,32 +45,29 @@ class ArmActor(Actor):
         self.last_decision: WatchdogDecision | None = None
         self.sent = 0
         self.stops_sent = 0
+        self.latencies_ns: collections.deque[int] = collections.deque(maxlen=100_000)
 
     async def run(self) -> None:
-        servo_sub = self.subscribe(topics.SERVO_COMMAND)
+        sel = Select(self.clock, servo=self.subscribe(topics.SERVO_COMMAND),
+                     stop=self.subscribe(topics.PROTECTIVE_STOP))
         force_sub = self.subscribe(topics.FORCE_COMMAND)
         beat_sub = self.subscribe(topics.HEARTBEAT)
-        stop_sub = self.subscribe(topics.PROTECTIVE_STOP)
         period_ns = int(self.cfg.period_s * 1e9)
         heartbeats: dict[str, int] = {}
         servo: Twist | None = None
-        waiters: dict[str, asyncio.Task] = {}
         deadline = self.now_ns() + period_ns
         try:
             while True:
-                if "servo" not in waiters:
-                    waiters["servo"] = asyncio.create_task(servo_sub.recv())
-                if "stop" not in waiters:
-                    waiters["stop"] = asyncio.create_task(stop_sub.recv())
-                sleeper = asyncio.create_task(self.clock.sleep_until(deadline))
-                done, _ = await asyncio.wait({*waiters.values(), sleeper},
-                                             return_when=asyncio.FIRST_COMPLETED)
-                sleeper.cancel()
-                if waiters["stop"] in done:
-                    self._on_stop_message(waiters.pop("stop").result())
-                if waiters["servo"] in done:
-                    cmd: m.VelocityCommand = waiters.pop("servo").result()
-                    servo = Twist(np.asarray(cmd.twist), cmd.stamp_ns, cmd.capture_ns)
+                got = await sel.wait(deadline)
+                if "stop" in got:
+                    self._on_stop_message(got["stop"])
+                if "servo" in got:
+                    cmd: m.VelocityCommand = got["servo"]
+                    servo = Twist(np.asarray(cmd.twist), cmd.stamp_ns, cmd.capture_ns,
+                                  cmd.wall_ns, cmd.compute_ns)
+                    fresh_servo = True
+                else:
+                    fresh_servo = False
                 while (beat := beat_sub.poll()) is not None:
                     heartbeats[beat.actor] = beat.stamp_ns
                 force_msg = force_sub.latest()
@@ -78,11 +76,10 @@ class ArmActor(Actor):
                 now = self.now_ns()
                 decision = arm_command(now, servo, force, heartbeats, self.stop_reason,
                                        self.previous, self.cfg, self.limits, self.dof)
-                await self._send(decision, servo, now)
+                await self._send(decision, servo if fresh_servo else None, now)
                 deadline = now + period_ns
         finally:
-            for task in waiters.values():
-                task.cancel()
+            sel.close()
 
     def _on_stop_message(self, msg: m.ProtectiveStop) -> None:
         if msg.engaged:
@@ -105,9 +102,15 @@ class ArmActor(Actor):
         self.previous = decision.velocity
         self.last_decision = decision
         self.sent += 1
+        derived = servo is not None and decision.moving
+        if derived and servo.wall_ns >= 0:
+            # Frame read -> command sent, wall clock, tracker compute excluded.
+            self.latencies_ns.append(time.monotonic_ns() - servo.wall_ns - servo.compute_ns)
         self.publish(topics.ARM_COMMAND, m.VelocityCommand(
             stamp_ns=now, source=self.name, twist=[float(x) for x in decision.velocity],
-            frame="camera", capture_ns=servo.capture_ns if servo and decision.moving else -1,
+            frame="camera", capture_ns=servo.capture_ns if derived else -1,
+            wall_ns=servo.wall_ns if derived else -1,
+            compute_ns=servo.compute_ns if derived else 0,
             reason=decision.reason if decision.reason else "servo"))
 
     async def on_stop(self) -> None:

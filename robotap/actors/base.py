@@ -7,6 +7,7 @@ class header is the actor's line in the dataflow diagram.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
@@ -107,6 +108,46 @@ class Actor:
     def heartbeat(self, seq: int, state: m.ActorState, period_ns: int) -> m.Heartbeat:
         return m.Heartbeat(stamp_ns=self.now_ns(), source=self.name, actor=self.name, seq=seq,
                            state=state, period_ns=period_ns)
+
+
+class Select:
+    """Wait on several subscriptions and a deadline at once.
+
+    `await sel.wait(deadline_ns)` returns {name: message} for the inboxes that delivered (empty
+    when the deadline passed first). Pending receives carry over to the next call, so nothing
+    is lost between calls. `close()` cancels them.
+    """
+
+    def __init__(self, clock: Clock, **subs: Subscription[Any]) -> None:
+        self.clock = clock
+        self.subs = subs
+        self._pending: dict[str, asyncio.Task[Any]] = {}
+
+    async def wait(self, deadline_ns: int | None = None) -> dict[str, Any]:
+        for name, sub in self.subs.items():
+            if name not in self._pending:
+                self._pending[name] = asyncio.create_task(sub.recv())
+        waiters: set[asyncio.Task[Any]] = set(self._pending.values())
+        sleeper = None
+        if deadline_ns is not None:
+            sleeper = asyncio.create_task(self.clock.sleep_until(deadline_ns))
+            waiters.add(sleeper)
+        try:
+            done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            if sleeper is not None:
+                sleeper.cancel()
+        got = {}
+        for name, task in list(self._pending.items()):
+            if task in done:
+                del self._pending[name]
+                got[name] = task.result()
+        return got
+
+    def close(self) -> None:
+        for task in self._pending.values():
+            task.cancel()
+        self._pending.clear()
 
 
 # Every actor may report health and raise a protective stop.

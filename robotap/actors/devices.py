@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Annotated
 
 import msgspec
@@ -43,9 +44,9 @@ class CameraActor(Actor):
                 self.dropped += 1
                 continue
             self._last_capture = frame.t_ns
-            self.publish(topics.CAMERA_FRAME, m.CameraFrame.from_image(
-                frame.image, frame_seq=self.seq, capture_ns=frame.t_ns,
-                stamp_ns=self.now_ns(), source=self.name))
+            msg = m.CameraFrame.from_image(frame.image, frame_seq=self.seq, capture_ns=frame.t_ns,
+                                           stamp_ns=self.now_ns(), source=self.name)
+            self.publish(topics.CAMERA_FRAME, msgspec.structs.replace(msg, wall_ns=time.monotonic_ns()))
             self.seq += 1
 
     def stats(self) -> dict[str, int]:

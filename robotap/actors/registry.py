@@ -1,68 +1,114 @@
-"""Actor names -> how to build them from the runtime config and the devices.
+"""Actor names -> how to build them from the runtime config and this process's resources.
 
-The registry is the one place that knows which driver each actor owns; actors themselves
-receive drivers and config structs, never the whole config.
+The registry is the one place that knows which driver, plan or tracker each actor gets;
+actors receive those and their own config structs, never the whole config.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from robotap.actors.arm import ArmActor
 from robotap.actors.base import Actor, ActorContext
 from robotap.actors.devices import CameraActor, ForceTorqueActor, GripperActor
+from robotap.actors.force import ForceActor
+from robotap.actors.monitor import MonitorActor
+from robotap.actors.sequencer import SequencerActor
+from robotap.actors.servo import ServoActor
+from robotap.actors.tracker import TrackerActor
 from robotap.config import RuntimeConfig
+from robotap.motion_plan import MotionPlan, ServoStage, load_plan
 
 
 @dataclass
-class Devices:
-    """Drivers of this process, opened once and shared by the actors that own them."""
+class Resources:
+    """What the actors of this process share: drivers (opened once), the plan, the tracker."""
 
     camera: Any = None
     arm: Any = None
     gripper: Any = None
     force_torque: Any = None
     world: Any = None  # the SimWorld when devices.backend == "sim"
-    extra: dict[str, Any] = field(default_factory=dict)
+    plan: MotionPlan | None = None
+    tracker: Any = None
+    run_dir: Path = Path("runs/latest")
 
 
-Builder = Callable[[str, ActorContext, RuntimeConfig, Devices], Actor]
+Builder = Callable[[str, ActorContext, RuntimeConfig, Resources], Actor]
 
 
-def _require(devices: Devices, what: str, actor: str) -> Any:
-    driver = getattr(devices, what)
-    if driver is None:
-        raise ValueError(f"actor {actor} needs a {what} driver, and devices.backend provides none")
-    return driver
+def _need(res: Resources, what: str, actor: str) -> Any:
+    value = getattr(res, what)
+    if value is None:
+        hint = {"plan": "set plan.path", "tracker": "set [tracker]"}.get(
+            what, "devices.backend provides none")
+        raise ValueError(f"actor {actor} needs a {what} ({hint})")
+    return value
+
+
+def _image_size(plan: MotionPlan) -> tuple[int, int]:
+    for stage in plan.stages:
+        seg = getattr(stage, "segment", None)
+        if seg is not None:
+            return seg.image_size
+    raise ValueError("the plan has no servo or force stage")
 
 
 ACTORS: dict[str, Builder] = {
-    "camera": lambda n, ctx, cfg, dev: CameraActor(n, ctx, _require(dev, "camera", n), cfg.camera),
-    "gripper": lambda n, ctx, cfg, dev: GripperActor(n, ctx, _require(dev, "gripper", n), cfg.gripper),
-    "ft": lambda n, ctx, cfg, dev: ForceTorqueActor(n, ctx, _require(dev, "force_torque", n), cfg.ft),
-    "arm": lambda n, ctx, cfg, dev: ArmActor(n, ctx, _require(dev, "arm", n), cfg.arm.watchdog,
-                                             cfg.arm.limits, cfg.arm.dof),
+    "camera": lambda n, ctx, cfg, r: CameraActor(n, ctx, _need(r, "camera", n), cfg.camera),
+    "gripper": lambda n, ctx, cfg, r: GripperActor(n, ctx, _need(r, "gripper", n), cfg.gripper),
+    "ft": lambda n, ctx, cfg, r: ForceTorqueActor(n, ctx, _need(r, "force_torque", n), cfg.ft),
+    "arm": lambda n, ctx, cfg, r: ArmActor(n, ctx, _need(r, "arm", n), cfg.arm.watchdog,
+                                           cfg.control.limits, cfg.arm.dof),
+    "tracker": lambda n, ctx, cfg, r: TrackerActor(
+        n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.world is None),
+    "sequencer": lambda n, ctx, cfg, r: SequencerActor(
+        n, ctx, _need(r, "plan", n), cfg.control, cfg.sequencer),
+    "servo": lambda n, ctx, cfg, r: ServoActor(
+        n, ctx, cfg.control.servo, _image_size(_need(r, "plan", n))),
+    "force": lambda n, ctx, cfg, r: ForceActor(n, ctx, cfg.control.force),
+    "monitor": lambda n, ctx, cfg, r: MonitorActor(n, ctx, cfg.monitor, r.run_dir),
 }
 
+HARDWARE = {"camera", "arm", "gripper", "ft"}
+NEEDS_PLAN = {"tracker", "sequencer", "servo"}
 
-def build_actor(name: str, ctx: ActorContext, cfg: RuntimeConfig, devices: Devices) -> Actor:
+
+def build_actor(name: str, ctx: ActorContext, cfg: RuntimeConfig, res: Resources) -> Actor:
     if name not in ACTORS:
         raise ValueError(f"unknown actor {name!r} (known: {', '.join(sorted(ACTORS))})")
-    return ACTORS[name](name, ctx, cfg, devices)
+    return ACTORS[name](name, ctx, cfg, res)
 
 
-def open_devices(cfg: RuntimeConfig, actor_names: list[str]) -> Devices:
-    """Open the drivers the chosen actors need (nothing else: a tracker-only process on a GPU
-    host opens no robot hardware)."""
-    needs_hardware = {"camera", "arm", "gripper", "ft"} & set(actor_names)
-    if not needs_hardware:
-        return Devices()
-    if cfg.devices.backend == "sim":
-        from robotap.drivers.sim.devices import SimWorld
+def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
+                   world: Any = None, plan: MotionPlan | None = None) -> Resources:
+    """Open what the chosen actors need and nothing else: a tracker-only process on a GPU
+    host opens no robot hardware, an arm-only process loads no plan."""
+    from robotap.tracking.factory import make_tracker
 
-        world = SimWorld.create(cfg.sim)
-        return Devices(camera=world.camera, arm=world.arm, gripper=world.gripper,
-                       force_torque=world.force_torque, world=world)
-    raise ValueError(f"devices.backend {cfg.devices.backend!r} is not available")
+    names = set(actor_names)
+    res = Resources(run_dir=run_dir)
+    if names & HARDWARE or (cfg.tracker.backend == "oracle" and "tracker" in names):
+        if cfg.devices.backend != "sim":
+            raise ValueError(f"devices.backend {cfg.devices.backend!r} is not available")
+        if world is None:
+            from robotap.drivers.sim.devices import SimWorld
+
+            world = SimWorld.create(cfg.sim)
+        res.world = world
+        res.camera, res.arm = world.camera, world.arm
+        res.gripper, res.force_torque = world.gripper, world.force_torque
+    if names & NEEDS_PLAN:
+        if plan is None:
+            if not cfg.plan.path:
+                raise ValueError(f"actors {sorted(names & NEEDS_PLAN)} need plan.path")
+            plan = load_plan(cfg.plan.path)
+        res.plan = plan
+        if not any(isinstance(s, ServoStage) for s in plan.stages):
+            pass  # a plan of gripper/motion stages only is valid; the tracker just idles
+    if "tracker" in names:
+        res.tracker = make_tracker(cfg.tracker, res.world)
+    return res

@@ -34,11 +34,15 @@ class WatchdogConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class Twist(NamedTuple):
-    """A command as the watchdog sees it: values [dof], stamp ns, capture ns of its frame."""
+    """A command as the watchdog sees it: values [dof], stamp ns, capture ns of its frame;
+    wall_ns / compute_ns: wall-clock read time of that frame and the tracker compute inside
+    the latency (for measurement only)."""
 
     values: np.ndarray
     stamp_ns: int
     capture_ns: int
+    wall_ns: int = -1
+    compute_ns: int = 0
 
 
 class ForceOverride(NamedTuple):

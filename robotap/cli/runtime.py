@@ -24,9 +24,10 @@ import logging
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from robotap.actors.base import Actor, ActorContext
-from robotap.actors.registry import ACTORS, Devices, build_actor, open_devices
+from robotap.actors.registry import ACTORS, Resources, build_actor, open_resources
 from robotap.actors.supervisor import Supervisor
 from robotap.bus import FakeBus, ZenohBus
 from robotap.bus.base import Bus
@@ -117,12 +118,12 @@ class StartupError(RuntimeError):
     """The run could not start: a bus, driver or model failed to open."""
 
 
-async def run(cfg: RuntimeConfig, actor_names: list[str], devices: Devices | None = None,
+async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources | None = None,
               clock: Clock | None = None) -> RunReport:
     try:
-        devices = devices or open_devices(cfg, actor_names)
+        devices = resources or open_resources(cfg, actor_names, Path(cfg.runtime.runs_dir) / "latest")
     except (ValueError, RuntimeError, OSError) as exc:
-        raise StartupError(f"devices: {exc}") from exc
+        raise StartupError(str(exc)) from exc
     # In simulation time is the physics time: the world's clock paces every actor.
     sim_clock = devices.world.clock if devices.world is not None else None
     clock = clock or sim_clock or MonotonicClock()

@@ -28,11 +28,11 @@ def test_demo_config_runs_the_sim_actors_and_prints_a_summary():
 
 def test_bad_config_exits_2_with_one_line_per_problem(tmp_path):
     bad = tmp_path / "bad.toml"
-    bad.write_text("[runtime]\nactors = ['camera', 'teleporter']\n[arm.limits]\nmax_linear_speed = -1\n")
+    bad.write_text("[runtime]\nactors = ['camera', 'teleporter']\n[control.limits]\nmax_linear_speed = -1\n")
     p = runtime("--config", str(bad))
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
-    assert any("$.arm.limits.max_linear_speed: Expected `float` > 0.0" in ln for ln in lines)
+    assert any("$.control.limits.max_linear_speed: Expected `float` > 0.0" in ln for ln in lines)
     p = runtime("--config", str(tmp_path / "missing.toml"))
     assert p.returncode == 2 and "config file not found" in p.stderr
 

@@ -1,0 +1,132 @@
+"""The sequencer actor: runs the motion plan's stage machine over tracks, gripper state and
+force, and publishes what the stage wants: the servo target and the tracker's query set
+(servo and force stages), gripper commands, the force phase, and open-loop motion commands
+(constant-motion stages, holding still while the gripper moves), plus the stage status.
+
+It steps on every tracks message and, when tracks stop coming, on its own `period_s` tick, so
+stage timeouts fire even if the tracker is dead. When the plan ends it publishes the outcome
+(`StageStatus.outcome` succeeded/failed with the reason) and returns.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+import numpy as np
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import Actor, ActorContext, Select
+from robotap.algorithms.stage_machine import (
+    Observation,
+    StageMachine,
+    StageMachineParams,
+    StepOutputs,
+)
+from robotap.arrays import pack
+from robotap.motion_plan import ForceStage, MotionPlan
+
+
+class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    period_s: Annotated[float, msgspec.Meta(gt=0)] = 0.1
+
+
+class SequencerActor(Actor):
+    inputs = (topics.TRACKS, topics.GRIPPER_STATE, topics.WRENCH)
+    outputs = (topics.SERVO_TARGET, topics.TRACKER_QUERY, topics.STAGE_STATUS,
+               topics.GRIPPER_COMMAND, topics.FORCE_PHASE, topics.MOTION_COMMAND)
+
+    def __init__(self, name: str, ctx: ActorContext, plan: MotionPlan,
+                 params: StageMachineParams, cfg: SequencerConfig) -> None:
+        super().__init__(name, ctx)
+        self.plan = plan
+        self.machine = StageMachine(plan, params)
+        self.cfg = cfg
+        self.state = self.machine.initial_state()
+        self.outcome = "running"
+        self.reason = ""
+        self.failed = False
+        self._last_gripper_cmd: tuple[int, str] | None = None
+        self._last_status: tuple | None = None
+
+    async def run(self) -> None:
+        gripper = self.subscribe(topics.GRIPPER_STATE)
+        wrench = self.subscribe(topics.WRENCH)
+        sel = Select(self.clock, tracks=self.subscribe(topics.TRACKS))
+        period_ns = int(self.cfg.period_s * 1e9)
+        self.publish(topics.TRACKER_QUERY, m.QuerySelection(
+            stamp_ns=self.now_ns(), source=self.name, stage=self._query(self.machine.query_stage(0))))
+        try:
+            while self.outcome == "running":
+                got = await sel.wait(self.now_ns() + period_ns)
+                # A tick without new tracks passes none: stepping on the same tracks twice
+                # would count as progress along the demo.
+                obs = self._observe(got.get("tracks"), gripper.latest(), wrench.latest())
+                self.state, out = self.machine.step(self.state, obs)
+                self._publish(out, got.get("tracks"))
+        finally:
+            sel.close()
+
+    @staticmethod
+    def _query(stage: int | None) -> int:
+        return -1 if stage is None else stage
+
+    def _observe(self, tracks: m.PointTracks | None, grip: m.GripperState | None,
+                 wrench: m.Wrench | None) -> Observation:
+        kw = {}
+        if tracks is not None:
+            points, vis, _ = tracks.arrays()
+            kw.update(points=points, visibility=vis, tracks_time_s=tracks.capture_ns / 1e9,
+                      tracks_stage=tracks.stage)
+        if grip is not None:
+            kw.update(gripper_width_m=grip.width_m, gripper_moving=grip.moving)
+        if wrench is not None:
+            kw.update(force_z_n=float(wrench.force[2]))
+        return Observation(time_s=self.now_ns() / 1e9, **kw)
+
+    def _publish(self, out: StepOutputs, tracks: m.PointTracks | None) -> None:
+        now = self.now_ns()
+        seq = tracks.frame_seq if tracks is not None else -1
+        self.publish(topics.TRACKER_QUERY, m.QuerySelection(
+            stamp_ns=now, source=self.name, stage=self._query(out.query_stage)))
+        st = out.status
+        stage = self.plan.stages[st.index] if 0 <= st.index < len(self.plan.stages) else None
+        if out.servo_target is not None:
+            t = out.servo_target
+            goal = np.asarray(t.goal_points, np.float32)
+            weight = np.asarray(t.goal_visibility, np.float32)
+            unseen = ~np.isfinite(goal).all(axis=1)
+            goal = np.where(unseen[:, None], 0.0, goal).astype(np.float32)
+            weight = np.where(unseen, 0.0, weight).astype(np.float32)
+            ids = stage.segment.arrays().point_ids if stage is not None else np.arange(len(goal))
+            self.publish(topics.SERVO_TARGET, m.ServoTarget(
+                stamp_ns=now, frame_seq=seq, source=self.name, stage=t.stage_index,
+                phase=t.phase if t.phase in ("select", "follow", "final") else "follow",
+                demo=t.demo_index, demo_frame=t.frame_index, goal=pack(goal),
+                weight=pack(weight), point_ids=pack(np.asarray(ids, np.int32))))
+        elif out.velocity is not None and out.velocity_frame == "camera":
+            self.publish(topics.MOTION_COMMAND, m.VelocityCommand(
+                stamp_ns=now, frame_seq=seq, source=self.name, twist=list(out.velocity),
+                frame="camera", reason=f"plan: {st.kind} {st.name}"))
+        if out.gripper is not None and self._last_gripper_cmd != (st.index, out.gripper.action):
+            self._last_gripper_cmd = (st.index, out.gripper.action)
+            self.publish(topics.GRIPPER_COMMAND, m.GripperCommand(
+                stamp_ns=now, source=self.name, action="width", width_m=out.gripper.width_m,
+                stage=st.index))
+        force_stage = isinstance(stage, ForceStage) and out.outcome == "running"
+        self.publish(topics.FORCE_PHASE, m.ForcePhase(
+            stamp_ns=now, source=self.name, active=force_stage,
+            target_n=stage.target_force_n if force_stage else 0.0, stage=st.index))
+        key = (st.index, st.phase, st.frame_index, out.outcome)
+        if key != self._last_status:  # status is an event stream: publish changes only
+            self._last_status = key
+            self.publish(topics.STAGE_STATUS, m.StageStatus(
+                stamp_ns=now, frame_seq=seq, source=self.name, stage=st.index, name=st.name,
+                kind=st.kind, phase=st.phase, demo=st.demo_index, demo_frame=st.frame_index,
+                error_px=st.error_px, threshold_px=st.threshold_px, outcome=out.outcome,
+                reason=out.reason))
+        if out.outcome != "running":
+            self.outcome, self.reason = out.outcome, out.reason
+            self.failed = out.outcome == "failed"
+            self.log.info("plan %s: %s", out.outcome, out.reason)

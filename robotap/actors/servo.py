@@ -1,0 +1,81 @@
+"""The servo actor: one visual-servo step per tracks message, towards the sequencer's target.
+
+During servo and force stages it runs `algorithms.servo.servo_velocity` on the tracks and the
+newest target of the same stage, and publishes the camera twist (the servo law's action frame
+is the negated camera twist). During the plan's open-loop stages (the sequencer's motion
+commands are newer than its targets) it relays those. Every command carries the capture time
+of the frame it derives from, so the arm can refuse commands built on stale tracks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import Actor, ActorContext, Select
+from robotap.algorithms.servo import ServoParams, servo_velocity
+from robotap.arrays import unpack
+
+
+class ServoActor(Actor):
+    inputs = (topics.TRACKS, topics.SERVO_TARGET, topics.MOTION_COMMAND)
+    outputs = (topics.SERVO_COMMAND,)
+
+    def __init__(self, name: str, ctx: ActorContext, params: ServoParams,
+                 image_size: tuple[int, int]) -> None:
+        super().__init__(name, ctx)
+        self.params = params
+        self.image_size = image_size
+        self.last_reason = ""
+        self.commands = 0
+        # (wall_ns of the frame, tracker compute ns) of the command being built.
+        self._latency_origin = (-1, 0)
+
+    async def run(self) -> None:
+        targets = self.subscribe(topics.SERVO_TARGET)
+        sel = Select(self.clock, tracks=self.subscribe(topics.TRACKS),
+                     motion=self.subscribe(topics.MOTION_COMMAND))
+        try:
+            while True:
+                got = await sel.wait()
+                target = targets.latest()
+                motion = got.get("motion")
+                if motion is not None and (target is None or motion.stamp_ns > target.stamp_ns):
+                    self._send(list(motion.twist), capture_ns=-1, frame_seq=-1,
+                               reason=motion.reason or "plan motion")
+                    self._latency_origin = (-1, 0)
+                tracks = got.get("tracks")
+                if tracks is not None and target is not None:
+                    latest_motion = sel.subs["motion"].latest()
+                    if latest_motion is None or target.stamp_ns >= latest_motion.stamp_ns:
+                        self._servo(tracks, target)
+        finally:
+            sel.close()
+
+    def _servo(self, tracks: m.PointTracks, target: m.ServoTarget) -> None:
+        dof = self.params.law.dof
+        self._latency_origin = (tracks.wall_ns, tracks.compute_ns)
+        if tracks.stage != target.stage:
+            self._send([0.0] * dof, tracks.capture_ns, tracks.frame_seq,
+                       f"tracks are of stage {tracks.stage}, target of stage {target.stage}")
+            return
+        points, vis, ids = tracks.arrays()
+        goal = unpack(target.goal, what="ServoTarget.goal")
+        weight = unpack(target.weight, what="ServoTarget.weight")
+        if goal.shape[0] != points.shape[0]:
+            self._send([0.0] * dof, tracks.capture_ns, tracks.frame_seq,
+                       f"{points.shape[0]} tracked points, {goal.shape[0]} goal points")
+            return
+        result = servo_velocity(points, vis, goal, weight, self.image_size, self.params)
+        twist = (-result.velocity).tolist()  # action frame -> camera twist
+        self._send(twist, tracks.capture_ns, tracks.frame_seq, result.reason or "servo")
+
+    def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:
+        self.last_reason = reason
+        self.commands += 1
+        wall_ns, compute_ns = self._latency_origin
+        self.publish(topics.SERVO_COMMAND, m.VelocityCommand(
+            stamp_ns=self.now_ns(), frame_seq=frame_seq, source=self.name, wall_ns=wall_ns,
+            twist=[float(x) for x in np.asarray(twist)], frame="camera", capture_ns=capture_ns,
+            compute_ns=compute_ns, reason=reason))

@@ -1,0 +1,73 @@
+"""The tracker actor: runs the plan's active query set of the current stage on the newest
+camera frame (latest-wins: never a queue of stale frames) and publishes the tracks with the
+frame's capture time and sequence number.
+
+The sequencer says which stage's query set to run (`TRACKER_QUERY`); switching sets calls
+`Tracker.set_queries`, which resets the online state of the points. In simulation the step
+runs on the loop (the simulated clock cannot move while it computes, so runs are
+deterministic); on a robot it runs in a worker thread so the loop keeps serving the arm.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import msgspec
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import Actor, ActorContext
+from robotap.motion_plan import ForceStage, MotionPlan, ServoStage, check_tracker
+from robotap.tracking.protocol import Tracker
+
+
+class TrackerActor(Actor):
+    inputs = (topics.CAMERA_FRAME, topics.TRACKER_QUERY)
+    outputs = (topics.TRACKS,)
+
+    def __init__(self, name: str, ctx: ActorContext, tracker: Tracker, plan: MotionPlan,
+                 in_thread: bool = True) -> None:
+        super().__init__(name, ctx)
+        # A plan's query features only mean something to the tracker that made them.
+        check_tracker(plan, tracker.name, tracker.fingerprint())
+        self.tracker = tracker
+        self.plan = plan
+        self.in_thread = in_thread
+        self.active_stage = -1
+        self._ids = None
+        self.frames_tracked = 0
+        self.compute_ns_total = 0
+
+    def _activate(self, stage_index: int) -> None:
+        stage = self.plan.stages[stage_index]
+        if not isinstance(stage, ServoStage | ForceStage):
+            raise ValueError(f"stage {stage_index} ({stage.name}) has no query set to track")
+        self.tracker.set_queries(stage.segment.features)
+        self._ids = stage.segment.arrays().point_ids
+        self.active_stage = stage_index
+        self.log.info("tracking %d points of stage %d (%s)", len(self._ids), stage_index, stage.name)
+
+    async def run(self) -> None:
+        frames = self.subscribe(topics.CAMERA_FRAME)
+        queries = self.subscribe(topics.TRACKER_QUERY)
+        async for frame in frames:
+            selection = queries.latest()
+            if selection is None or selection.stage < 0:
+                continue
+            if selection.stage != self.active_stage:
+                self._activate(selection.stage)
+            image = frame.image()
+            t0 = time.monotonic_ns()
+            if self.in_thread:
+                points, vis = await asyncio.to_thread(self.tracker.step, image)
+            else:
+                points, vis = self.tracker.step(image)
+            compute = time.monotonic_ns() - t0
+            self.frames_tracked += 1
+            self.compute_ns_total += compute
+            msg = m.PointTracks.build(
+                points, vis, self._ids, stamp_ns=self.now_ns(), frame_seq=frame.frame_seq,
+                capture_ns=frame.capture_ns, stage=self.active_stage, source=self.name,
+                compute_ns=compute)
+            self.publish(topics.TRACKS, msgspec.structs.replace(msg, wall_ns=frame.wall_ns))

@@ -1,0 +1,56 @@
+"""Which tracker backend a run uses (the `[tracker]` table) and how to make it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import msgspec
+
+from robotap.sim.oracle import OracleConfig
+from robotap.tracking.classical import ClassicalTrackerConfig
+from robotap.tracking.protocol import Tracker
+
+DEFAULT_CHECKPOINT_DIR = Path("~/.cache/robotap/checkpoints").expanduser()
+
+
+class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """backend: `classical` (no weights; the default), `tapir` (needs `checkpoint`), or
+    `oracle` (simulation only: ground truth through the sim, with optional noise).
+    checkpoint: path to an official TAPIR `.npy` checkpoint (relative: under
+    ~/.cache/robotap/checkpoints). variant: override the variant inferred from the file name.
+    """
+
+    backend: Literal["classical", "tapir", "oracle"] = "classical"
+    checkpoint: str = ""
+    variant: str = ""
+    classical: ClassicalTrackerConfig = ClassicalTrackerConfig()
+    oracle: OracleConfig = OracleConfig()
+
+
+def checkpoint_path(section: TrackerSection) -> Path:
+    if not section.checkpoint:
+        raise ValueError("tracker.backend = 'tapir' needs tracker.checkpoint (an official TAPIR "
+                         "checkpoint .npy; see docs/checkpoints.md for where to download it)")
+    path = Path(section.checkpoint).expanduser()
+    return path if path.is_absolute() else DEFAULT_CHECKPOINT_DIR / path
+
+
+def make_tracker(section: TrackerSection, world: Any = None) -> Tracker:
+    """A fresh tracker. `world`: the SimWorld (required by the oracle)."""
+    if section.backend == "classical":
+        from robotap.tracking.classical import ClassicalTracker
+
+        return ClassicalTracker(section.classical)
+    if section.backend == "oracle":
+        if world is None:
+            raise ValueError("tracker.backend = 'oracle' only works with devices.backend = 'sim'")
+        from robotap.sim.oracle import OracleTracker
+
+        return OracleTracker(world.physics, section.oracle)
+    path = checkpoint_path(section)
+    if not path.exists():
+        raise ValueError(f"tracker.checkpoint {path} does not exist (see docs/checkpoints.md)")
+    from robotap.tracking import tapir_backend
+
+    return tapir_backend.TapirTracker.from_checkpoint(path, variant=section.variant or None)
