@@ -71,14 +71,15 @@ class ClassicalTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=
     context_keypoints: Annotated[int, msgspec.Meta(ge=1, le=128)] = 24
     sift_max_features: Annotated[int, msgspec.Meta(ge=0)] = 2000
     detect_max_side_px: Annotated[int, msgspec.Meta(ge=64)] = 400
+    roi_side_px: Annotated[int, msgspec.Meta(ge=32)] = 192
     ratio_test: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.8
     vote_tolerance_px: Annotated[float, msgspec.Meta(gt=0.0)] = 4.0
     min_votes: Annotated[int, msgspec.Meta(ge=1)] = 2
     acquire_search_radius_px: Annotated[int, msgspec.Meta(ge=1, le=64)] = 6
     drift_correction: bool = True
     drift_correction_max_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
-    global_redetect_interval: Annotated[int, msgspec.Meta(ge=1)] = 5
-    offline_global_redetect_interval: Annotated[int, msgspec.Meta(ge=1)] = 1
+    window_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 1
+    full_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 5
 
 
 def logits_from_visibility(visibility: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -200,17 +201,17 @@ class ClassicalTracker:
         detections: dict[int, tuple[np.ndarray, ...]] = {}
 
         def detect_cached(t: int):
-            def detect(_gray_unused: np.ndarray):
+            def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):
                 if t not in detections:
                     detections[t] = self._detect(grays[t])
-                return detections[t]
+                return _keypoints_in(detections[t], roi)
             return detect
 
         for direction in (1, -1):
             order = range(num_frames) if direction == 1 else range(num_frames - 1, -1, -1)
             state = _PointSet.from_features(features, self.config, frames.shape[1:3], None)
             state.active[:] = False
-            state.redetect_interval = self.config.offline_global_redetect_interval
+            state.windowed = False
             for t in order:
                 state.detect = detect_cached(t)
                 starting = t_query == t
@@ -224,20 +225,23 @@ class ClassicalTracker:
 
     # -- Internals -----------------------------------------------------------------------------
 
-    def _detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """SIFT keypoints of `gray`: xy [M, 2] (OpenCV coords), size [M], angle [M] deg, desc [M, 128]."""
+    def _detect(self, gray: np.ndarray, roi: tuple[int, int, int, int] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """SIFT keypoints of `gray` (within roi = (x0, y0, x1, y1) if given): xy [M, 2] (OpenCV
+        coords of `gray`), size [M], angle [M] deg, desc [M, 128]."""
         # SIFT dominates the cost of a global search (~4x per doubling of width); large frames
         # are searched at reduced size, query and live frames alike, and mapped back.
         factor = min(1.0, self.config.detect_max_side_px / max(gray.shape))
-        small = gray if factor == 1.0 else cv2.resize(
-            gray, (round(gray.shape[1] * factor), round(gray.shape[0] * factor)),
+        x0, y0, x1, y1 = roi if roi is not None else (0, 0, gray.shape[1], gray.shape[0])
+        crop = gray[y0:y1, x0:x1]
+        small = crop if factor == 1.0 else cv2.resize(
+            crop, (max(1, round(crop.shape[1] * factor)), max(1, round(crop.shape[0] * factor))),
             interpolation=cv2.INTER_AREA)
         keypoints, desc = self._sift.detectAndCompute(small, None)
         if not keypoints or desc is None:
-            return (np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
-                    np.zeros(0, np.float32), np.zeros((0, 128), np.float32))
-        sx, sy = gray.shape[1] / small.shape[1], gray.shape[0] / small.shape[0]
-        xy = (np.array([kp.pt for kp in keypoints], np.float32) + 0.5) * [sx, sy] - 0.5
+            return _no_keypoints()
+        sx, sy = crop.shape[1] / small.shape[1], crop.shape[0] / small.shape[0]
+        xy = (np.array([kp.pt for kp in keypoints], np.float32) + 0.5) * [sx, sy] - 0.5 + [x0, y0]
         size = np.array([kp.size for kp in keypoints], np.float32) * sx
         angle = np.array([kp.angle for kp in keypoints], np.float32)
         return xy, size, angle, desc.astype(np.float32)
@@ -289,8 +293,12 @@ class _PointSet:
         self.reference = _patch_stack(self.reference_big, r)  # [N, 2r+1, 2r+1], for NCC
         self.active = np.ones(n, bool)
         self.prev_gray: np.ndarray | None = None
-        self.redetect_interval = config.global_redetect_interval
-        self.frames_since_global = config.global_redetect_interval  # search at once
+        self.windowed = True
+        self.frames_since_window = config.window_search_interval
+        self.full_interval = config.full_search_interval
+        self.last_searched = np.zeros(n, np.int64)
+        self.search_count = 0
+        self.frames_since_full = config.full_search_interval  # search at once
 
     @classmethod
     def from_features(cls, features: QueryFeatures, config: ClassicalTrackerConfig,
@@ -367,13 +375,59 @@ class _PointSet:
         lost = np.flatnonzero(self.active & ~self.visible & self.acquired)
         if lost.size:
             self._local_search(gray, lost)
-        lost = np.flatnonzero(self.active & ~self.visible)
-        self.frames_since_global += 1
-        if lost.size and self.detect is not None and (
-                self.frames_since_global >= self.redetect_interval):
-            self.frames_since_global = 0
-            self._global_search(gray, lost)
+        self._schedule_global_search(gray)
         self.prev_gray = gray
+
+    def _schedule_global_search(self, gray: np.ndarray) -> None:
+        """Ration the SIFT search, the one expensive step.
+
+        Lost points that were found before: every `window_search_interval` frames, one window
+        of `roi_side_px` around the guess of the one searched longest ago, serving every lost
+        point whose context lies inside (bounded cost per frame); points whose guess has left
+        the image are skipped. Points never found: the whole frame, every
+        `full_search_interval` frames, the interval doubling (up to 8x) while none of them
+        turns up (queries that are not in view). Offline (`windowed` False, keypoints cached
+        per frame) every lost point is searched in the whole frame every frame.
+        """
+        cfg = self.cfg
+        self.frames_since_window += 1
+        self.frames_since_full += 1
+        lost = self.active & ~self.visible
+        if self.detect is None or not lost.any():
+            return
+        h, w = gray.shape
+        pad = cfg.context_radius_px + cfg.local_search_radius_px + cfg.patch_radius_px
+        x, y = self.xy[:, 0], self.xy[:, 1]
+        in_view = (x > -pad / 2) & (x < w + pad / 2) & (y > -pad / 2) & (y < h + pad / 2)
+        never_found = lost & ~self.acquired
+        if never_found.any() and self.frames_since_full >= self.full_interval:
+            self.frames_since_full = 0
+            before = self.acquired.sum()
+            self._global_search(gray, np.flatnonzero(lost & (in_view | ~self.acquired)), None)
+            found_new = self.acquired.sum() > before
+            self.full_interval = (cfg.full_search_interval if found_new
+                                  else min(2 * self.full_interval, 8 * cfg.full_search_interval))
+            return
+        again = np.flatnonzero(lost & self.acquired & in_view)
+        if again.size == 0 or self.frames_since_window < cfg.window_search_interval:
+            return
+        self.frames_since_window = 0
+        if not self.windowed:
+            self._global_search(gray, again, None)
+            return
+        centre = self.xy[again[np.argmin(self.last_searched[again])]]
+        half = max(cfg.roi_side_px / 2, pad)
+        x0, y0 = int(max(0, centre[0] - half)), int(max(0, centre[1] - half))
+        x1, y1 = int(min(w, centre[0] + half + 1)), int(min(h, centre[1] + half + 1))
+        inner = cfg.context_radius_px
+        served = again[(x[again] >= x0 + inner) & (x[again] < x1 - inner)
+                       & (y[again] >= y0 + inner) & (y[again] < y1 - inner)]
+        if served.size == 0:
+            served = again[np.argmin(self.last_searched[again])][None]
+        self.search_count += 1
+        self.last_searched[served] = self.search_count
+        if x1 - x0 > 2 * cfg.patch_radius_px and y1 - y0 > 2 * cfg.patch_radius_px:
+            self._global_search(gray, served, (x0, y0, x1, y1))
 
     def _correct_drift(self, gray: np.ndarray, idx: np.ndarray) -> None:
         """Re-align points with the patch they had when acquired (frame-to-frame LK drifts)."""
@@ -407,10 +461,14 @@ class _PointSet:
                 self.xy[i] = xy + shift[0] if ok[0] else xy
                 self.visible[i] = True
 
-    def _global_search(self, gray: np.ndarray, lost: np.ndarray) -> None:
-        """Acquisition by SIFT context voting (module docstring) for the points in `lost`."""
+    def _global_search(self, gray: np.ndarray, lost: np.ndarray,
+                       roi: tuple[int, int, int, int] | None) -> None:
+        """Acquisition by SIFT context voting (module docstring) for the points in `lost`,
+        with keypoints from `roi` (x0, y0, x1, y1) or the whole frame."""
         cfg = self.cfg
-        kp_xy, kp_size, kp_angle, kp_desc = self.detect(gray)
+        if lost.size == 0:
+            return
+        kp_xy, kp_size, kp_angle, kp_desc = self.detect(gray, roi)
         if kp_xy.shape[0] < 2:
             return
         valid = self.f["context_valid"][lost]
@@ -510,6 +568,21 @@ def _normalised_tiles(tiles: np.ndarray) -> np.ndarray:
     std = tiles.std(axis=(1, 2), keepdims=True)
     out = (tiles - mean) * (40.0 / np.maximum(std, 1.0)) + 128.0
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def _no_keypoints() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    return (np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32),
+            np.zeros((0, 128), np.float32))
+
+
+def _keypoints_in(keypoints: tuple[np.ndarray, ...], roi: tuple[int, int, int, int] | None):
+    """The keypoints (xy, size, angle, desc) whose xy lies in roi (x0, y0, x1, y1); all if None."""
+    if roi is None:
+        return keypoints
+    xy = keypoints[0]
+    x0, y0, x1, y1 = roi
+    inside = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
+    return tuple(a[inside] for a in keypoints)
 
 
 def _gray(frame: np.ndarray) -> np.ndarray:
