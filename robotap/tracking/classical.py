@@ -119,7 +119,9 @@ class ClassicalTracker:
         n, k, r2 = queries.shape[0], cfg.context_keypoints, 2 * cfg.patch_radius_px
         t_index = np.round(queries[:, 0]).astype(np.int64)
         xy = queries[:, [2, 1]].astype(np.float32) - 0.5  # raster -> OpenCV pixel-centre coords
-        descriptors = np.zeros((n, k, 128), np.float32)
+        # OpenCV's SIFT values are whole numbers in 0..255: uint8 keeps them exactly at a
+        # quarter of the size (the features travel in motion plans).
+        descriptors = np.zeros((n, k, 128), np.uint8)
         offsets = np.zeros((n, k, 2), np.float32)
         sizes = np.ones((n, k), np.float32)
         angles = np.zeros((n, k), np.float32)
@@ -136,7 +138,7 @@ class ClassicalTracker:
                 near = np.flatnonzero(dist <= cfg.context_radius_px)
                 near = near[np.argsort(dist[near])][:k]
                 m = near.shape[0]
-                descriptors[i, :m] = kp_desc[near]
+                descriptors[i, :m] = np.clip(np.round(kp_desc[near]), 0, 255)
                 offsets[i, :m] = xy[i] - kp_xy[near]
                 sizes[i, :m] = kp_size[near]
                 angles[i, :m] = kp_angle[near]
@@ -257,17 +259,19 @@ class ClassicalTracker:
         r2 = 2 * self.config.patch_radius_px
         k = self.config.context_keypoints
         n = features.count
-        shapes = {
-            "query_xy": (n, 2), "frame_hw": (n, 2), "context_descriptors": (n, k, 128),
-            "context_offsets": (n, k, 2), "context_sizes": (n, k), "context_angles": (n, k),
-            "context_valid": (n, k), "patches": (n, 2 * r2 + 1, 2 * r2 + 1),
+        expected = {
+            "query_xy": ((n, 2), "float32"), "frame_hw": ((n, 2), "float32"),
+            "context_descriptors": ((n, k, 128), "uint8"),
+            "context_offsets": ((n, k, 2), "float32"), "context_sizes": ((n, k), "float32"),
+            "context_angles": ((n, k), "float32"), "context_valid": ((n, k), "bool"),
+            "patches": ((n, 2 * r2 + 1, 2 * r2 + 1), "float32"),
         }
-        for name, shape in shapes.items():
+        for name, (shape, dtype) in expected.items():
             if name not in features.arrays:
                 raise ValueError(f"query features: missing array {name!r}")
             a = unpack(features.arrays[name], what=f"query features.{name}")
-            if a.shape != shape:
-                raise ValueError(f"query features.{name}: shape {a.shape}, expected {shape}")
+            if a.shape != shape or a.dtype != dtype:
+                raise ValueError(f"query features.{name}: {a.dtype} {a.shape}, expected {dtype} {shape}")
         return features
 
 
@@ -475,7 +479,7 @@ class _PointSet:
         point_of, slot_of = np.nonzero(valid)
         if point_of.size == 0:
             return
-        query_desc = self.f["context_descriptors"][lost][point_of, slot_of]
+        query_desc = self.f["context_descriptors"][lost][point_of, slot_of].astype(np.float32)
         matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(query_desc, kp_desc, k=2)
         rows, cols = [], []
         for row, pair in enumerate(matches):

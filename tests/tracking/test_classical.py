@@ -149,3 +149,25 @@ def test_set_queries_resets_state(plane_video):
     # Back on the query frame after a reset: found again exactly where the queries are.
     assert np.all(visibility > 0.5)
     np.testing.assert_allclose(points, q[:, [2, 1]], atol=0.3)
+
+
+def test_features_survive_a_msgpack_round_trip(plane_video):
+    # Query features are stored in motion plans; decoded ones must track the same.
+    import msgspec
+
+    v = plane_video
+    q = _first_visible_queries(v)[:6]
+    q[:, 0] = 0
+    tracker = ClassicalTracker()
+    features = tracker.query_features(v.frames, q)
+    blob = msgspec.msgpack.encode(features)
+    decoded = msgspec.msgpack.decode(blob, type=QueryFeatures)
+    # uint8 descriptors (18 KB) + float32 patches (26 KB) + small arrays; float descriptors: 100 KB.
+    assert len(blob) < 60_000
+    results = []
+    for f in (features, decoded):
+        tracker.set_queries(f)
+        results.append([tracker.step(frame) for frame in v.frames[:4]])
+    for (pa, va), (pb, vb) in zip(*results, strict=True):
+        np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(va, vb)
