@@ -1,0 +1,198 @@
+import numpy as np
+import pytest
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import ActorContext
+from robotap.actors.devices import CameraActor, CameraActorConfig, GripperActor, GripperActorConfig
+from robotap.actors.force import ForceActor
+from robotap.actors.sequencer import SequencerActor, SequencerConfig
+from robotap.actors.servo import ServoActor
+from robotap.actors.tracker import TrackerActor
+from robotap.algorithms.force_control import ForceParams
+from robotap.algorithms.servo import ServoParams
+from robotap.algorithms.stage_machine import StageMachineParams
+from robotap.arrays import pack, unpack
+from robotap.bus import FakeBus
+from robotap.clock import FakeClock
+from robotap.motion_plan import TrackerMismatchError
+
+from .helpers import MS, FakeCamera, FakeGripper, ScriptedTracker, grid, plan, start, stop
+
+
+def frame(seq: int, t_ns: int) -> m.CameraFrame:
+    img = np.zeros((120, 160, 3), np.uint8)
+    return m.CameraFrame.from_image(img, frame_seq=seq, capture_ns=t_ns, stamp_ns=t_ns)
+
+
+async def test_camera_publishes_at_fps_and_counts_repeated_frames():
+    bus, clock = FakeBus(), FakeClock()
+    cam = FakeCamera(clock)
+    actor = CameraActor("camera", ActorContext(bus, clock), cam, CameraActorConfig(fps=10))
+    task = await start(actor)
+    for _ in range(10):
+        await clock.advance(100 * MS)
+    await stop(task)
+    frames = bus.sent(topics.CAMERA_FRAME)
+    assert [f.frame_seq for f in frames] == list(range(10))
+    assert [f.capture_ns for f in frames] == [k * 100 * MS for k in range(1, 11)]
+    assert frames[0].image().shape == (120, 160, 3) and frames[0].wall_ns > 0
+
+
+async def test_tracker_runs_the_selected_stage_on_the_newest_frame_only():
+    bus, clock = FakeBus(), FakeClock()
+    tracker = ScriptedTracker()
+    tracker.offset[:] = (5, -3)
+    actor = TrackerActor("tracker", ActorContext(bus, clock), tracker, plan(), in_thread=False)
+    task = await start(actor)
+    bus.publish(topics.CAMERA_FRAME, frame(0, 0))          # no query selected yet: skipped
+    await clock.advance(0)
+    bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0))
+    for seq in (1, 2, 3):                                     # burst: only the newest is tracked
+        bus.publish(topics.CAMERA_FRAME, frame(seq, seq * 100 * MS))
+    await clock.advance(0)
+    await stop(task)
+    [tracks] = bus.sent(topics.TRACKS)
+    pts, vis, ids = tracks.arrays()
+    assert tracks.frame_seq == 3 and tracks.capture_ns == 300 * MS and tracks.stage == 0
+    np.testing.assert_allclose(pts, grid() + [5, -3])
+    assert list(ids) == list(range(100, 116)) and tracker.set_calls == 1
+
+
+def test_tracker_refuses_a_plan_made_with_another_tracker():
+    bus, clock = FakeBus(), FakeClock()
+    tracker = ScriptedTracker()
+    tracker.fingerprint = lambda: "other"
+    with pytest.raises(TrackerMismatchError):
+        TrackerActor("tracker", ActorContext(bus, clock), tracker, plan())
+
+
+def target(goal: np.ndarray, stage: int = 0, stamp: int = 0) -> m.ServoTarget:
+    n = len(goal)
+    return m.ServoTarget(stamp_ns=stamp, stage=stage, phase="final", goal=pack(goal.astype(np.float32)),
+                         weight=pack(np.ones(n, np.float32)), point_ids=pack(np.arange(n, dtype=np.int32)))
+
+
+def tracks(points: np.ndarray, stage: int = 0, t: int = 0) -> m.PointTracks:
+    n = len(points)
+    return m.PointTracks.build(points, np.ones(n), np.arange(n), stamp_ns=t, frame_seq=7,
+                               capture_ns=t, stage=stage)
+
+
+@pytest.mark.parametrize("shift,axis,sign", [((10, 0), 0, +1), ((0, -10), 1, -1)])
+async def test_servo_moves_the_camera_towards_the_goal(shift, axis, sign):
+    # Goal to the right of the points: the points must move right in the image, so the
+    # camera moves left (-x); a goal above them (-y) makes the camera move down (+y).
+    bus, clock = FakeBus(), FakeClock()
+    actor = ServoActor("servo", ActorContext(bus, clock), ServoParams(), (120, 160))
+    task = await start(actor)
+    p = grid()
+    bus.publish(topics.SERVO_TARGET, target(p + np.array(shift, np.float32)))
+    bus.publish(topics.TRACKS, tracks(p, t=5 * MS))
+    await clock.advance(0)
+    await stop(task)
+    [cmd] = bus.sent(topics.SERVO_COMMAND)
+    assert cmd.reason == "servo" and cmd.capture_ns == 5 * MS and cmd.frame_seq == 7
+    twist = np.array(cmd.twist)
+    assert np.sign(twist[axis]) == -sign and abs(twist[axis]) > 1e-3
+    assert abs(twist[1 - axis]) < 0.1 * abs(twist[axis])
+
+
+async def test_servo_gives_zero_when_tracks_and_target_disagree_and_relays_plan_motion():
+    bus, clock = FakeBus(), FakeClock()
+    actor = ServoActor("servo", ActorContext(bus, clock), ServoParams(), (120, 160))
+    task = await start(actor)
+    bus.publish(topics.SERVO_TARGET, target(grid(), stage=2, stamp=1))
+    bus.publish(topics.TRACKS, tracks(grid(), stage=0, t=2))
+    await clock.advance(0)
+    bus.publish(topics.MOTION_COMMAND, m.VelocityCommand(stamp_ns=3, twist=[0, 0, -0.05, 0],
+                                                         reason="plan: constant_motion lift"))
+    await clock.advance(0)
+    await stop(task)
+    first, second = bus.sent(topics.SERVO_COMMAND)
+    assert first.twist == [0, 0, 0, 0] and "stage 0" in first.reason and "stage 2" in first.reason
+    assert second.twist == [0, 0, -0.05, 0] and second.reason == "plan: constant_motion lift"
+
+
+async def test_force_actor_presses_when_below_target_and_only_in_force_phases():
+    bus, clock = FakeBus(), FakeClock()
+    actor = ForceActor("force", ActorContext(bus, clock), ForceParams())
+    task = await start(actor)
+    wrench = lambda fz: m.Wrench(stamp_ns=0, force=[0, 0, fz], torque=[0, 0, 0])  # noqa: E731
+    bus.publish(topics.WRENCH, wrench(0.0))                   # no force phase: nothing
+    await clock.advance(0)
+    bus.publish(topics.FORCE_PHASE, m.ForcePhase(stamp_ns=0, active=True, target_n=1.5, stage=3))
+    bus.publish(topics.WRENCH, wrench(0.5))                   # too light: press (+z camera)
+    await clock.advance(0)
+    bus.publish(topics.WRENCH, wrench(1.6))                   # within 0.3 N
+    await clock.advance(0)
+    bus.publish(topics.FORCE_PHASE, m.ForcePhase(stamp_ns=1, active=False))
+    bus.publish(topics.WRENCH, wrench(1.6))
+    await clock.advance(0)
+    await stop(task)
+    light, ok, off = bus.sent(topics.FORCE_COMMAND)
+    assert light.active and light.vz > 0 and not light.within_tolerance and light.stage == 3
+    assert light.vz == pytest.approx(0.005 * 1.0)            # gain 0.005 m/s/N x 1 N error
+    assert ok.within_tolerance and ok.vz < 0 and abs(ok.vz) < abs(light.vz)
+    assert not off.active
+
+
+async def test_gripper_actor_executes_commands_and_reports_motion():
+    bus, clock = FakeBus(), FakeClock()
+    grip = FakeGripper()
+    actor = GripperActor("gripper", ActorContext(bus, clock), grip, GripperActorConfig(rate_hz=10))
+    task = await start(actor)
+    bus.publish(topics.GRIPPER_COMMAND, m.GripperCommand(stamp_ns=0, action="width", width_m=0.06))
+    for _ in range(8):
+        await clock.advance(100 * MS)
+    await stop(task)
+    states = bus.sent(topics.GRIPPER_STATE)
+    assert grip.target == 0.06
+    assert states[1].moving and states[-1].width_m == pytest.approx(0.06)
+    assert not states[-1].moving and states[-1].opening == pytest.approx(0.06 / 0.085)
+
+
+async def test_sequencer_selects_queries_targets_the_plan_then_commands_the_gripper():
+    bus, clock = FakeBus(), FakeClock(start_ns=1_000 * MS)
+    params = StageMachineParams()
+    actor = SequencerActor("sequencer", ActorContext(bus, clock), plan(), params,
+                           SequencerConfig(period_s=0.1))
+    task = await start(actor)
+    assert bus.sent(topics.TRACKER_QUERY)[0].stage == 0
+    # Points far from the goal, then on it: the servo stage must finish and the gripper
+    # stage start.
+    for k in range(60):
+        offset = 20.0 if k < 3 else 0.0
+        bus.publish(topics.TRACKS, tracks(grid() + offset, t=clock.now_ns()))
+        bus.publish(topics.GRIPPER_STATE, m.GripperState(stamp_ns=clock.now_ns(), width_m=0.085,
+                                                         opening=1.0, moving=False))
+        await clock.advance(100 * MS)
+        if bus.sent(topics.GRIPPER_COMMAND):
+            break
+    targets = bus.sent(topics.SERVO_TARGET)
+    assert targets and targets[0].stage == 0
+    np.testing.assert_allclose(unpack(targets[-1].goal), grid(), atol=1e-4)
+    [grip] = bus.sent(topics.GRIPPER_COMMAND)
+    assert grip.action == "width" and grip.width_m == pytest.approx(0.02) and grip.stage == 1
+    statuses = bus.sent(topics.STAGE_STATUS)
+    assert statuses[0].kind == "servo" and statuses[-1].kind == "gripper"
+    # While the gripper moves the plan holds the arm still (an open-loop zero).
+    for _ in range(3):
+        await clock.advance(100 * MS)
+    motion = bus.sent(topics.MOTION_COMMAND)
+    assert motion and motion[-1].twist == [0.0, 0.0, 0.0, 0.0]
+    await stop(task)
+
+
+async def test_sequencer_times_out_without_tracks_and_reports_failure():
+    bus, clock = FakeBus(), FakeClock()
+    p = plan(with_gripper=False)
+    params = StageMachineParams(timeouts=StageMachineParams().timeouts.__class__(servo_s=1.0))
+    actor = SequencerActor("sequencer", ActorContext(bus, clock), p, params, SequencerConfig())
+    task = await start(actor)
+    for _ in range(15):
+        await clock.advance(100 * MS)
+    assert task.done()
+    last = bus.sent(topics.STAGE_STATUS)[-1]
+    assert last.outcome == "failed" and "timed out" in last.reason
+    assert actor.failed
