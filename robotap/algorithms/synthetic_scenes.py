@@ -67,6 +67,7 @@ def make_rigid_scene(
     occlusion_fraction: float = 0.3,
     object_motion: float = 0.15,
     camera_motion: float = 0.1,
+    out_of_plane: float = 0.2,
 ) -> RigidScene:
     """A scene of `num_bodies` rigid bodies (body 0 = static world) under a moving camera.
 
@@ -75,6 +76,8 @@ def make_rigid_scene(
     occlusion_fraction: fraction of points that get one occlusion interval (10-40 % of T).
     object_motion: scale of the bodies' translations (m) and rotations (rad).
     camera_motion: scale of the camera's translation (m) and rotation (rad / 3).
+    out_of_plane: scale of the tilt rotations relative to rotations about the optical axis
+        (tabletop objects mostly slide and turn about the table normal; 1 = isotropic).
     """
     if num_bodies < 1 or num_points < num_bodies or num_frames < 2:
         raise ValueError(
@@ -99,17 +102,18 @@ def make_rigid_scene(
             half = rng.uniform(0.04, 0.09, size=3)
             local[idx] = rng.uniform(-1, 1, (idx.size, 3)) * half
 
+    tilt = np.array([out_of_plane, out_of_plane, 1.0])
     world = np.zeros((num_points, num_frames, 3))
     for body in range(num_bodies):
         idx = labels == body
         if body == 0:
             world[idx] = local[idx][:, None, :]
             continue
-        rot = _rotation(_smooth_path(rng, num_frames, 3, object_motion * 2.0))  # [T,3,3]
+        rot = _rotation(tilt * _smooth_path(rng, num_frames, 3, object_motion * 2.0))  # [T,3,3]
         trans = centres[body] + _smooth_path(rng, num_frames, 3, object_motion * 0.4)
         world[idx] = np.einsum("tij,nj->nti", rot, local[idx]) + trans[None]
 
-    cam_rot = _rotation(_smooth_path(rng, num_frames, 3, camera_motion / 3))  # camera-to-world
+    cam_rot = _rotation(tilt * _smooth_path(rng, num_frames, 3, camera_motion / 3))  # cam-to-world
     cam_pos = _smooth_path(rng, num_frames, 3, camera_motion)
     cam = np.einsum("tji,ntj->nti", cam_rot, world - cam_pos[None])  # world -> camera
     depth = cam[..., 2]

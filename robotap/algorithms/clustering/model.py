@@ -193,29 +193,40 @@ def point_features(
     return s, new_bn
 
 
-def _episode_conv(
-    params: Params, frame_state: jax.Array, episode: jax.Array
-) -> jax.Array:
-    """Depthwise 128-tap conv, zero 'SAME' padding, never across episode boundaries.
+def _episode_conv(params: Params, frame_state: jax.Array, layout: jax.Array) -> jax.Array:
+    """Depthwise 128-tap conv, zero 'SAME' padding, never across episode boundaries (SPEC 3).
 
-    frame_state: [T, 64]; episode: [T] int, episode id per frame (-1 for padded frames).
-    out[t] = b + sum_m w[m] * in[t - 63 + m] over taps inside t's episode.
+    frame_state: [T, 64]. layout: [E, L] int, the frame index at each position of each
+    episode laid out in its own row (-1 past its end), L >= the longest episode.
+    out[t] = b + sum_m w[m] * in[t - 63 + m] over frames of t's episode (a cross-correlation).
+    Rows are convolved as a batch, so each episode sees zeros beyond its ends.
     """
-    t = frame_state.shape[0]
-    source = jnp.arange(t)[:, None] - (CONV_TAPS // 2 - 1) + jnp.arange(CONV_TAPS)[None, :]
-    inside = (source >= 0) & (source < t)
-    source = jnp.clip(source, 0, t - 1)
-    same = inside & (episode[source] == episode[:, None]) & (episode[:, None] >= 0)
-    gathered = frame_state[source] * same[..., None]  # [T, taps, 64]
-    return jnp.einsum("tmc,mc->tc", gathered, params["conv"]["w"]) + params["conv"]["b"]
+    rows = jnp.where(layout[..., None] >= 0, frame_state[jnp.maximum(layout, 0)], 0.0)
+    length = rows.shape[1]
+    # As a linear convolution with the reversed filter, computed by FFT (its gradient is FFTs
+    # too): on CPU this is ~10x faster than XLA's grouped convolution or 128 shifted adds.
+    # y = (w reversed) * x, and out[t] = y[t + 64].
+    size = length + CONV_TAPS
+    spectrum = jnp.fft.rfft(rows, n=size, axis=1) * jnp.fft.rfft(
+        params["conv"]["w"][::-1], n=size, axis=0
+    )
+    out = jnp.fft.irfft(spectrum, n=size, axis=1)[:, CONV_TAPS // 2 : CONV_TAPS // 2 + length]
+    flat = out.reshape(-1, FRAME_FEATURES)
+    position = jnp.zeros((frame_state.shape[0],), jnp.int32).at[
+        jnp.where(layout >= 0, layout, frame_state.shape[0])
+    ].set(jnp.arange(layout.size, dtype=jnp.int32).reshape(layout.shape), mode="drop")
+    return flat[position] + params["conv"]["b"]
 
 
 def frame_features(
-    params: Params, episode: jax.Array, frame_mask: jax.Array, bn: BNStats, training: bool
+    params: Params, layout: jax.Array, frame_mask: jax.Array, bn: BNStats, training: bool
 ) -> tuple[jax.Array, BNStats]:
-    """Smooth temporal latent (SPEC 3): frame_state [T, 64] -> u [T, 128]."""
+    """Smooth temporal latent (SPEC 3): frame_state [T, 64] -> u [T, 128].
+
+    layout: [E, L] episode layout of the frames (see `_episode_conv`).
+    """
     new_bn = dict(bn)
-    u = _episode_conv(params, params["frame_state"], episode)
+    u = _episode_conv(params, params["frame_state"], layout)
     u, new_bn["bn_conv"] = _batch_norm(
         u, frame_mask, params["bn"]["bn_conv"], bn["bn_conv"], bn["count"], training
     )
@@ -261,19 +272,14 @@ def in_plane_transforms(raw: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array
 
 
 def project(
-    points3d: jax.Array,
-    cos: jax.Array,
-    sin: jax.Array,
-    trans: jax.Array,
-    noise: jax.Array,
-    focal: float,
-) -> tuple[jax.Array, jax.Array]:
+    points3d: jax.Array, cos: jax.Array, sin: jax.Array, trans: jax.Array, focal: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Reprojection R(A_{t,k} P_{i,k}) (SPEC 5) for every point, frame and cluster.
 
-    points3d: [N, K, 3]; cos, sin: [T, K]; trans: [T, K, 3]; noise: [N, T, K] standard normal.
-    Returns predicted (x, y), each [N, T, K], in [0, 1] image units.
-    depth = clip(Z + 1, 0.5, 2); an out-of-range Z adds 0.1 * noise * (distance out of
-    [0.5, 2]), pushing Z into range (the reference's interval, kept as it is).
+    points3d: [N, K, 3]; cos, sin: [T, K]; trans: [T, K, 3].
+    Returns predicted x, y and the out-of-range amount of Z, each [N, T, K], [0, 1] units.
+    depth = clip(Z + 1, 0.5, 2); oob = distance of Z outside [0.5, 2] (the reference's
+    interval, kept as it is).
     """
     px, py, pz = points3d[:, None, :, 0], points3d[:, None, :, 1], points3d[:, None, :, 2]
     x = cos * px - sin * py + trans[..., 0]
@@ -281,8 +287,14 @@ def project(
     z = pz + trans[..., 2]
     depth = jnp.clip(z + 1.0, 0.5, 2.0)
     oob = jax.nn.relu(z - 2.0) + jax.nn.relu(0.5 - z)
-    jitter = 0.1 * noise * oob
-    return focal * x / depth + jitter, focal * y / depth + jitter
+    return focal * x / depth, focal * y / depth, oob
+
+
+# The reference adds 0.1 * eps * oob (eps ~ N(0, 1), the same for x and y) to the prediction.
+# Its expected squared-error cost is 2 * 0.01 * oob^2; we add that instead of sampling, which
+# has the same expected gradient and spares drawing N*T*K normals per step (the slowest part
+# of a CPU step).
+OOB_PENALTY = 2 * 0.1**2
 
 
 def reprojection_errors(
@@ -290,31 +302,37 @@ def reprojection_errors(
     points: jax.Array,
     vis: jax.Array,
     encoding: jax.Array,
-    episode: jax.Array,
+    layout: jax.Array,
     point_mask: jax.Array,
     frame_mask: jax.Array,
     bn: BNStats,
-    key: jax.Array,
     focal: float,
     training: bool,
     heads: int = HEADS,
+    frames: jax.Array | None = None,
 ) -> tuple[jax.Array, BNStats]:
     """E[h, i, k] = sum_t v[i,t] ||p[i,t] - R(A_{t,k} P_{i,k})||^2 for the first `heads` heads.
 
-    points: [N, T, 2]; vis: [N, T]; encoding: [N, 384]. Returns ([heads, N, K], new BN stats).
+    points: [N, T, 2]; vis: [N, T]; encoding: [N, 384]; layout: [E, L] episode layout.
+    frames: [F] int, the frames the sum runs over (default all); the networks and the BN
+        statistics always see all points and frames (SPEC 7, minibatch).
+    Returns ([heads, N, K], new BN stats).
     """
     s, bn = point_features(params, encoding, point_mask, bn, training)
-    u, bn = frame_features(params, episode, frame_mask, bn, training)
+    u, bn = frame_features(params, layout, frame_mask, bn, training)
     if training:
         bn = bn | {"count": bn["count"] + 1.0}
+    if frames is not None:
+        u, points, vis = u[frames], points[:, frames], vis[:, frames]
     errors = []
-    keys = jax.random.split(key, heads)
     for h in range(heads):
-        p3 = 0.01 * jnp.einsum("nf,nkfo->nko", s, params["point_head"][h])
+        # Broadcast-and-sum rather than einsum: XLA CPU runs these per-point products (and
+        # their gradients) as thousands of tiny matmuls otherwise.
+        p3 = 0.01 * (s[:, None, :, None] * params["point_head"][h]).sum(2)
         raw = jnp.einsum("tf,fkj->tkj", u, params["transform_head"][h])
         cos, sin, trans = in_plane_transforms(raw)
-        noise = jax.random.normal(keys[h], (points.shape[0], points.shape[1], cos.shape[1]))
-        x, y = project(p3, cos, sin, trans, noise, focal)
+        x, y, oob = project(p3, cos, sin, trans, focal)
         sq = (points[:, :, None, 0] - x) ** 2 + (points[:, :, None, 1] - y) ** 2
-        errors.append(jnp.einsum("ntk,nt->nk", sq, vis))
+        sq = sq + OOB_PENALTY * oob * oob
+        errors.append((sq * vis[..., None]).sum(1))
     return jnp.stack(errors), bn

@@ -1,0 +1,349 @@
+"""Fitting the clustering: recursive splitting with forks, then deletion of clusters.
+
+Paper, Appendix "Clustering Implementation Details" ("Splitting and merging"); schedule and
+objectives as in `shared/specs/clustering/SPEC.md` sections 7-11. Each phase of
+`steps_per_phase` optimiser steps runs as one jitted `lax.scan`; the split / delete events
+between phases are done on the host with numpy, on padded cluster slots, so a problem size
+bucket (N, T, K slots) compiles once for all its phases.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Annotated
+
+import jax
+import jax.numpy as jnp
+import msgspec
+import numpy as np
+import optax
+
+from robotap.algorithms.clustering import model
+
+_BIG = 1e10  # stands for "not a candidate": finite, so no inf - inf in masked sums
+
+
+class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Optimisation settings; defaults are the reference's (SPEC 10).
+
+    steps_per_phase: optimiser steps between two split / delete events.
+    learning_rate: Adam step (after global-norm clipping to `clip_norm`).
+    warmup_steps: linear warm-up after each event (not before the first).
+    low_visibility: points visible in at most this fraction of frames are not clustered.
+    focal_length: f of the projection in [0, 1] image units.
+    fork_noise: std of the perturbation that re-makes the forks after a split.
+    loss_frames: frames drawn at random (among real ones) for each step's loss; the
+        reference uses up to 1024. The networks always run on all frames.
+    train_centroids: also optimise the centroid bank and its time weights (the reference
+        does); False freezes the bank at its data initialisation, so the encoder output is
+        computed once (about 2x faster per step on CPU).
+    """
+
+    steps_per_phase: Annotated[int, msgspec.Meta(ge=1, le=100_000)] = 500
+    learning_rate: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.05
+    clip_norm: Annotated[float, msgspec.Meta(gt=0.0)] = 1e-3
+    warmup_steps: Annotated[int, msgspec.Meta(ge=1)] = 20
+    low_visibility: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.1
+    focal_length: Annotated[float, msgspec.Meta(gt=0.0)] = 1.0
+    fork_noise: Annotated[float, msgspec.Meta(ge=0.0)] = 1e-6
+    loss_ema: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.9
+    train_centroids: bool = True
+    loss_frames: Annotated[int, msgspec.Meta(ge=1)] = 1024
+
+
+class ClusterResult(msgspec.Struct, frozen=True):
+    """Output of `cluster_tracks` for the N input points, in input order.
+
+    labels: [N] int, cluster id in 0..num_clusters-1, or -1 for points not clustered
+        (visible in too few frames).
+    errors: [N] float, mean squared reprojection error per visible frame under the
+        point's cluster, in (x/W, y/H) units (what "Avg Err Removal" thresholds); NaN for -1.
+    sum_errors: [N, num_clusters] float, summed squared error under every cluster (NaN rows
+        for -1); labels = argmin over the last axis.
+    num_clusters: K_fin.
+    final_loss: the training loss of the last step (mean squared error per visible point).
+    """
+
+    labels: np.ndarray
+    errors: np.ndarray
+    sum_errors: np.ndarray
+    num_clusters: int
+    final_loss: float
+
+
+def _bucket_points(n: int) -> int:
+    return max(256, 1 << math.ceil(math.log2(max(n, 1))))
+
+
+def _bucket_frames(t: int) -> int:
+    return max(64, 64 * math.ceil(t / 64))
+
+
+def _bucket_slots(k: int) -> int:
+    return k  # every slot costs compute in every step; K_max is fixed per problem anyway
+
+
+def _candidate_losses(
+    errors: jax.Array, active: jax.Array, denom: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Per-candidate losses, each [K] (BIG for inactive slots).
+
+    errors: [3, N, K] (base, fork1, fork2); active: [K] bool.
+    split[c] = sum_i min(min_{k active, k != c} E_base[i,k], E_f1[i,c], E_f2[i,c]) / sum v
+    delete[c] = sum_i min_{k active, k != c} E_base[i,k] / sum v
+    """
+    k = errors.shape[-1]
+    base = jnp.where(active[None, :], errors[0], _BIG)
+    others = jnp.min(base[:, None, :] + _BIG * jnp.eye(k)[None], axis=-1)  # [N, c]
+    split = jnp.minimum(others, jnp.minimum(errors[1], errors[2])).sum(0) / denom
+    delete = jnp.minimum(others, _BIG).sum(0) / denom
+    return jnp.where(active, split, _BIG), jnp.where(active, delete, _BIG)
+
+
+def _optimizer(learning_rate: float, clip_norm: float) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate, b1=0.9, b2=0.99)
+    )
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("steps", "learning_rate", "clip_norm", "warmup", "ema_decay", "focal",
+                     "train_centroids", "loss_frames"),
+)
+def _run_phase(
+    state: tuple,
+    data: tuple,
+    active: jax.Array,
+    delete_mode: jax.Array,
+    keep_best: jax.Array,
+    total_steps: jax.Array,
+    *,
+    steps: int,
+    learning_rate: float,
+    clip_norm: float,
+    warmup: int,
+    ema_decay: float,
+    focal: float,
+    train_centroids: bool,
+    loss_frames: int,
+) -> tuple[tuple, jax.Array, jax.Array]:
+    """`steps` optimiser steps of the split (delete_mode False) or delete objective.
+
+    state: (params, opt_state, bn, key, global_step, steps_since_event).
+    data: (points [N,T,2], vis [N,T], encoding [N,384] or None, layout [E,L], point_mask [N],
+           frame_mask [T]).
+    keep_best: L, how many of the best deletions the delete loss averages.
+    Returns (state, EMA of the candidate losses [K], losses [steps]).
+    """
+    points, vis, encoding, layout, point_mask, frame_mask = data
+    opt = _optimizer(learning_rate, clip_norm)
+    num_slots = active.shape[0]
+    subsample = loss_frames < frame_mask.shape[0]
+
+    def loss_fn(params, bn, key):
+        enc = model.encode_points(params, points, vis) if train_centroids else encoding
+        frames = None
+        if subsample:
+            # A random subset of the real frames: padded frames sort last.
+            score = jax.random.uniform(key, frame_mask.shape) + (1.0 - frame_mask)
+            frames = jnp.argsort(score)[:loss_frames]
+        errors, new_bn = model.reprojection_errors(
+            params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, True,
+            frames=frames,
+        )
+        denom = jnp.maximum((vis if frames is None else vis[:, frames]).sum(), 1.0)
+        split, delete = _candidate_losses(errors, active, denom)
+        rank = jnp.arange(num_slots)
+        best = jnp.sort(delete)
+        delete_loss = jnp.sum(jnp.where(rank < keep_best, best, 0.0)) / keep_best
+        loss = jnp.where(delete_mode, delete_loss, jnp.min(split))
+        return loss, (jnp.where(delete_mode, delete, split), new_bn)
+
+    def step(carry, _):
+        (params, opt_state, bn, key, gstep, since), ema = carry
+        key, sub = jax.random.split(key)
+        (loss, (cand, bn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, bn, sub)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        decay = 0.5 ** (
+            (gstep > 0.25 * total_steps).astype(jnp.float32)
+            + (gstep > 0.5 * total_steps)
+            + (gstep > 0.75 * total_steps)
+        )
+        mult = jnp.minimum(1.0, (since + 1.0) / warmup) * decay
+        params = optax.apply_updates(params, jax.tree.map(lambda u: u * mult, updates))
+        ema = ema_decay * ema + (1.0 - ema_decay) * cand
+        return ((params, opt_state, bn, key, gstep + 1, since + 1), ema), loss
+
+    ema0 = jnp.zeros((num_slots,), jnp.float32)
+    (state, ema), losses = jax.lax.scan(step, (state, ema0), None, length=steps)
+    return state, ema, losses
+
+
+@functools.partial(jax.jit, static_argnames=("focal", "train_centroids"))
+def _evaluate(params, bn, data, *, focal: float, train_centroids: bool) -> jax.Array:
+    """Summed errors [N, K] under the base head with moving-average BN (SPEC 11)."""
+    points, vis, encoding, layout, point_mask, frame_mask = data
+    enc = model.encode_points(params, points, vis) if train_centroids else encoding
+    errors, _ = model.reprojection_errors(
+        params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, False, heads=1
+    )
+    return errors[0]
+
+
+def _validate(tracks: np.ndarray, visible: np.ndarray, image_size: tuple[int, int]) -> None:
+    if tracks.ndim != 3 or tracks.shape[-1] != 2:
+        raise ValueError(f"tracks must be [N, T, 2] (x, y pixels); got shape {tracks.shape}")
+    if visible.shape != tracks.shape[:2]:
+        raise ValueError(
+            f"visible must be [N, T] = {tracks.shape[:2]} to match tracks; got {visible.shape}"
+        )
+    if len(image_size) != 2 or min(image_size) <= 0:
+        raise ValueError(f"image_size must be (H, W) > 0; got {image_size}")
+    if not np.isfinite(tracks[visible]).all():
+        raise ValueError("tracks has non-finite (x, y) where visible is True")
+
+
+def cluster_tracks(
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    image_size: tuple[int, int],
+    max_clusters: int,
+    params: ClusterParams | None = None,
+    seed: int = 0,
+    *,
+    final_clusters: int | None = None,
+    episode_starts: np.ndarray | None = None,
+) -> ClusterResult:
+    """Rigid-motion segmentation of point tracks by reprojection error (paper Sec. "Clustering").
+
+    tracks: [N, T, 2] float, pixels, (x, y), all demos joined along time.
+    visible: [N, T] bool.
+    image_size: (H, W) pixels of the tracked frames.
+    max_clusters: K_max, the count reached by recursive splitting (>= 1).
+    final_clusters: K_fin, the count left after deleting over-segmented clusters
+        (default: K_max, i.e. no deletion); 1 <= K_fin <= K_max.
+    episode_starts: [E] int, first frame of each demo (default: one episode); the temporal
+        smoothing conv does not reach across demo boundaries.
+    seed: drives initialisation, fork noise and the penalty noise (the same seed gives the
+        same result on the same machine).
+    """
+    params = params or ClusterParams()
+    tracks = np.asarray(tracks, dtype=np.float32)
+    visible = np.asarray(visible, dtype=bool)
+    _validate(tracks, visible, image_size)
+    k_max = int(max_clusters)
+    k_fin = k_max if final_clusters is None else int(final_clusters)
+    if not 1 <= k_fin <= k_max:
+        raise ValueError(f"need 1 <= final_clusters <= max_clusters; got {k_fin}, {k_max}")
+    n_in, t_in = visible.shape
+    keep = visible.mean(1) > params.low_visibility
+    kept = np.flatnonzero(keep)
+    if kept.size == 0:
+        raise ValueError(
+            f"no point is visible in more than {params.low_visibility:.0%} of the {t_in} frames"
+        )
+    height, width = image_size
+    n, t, slots = _bucket_points(kept.size), _bucket_frames(t_in), _bucket_slots(k_max)
+
+    points = np.zeros((n, t, 2), np.float32)
+    vis = np.zeros((n, t), np.float32)
+    points[: kept.size, :t_in] = tracks[kept] / np.array([width, height], np.float32)
+    vis[: kept.size, :t_in] = visible[kept]
+    points *= vis[..., None]  # positions where invisible never matter
+    starts = np.array([0] if episode_starts is None else episode_starts, dtype=np.int64)
+    if starts.size == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= t_in:
+        raise ValueError(f"episode_starts must increase from 0 and stay below T={t_in}; got {starts}")
+    ends = np.r_[starts[1:], t_in]
+    layout = np.full((starts.size, _bucket_frames(int((ends - starts).max()))), -1, np.int32)
+    for row, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        layout[row, : b - a] = np.arange(a, b)
+    point_mask = (np.arange(n) < kept.size).astype(np.float32)
+    frame_mask = (np.arange(t) < t_in).astype(np.float32)
+
+    rng = np.random.default_rng(seed)
+    centroid_index = rng.integers(0, kept.size, size=model.NUM_CENTROIDS)
+    key = jax.random.PRNGKey(seed)
+    key, init_key = jax.random.split(key)
+    net = model.init_params(init_key, points, vis, centroid_index, slots)
+    encoding = None
+    if not params.train_centroids:
+        encoding = jax.jit(model.encode_points)(net, jnp.asarray(points), jnp.asarray(vis))
+    data = (
+        jnp.asarray(points), jnp.asarray(vis), encoding, jnp.asarray(layout),
+        jnp.asarray(point_mask), jnp.asarray(frame_mask),
+    )
+    opt = _optimizer(params.learning_rate, params.clip_norm)
+    bn = model.init_bn_stats()
+    # Before the first event the warm-up counter starts high: no warm-up (SPEC 10).
+    state = (net, opt.init(net), bn, key, jnp.int32(0), jnp.float32(1000.0))
+    active = np.zeros(slots, bool)
+    active[0] = True
+    total = params.steps_per_phase * (2 * k_max - k_fin - 1)
+    static = dict(
+        steps=params.steps_per_phase, learning_rate=params.learning_rate,
+        clip_norm=params.clip_norm, warmup=params.warmup_steps, ema_decay=params.loss_ema,
+        focal=params.focal_length, train_centroids=params.train_centroids,
+        loss_frames=params.loss_frames,
+    )
+    last_loss = float("nan")
+
+    def heads_to_numpy(p):
+        return np.array(p["point_head"]), np.array(p["transform_head"])
+
+    for _ in range(k_max - 1):  # split phases: K -> K + 1 at the end of each
+        state, ema, losses = _run_phase(
+            state, data, jnp.asarray(active), jnp.bool_(False), jnp.float32(1.0),
+            jnp.float32(max(total, 1)), **static,
+        )
+        last_loss = float(losses[-1])
+        ema = np.where(active, np.asarray(ema), np.inf)
+        j = int(np.argmin(ema))
+        new = int(np.flatnonzero(~active)[0])
+        net = dict(state[0])
+        point_head, transform_head = heads_to_numpy(net)
+        point_head[0][:, j] = point_head[1][:, j]
+        point_head[0][:, new] = point_head[2][:, j]
+        transform_head[0][:, j] = transform_head[1][:, j]
+        transform_head[0][:, new] = transform_head[2][:, j]
+        for head in (point_head, transform_head):
+            for fork in (1, 2):
+                head[fork] = head[0] + params.fork_noise * rng.standard_normal(head[0].shape)
+        net["point_head"] = jnp.asarray(point_head)
+        net["transform_head"] = jnp.asarray(transform_head)
+        active[new] = True
+        # Adam restarts after a split; the BN statistics and the step count carry on.
+        state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+
+    while active.sum() > k_fin:  # delete phases: K -> K - 1 at the end of each
+        k = int(active.sum())
+        keep_best = min(k, k - k_fin + 3)
+        state, ema, losses = _run_phase(
+            state, data, jnp.asarray(active), jnp.bool_(True), jnp.float32(keep_best),
+            jnp.float32(max(total, 1)), **static,
+        )
+        last_loss = float(losses[-1])
+        ema = np.where(active, np.asarray(ema), np.inf)
+        active[int(np.argmin(ema))] = False
+        # Adam keeps its moments after a deletion (the deleted slot's are simply unused).
+        state = (state[0], state[1], state[2], state[3], state[4], jnp.float32(0.0))
+
+    errors_all = np.asarray(
+        _evaluate(
+            state[0], state[2], data, focal=params.focal_length,
+            train_centroids=params.train_centroids,
+        )
+    )[: kept.size][:, active]
+    labels_kept = np.argmin(errors_all, axis=1)
+    counts = np.maximum(visible[kept].sum(1), 1)
+    labels = np.full(n_in, -1, np.int64)
+    labels[kept] = labels_kept
+    errors = np.full(n_in, np.nan)
+    errors[kept] = errors_all[np.arange(kept.size), labels_kept] / counts
+    sum_errors = np.full((n_in, k_fin), np.nan)
+    sum_errors[kept] = errors_all
+    return ClusterResult(
+        labels=labels, errors=errors, sum_errors=sum_errors, num_clusters=k_fin,
+        final_loss=last_loss,
+    )
