@@ -115,7 +115,11 @@ class OracleTracker:
     def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h, w = frame.shape[:2]
         n = len(self._body_id)
-        xy, vis = ground_truth.track(self.physics, self._body_id, self._local, w, h)
+        # A registered frame (a recorded demo being tracked to build a plan) is seen in the
+        # state it was recorded in; any other frame is the live world's.
+        state = self._states.get(_frame_key(frame))
+        data = self.physics.scratch_data(state) if state is not None else None
+        xy, vis = ground_truth.track(self.physics, self._body_id, self._local, w, h, data)
         c = self.config
         if c.noise_px > 0:
             xy = xy + self._rng.normal(0, c.noise_px, xy.shape)

@@ -1,0 +1,124 @@
+"""Dense demo tracking (paper, "Approach" step 1): sample many query points across the demos'
+frames, compute their query features once, and track all of them through every demo with
+the configured backend (cross-video queries, as TAPIR does). Results are cached per demo,
+backend fingerprint and query set, so a rebuilt plan does not re-track.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import msgspec
+import numpy as np
+
+from robotap.demo_format import Demo
+from robotap.tracking.protocol import QueryFeatures, Tracker, concat_features
+
+
+class DenseTrackingParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """points: query points in total, spread evenly over the demos and, within a demo, over
+    `query_frames` evenly spaced frames (the paper: "randomly select many points").
+    margin_px: keep queries this far from the image border. seed: sampling seed."""
+
+    points: Annotated[int, msgspec.Meta(ge=16, le=20000)] = 1024
+    query_frames: Annotated[int, msgspec.Meta(ge=1, le=64)] = 4
+    margin_px: Annotated[int, msgspec.Meta(ge=0)] = 8
+    seed: int = 0
+
+
+@dataclass
+class DenseTracks:
+    """queries: [N, 4] (demo, t, y, x) of every query point; features: their query features;
+    tracks[d]: [N, T_d, 2] float32 (x, y) px in demo d; visible[d]: [N, T_d] float32 in [0, 1]."""
+
+    queries: np.ndarray
+    features: QueryFeatures
+    tracks: list[np.ndarray]
+    visible: list[np.ndarray]
+
+
+def sample_queries(demos: list[Demo], params: DenseTrackingParams) -> np.ndarray:
+    """[N, 4] float (demo index, frame t, y, x), N = params.points (split over demos)."""
+    rng = np.random.default_rng(params.seed)
+    per_demo = np.full(len(demos), params.points // len(demos))
+    per_demo[: params.points % len(demos)] += 1
+    rows = []
+    for d, (demo, n) in enumerate(zip(demos, per_demo, strict=True)):
+        t_count, h, w = demo.frames.shape[:3]
+        frames = np.unique(np.linspace(0, t_count - 1, params.query_frames).round().astype(int))
+        t = rng.choice(frames, size=n)
+        m = params.margin_px
+        y = rng.uniform(m, h - 1 - m, size=n)
+        x = rng.uniform(m, w - 1 - m, size=n)
+        rows.append(np.stack([np.full(n, d), t, y, x], axis=1))
+    return np.concatenate(rows).astype(np.float64)
+
+
+def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(fingerprint.encode())
+    h.update(np.ascontiguousarray(queries).tobytes())
+    h.update(np.ascontiguousarray(demo.frames[:: max(1, len(demo.frames) // 8)]).tobytes())
+    h.update(str(demo.frames.shape).encode())
+    return h.hexdigest()[:24]
+
+
+def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams,
+                cache_dir: Path | None = None,
+                progress: Callable[[int, int, str], None] | None = None) -> DenseTracks:
+    """Track `params.points` queries, sampled over all demos, through every demo.
+
+    progress(done_frames, total_frames, label) is called as tracking goes.
+    """
+    queries = sample_queries(demos, params)
+    parts = []
+    for d, demo in enumerate(demos):
+        sel = queries[:, 0] == d
+        parts.append(tracker.query_features(demo.frames, queries[sel][:, 1:4]))
+    features = concat_features(parts)
+    total = sum(len(demo.frames) for demo in demos)
+    done = 0
+    tracks, visible = [], []
+    for d, demo in enumerate(demos):
+        key = _cache_key(demo, tracker.fingerprint(), queries)
+        cached = cache_dir / f"{key}.npz" if cache_dir is not None else None
+        if cached is not None and cached.exists():
+            with np.load(cached) as z:
+                tracks.append(z["tracks"])
+                visible.append(z["visible"])
+            done += len(demo.frames)
+            if progress:
+                progress(done, total, f"demo {d} (cached)")
+            continue
+        tracker.set_queries(features)
+        pts = np.zeros((features.count, len(demo.frames), 2), np.float32)
+        vis = np.zeros((features.count, len(demo.frames)), np.float32)
+        for t, frame in enumerate(demo.frames):
+            p, v = tracker.step(frame)
+            pts[:, t], vis[:, t] = p, v
+            done += 1
+            if progress and (t % 10 == 0 or t == len(demo.frames) - 1):
+                progress(done, total, f"demo {d}")
+        if cached is not None:
+            _save_npz_atomic(cached, tracks=pts, visible=vis)
+        tracks.append(pts)
+        visible.append(vis)
+    return DenseTracks(queries, features, tracks, visible)
