@@ -1,9 +1,32 @@
 """The MuJoCo simulator: world, robot, tasks, scripted demonstrator, ground truth, oracle.
 
-Importing this package picks a headless GL backend (`MUJOCO_GL=egl` unless already set) before
-MuJoCo is imported, so import `robotap.sim` before `mujoco` in scripts that render.
+Importing this package picks a headless GL backend before MuJoCo is imported (MuJoCo reads
+`MUJOCO_GL` once, at import): an explicit `MUJOCO_GL` wins; otherwise `egl` if libEGL is
+present (works on Mesa llvmpipe), else `osmesa` if libOSMesa is, else `egl` and rendering
+raises an error that says what to install. Import `robotap.sim` before `mujoco` in scripts.
 """
 
+from __future__ import annotations
+
+import ctypes.util
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+GL_INSTALL_HINT = (
+    "install a headless OpenGL: `apt-get install libegl1 libgl1` (EGL, preferred; Mesa "
+    "llvmpipe works without a GPU) or `apt-get install libosmesa6` and set MUJOCO_GL=osmesa"
+)
+
+
+def choose_gl_backend() -> str:
+    """The MUJOCO_GL value to use (see module doc); sets it if unset."""
+    if "MUJOCO_GL" not in os.environ:
+        if ctypes.util.find_library("EGL"):
+            os.environ["MUJOCO_GL"] = "egl"
+        elif ctypes.util.find_library("OSMesa"):
+            os.environ["MUJOCO_GL"] = "osmesa"
+        else:
+            os.environ["MUJOCO_GL"] = "egl"
+    return os.environ["MUJOCO_GL"]
+
+
+choose_gl_backend()

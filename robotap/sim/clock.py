@@ -55,7 +55,8 @@ class SimClock:
                     self.advance_to(until_ns)
                 if until_ns is not None:
                     return
-                await asyncio.sleep(0)
+                # Nobody is waiting on sim time (actors blocked on I/O): yield without spinning.
+                await asyncio.sleep(0.0005)
                 continue
             t, _, fut = heapq.heappop(self._sleepers)
             if until_ns is not None and t > until_ns:

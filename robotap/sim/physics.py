@@ -4,9 +4,8 @@ objects), step it, read the robot's state and render the wrist camera.
 `Physics` owns the MjModel/MjData; a `Task` (robotap/sim/tasks) only adds its objects to the
 spec, resets their poses by seed and scores. Nothing outside `robotap/sim` touches MuJoCo.
 
-Headless rendering: MUJOCO_GL must be chosen before mujoco is imported. We default it to
-`egl` (works on Mesa llvmpipe) and fall back to `osmesa`; `ensure_gl()` explains what to
-install when neither works.
+Headless rendering: `robotap.sim` (imported first) chooses MUJOCO_GL (egl, else osmesa);
+if no GL context can be made, rendering raises a RuntimeError saying what to install.
 """
 
 from __future__ import annotations
@@ -16,13 +15,11 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from robotap.sim import robot, textures  # noqa: E402
-from robotap.sim.config import SimConfig  # noqa: E402
+from robotap.sim import GL_INSTALL_HINT, robot, textures
+from robotap.sim.config import SimConfig
 
 CAMERA = "wrist_cam"
 
@@ -65,7 +62,8 @@ def build_world(config: SimConfig, add_objects: Callable[[mujoco.MjSpec], None])
     vis.global_.offheight = max(480, config.camera_height)
     vis.headlight.ambient = [0.35, 0.35, 0.35]
     vis.headlight.diffuse = [0.35, 0.35, 0.35]
-    vis.map.znear = 0.01
+    vis.map.znear = 0.005  # x extent (~1.8 m): 9 mm, the fingers are 55 mm from the lens
+    vis.map.zfar = 3.0  # tighter depth range, finer depth-buffer resolution
 
     add_textured_material(spec, "table", textures.table_texture(1, size=1024))
     floor_img = (textures.value_noise(np.random.default_rng(2), 256, 16) * 90 + 40).astype(np.uint8)
@@ -83,7 +81,8 @@ def build_world(config: SimConfig, add_objects: Callable[[mujoco.MjSpec], None])
     world.add_light(name="key", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1],
                     type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=config.shadows,
                     diffuse=[0.6, 0.6, 0.6], specular=[0.1, 0.1, 0.1])
-    robot.add_robot(spec, finger_material="finger", body_material="robot_body")
+    robot.add_robot(spec, finger_material="finger", body_material="robot_body",
+                    camera_fovy_deg=config.camera_fovy_deg)
     add_objects(spec)
     model = spec.compile()
     return Physics(model, config)
@@ -259,8 +258,9 @@ class Physics:
             if a not in (b1, b2) or (b is not None and b not in (b1, b2)) or b1 == b2:
                 continue
             mujoco.mj_contactForce(m, d, i, f6)
-            f_world = c.frame.reshape(3, 3).T @ f6[:3]  # force on geom2 from geom1... see below
-            # MuJoCo: the contact force acts from geom1 onto geom2 along the frame's normal.
+            # Contact frame rows: normal (from geom1 to geom2), then tangents; the force is
+            # the one geom1 exerts on geom2.
+            f_world = c.frame.reshape(3, 3).T @ f6[:3]
             total += f_world if b2 == a else -f_world
         return total
 
@@ -294,7 +294,12 @@ class Physics:
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (width, height)
         if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            try:
+                self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
+            except Exception as e:  # MuJoCo raises FatalError or a GL library error
+                raise RuntimeError(
+                    f"cannot render the sim camera with MUJOCO_GL={os.environ.get('MUJOCO_GL')}"
+                    f" ({e}); {GL_INSTALL_HINT}") from e
         return self._renderers[key]
 
     def render(self, width: int | None = None, height: int | None = None,

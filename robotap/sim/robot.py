@@ -58,8 +58,10 @@ WORKSPACE_HIGH = np.array([0.5, 0.5, 0.8, math.pi * 2])
 _MASSES = {"wrist": 0.3, "gripper": 0.5, "finger": 0.05, "camera": 0.05, "link": 0.05}
 
 
-def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str) -> None:
-    """Add the wrist chain, gripper, sensor and camera to `spec` (camera named `wrist_cam`)."""
+def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str,
+              camera_fovy_deg: float = 58.0) -> None:
+    """Add the wrist chain, gripper, sensor and camera to `spec` (camera named `wrist_cam`,
+    vertical field of view `camera_fovy_deg`)."""
     box = mujoco.mjtGeom.mjGEOM_BOX
     parent = spec.worldbody
     axes = {"arm_x": (1, 0, 0), "arm_y": (0, 1, 0), "arm_z": (0, 0, 1)}
@@ -79,14 +81,15 @@ def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str) -> 
 
     # The gripper hangs rigidly under the flange; the sensor site measures what flows between.
     gripper = wrist.add_body(name="gripper", gravcomp=1.0)
-    gripper.add_site(name="ft_site", quat=[0, 1, 0, 0], size=[0.005, 0, 0])
+    gripper.add_site(name="ft_site", quat=[0, 1, 0, 0], size=[0.005, 0, 0], group=4)
     gripper.add_geom(name="palm", type=box, size=list(PALM_HALF), pos=[0, 0, PALM_Z],
                      mass=_MASSES["gripper"], material=body_material)
     gripper.add_geom(name="camera_housing", type=box, size=[0.015, 0.015, 0.012],
                      pos=[CAMERA_IN_WRIST[0], CAMERA_IN_WRIST[1], CAMERA_IN_WRIST[2] + 0.015],
                      mass=_MASSES["camera"], material=body_material)
-    gripper.add_camera(name="wrist_cam", pos=CAMERA_IN_WRIST.tolist(), quat=[1, 0, 0, 0])
-    gripper.add_site(name="tcp", pos=TCP_IN_WRIST.tolist(), size=[0.004, 0, 0])
+    gripper.add_camera(name="wrist_cam", pos=CAMERA_IN_WRIST.tolist(), quat=[1, 0, 0, 0],
+                       fovy=camera_fovy_deg)
+    gripper.add_site(name="tcp", pos=TCP_IN_WRIST.tolist(), size=[0.004, 0, 0], group=4)
 
     for side, sign in (("left", -1.0), ("right", 1.0)):
         finger = gripper.add_body(name=f"finger_{side}", pos=[0, 0, FINGER_TOP_Z], gravcomp=1.0)

@@ -53,6 +53,12 @@ def target_texture(seed: int, size: int = 128) -> np.ndarray:
     img = np.stack([0.95 - 0.5 * rings, 0.85 - 0.1 * noise, 0.2 + 0.6 * rings * noise], axis=-1)
     cross = (np.abs(xx - size / 2) < size / 40) | (np.abs(yy - size / 2) < size / 40)
     img[cross] = (0.1, 0.1, 0.6)
+    # Small marks everywhere: corners for a tracker inside the otherwise smooth rings.
+    for _ in range(40):
+        cx, cy = rng.integers(0, size, 2)
+        rad = rng.integers(size // 64 + 1, size // 28 + 2)
+        mask = (np.abs(xx - cx) < rad) & (np.abs(yy - cy) < rad)
+        img[mask] = (0.05, 0.05, 0.05) if rng.random() < 0.5 else (1.0, 1.0, 1.0)
     img[r > 0.97] = (0.05, 0.05, 0.05)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
