@@ -13,6 +13,7 @@ from robotap.actors.supervisor import RestartPolicy
 from robotap.algorithms.arm_watchdog import WatchdogConfig
 from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.bus.config import BusConfig
+from robotap.episodes import EpisodesSection
 from robotap.rerun_view import RerunConfig
 from robotap.sim.config import SimConfig
 from robotap.tracking.factory import TrackerSection
@@ -76,3 +77,4 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     control: StageMachineParams = StageMachineParams()
     sequencer: SequencerConfig = SequencerConfig()
     monitor: RerunConfig = RerunConfig()
+    episodes: EpisodesSection = EpisodesSection()

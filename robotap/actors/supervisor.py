@@ -51,7 +51,8 @@ class ActorRecord:
 
 class Supervisor:
     def __init__(self, bus: Bus, clock: Clock, actors: list[Actor],
-                 policy: RestartPolicy | None = None) -> None:
+                 policy: RestartPolicy | None = None, finish_on: tuple[str, ...] = ()) -> None:
+        """finish_on: actors whose normal end ends the run (the sequencer: the plan is done)."""
         names = [a.name for a in actors]
         if len(set(names)) != len(names):
             raise ValueError(f"actor names must be unique, got {names}")
@@ -59,6 +60,7 @@ class Supervisor:
         self.clock = clock
         self.policy = policy or RestartPolicy()
         self.records = {a.name: ActorRecord(a) for a in actors}
+        self.finish_on = set(finish_on)
         self._stop = asyncio.Event()
         self.stop_reason = ""
         self.protective_stops: list[str] = []
@@ -95,6 +97,8 @@ class Supervisor:
                 rec.finished = True
                 rec.state = "stopping"
                 log.info("actor %s finished", actor.name)
+                if actor.name in self.finish_on:
+                    self.request_stop(f"{actor.name} finished")
                 return
             except asyncio.CancelledError:
                 rec.state = "stopping"

@@ -95,6 +95,8 @@ class RunReport:
     restarts: dict[str, int]
     protective_stops: list[str] = field(default_factory=list)
     failed: bool = False
+    # The actor objects, for the episode runner to read outcomes and figures off.
+    actors: dict[str, Actor] = field(default_factory=dict)
 
 
 def status_line(bus: Bus, sup: Supervisor, t0: float) -> str:
@@ -135,7 +137,7 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
     try:
         ctx = ActorContext(bus, clock)
         actors: list[Actor] = [build_actor(name, ctx, cfg, devices) for name in actor_names]
-        sup = Supervisor(bus, clock, actors, cfg.supervisor)
+        sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer",))
         sup.install_signal_handlers()
         background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0))]
         if sim_clock is not None and clock is sim_clock:
@@ -152,7 +154,8 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
         return RunReport(
             stop_reason=reason, seconds=time.monotonic() - t0,
             topics={k: vars(s).copy() for k, s in bus.stats().items()},
-            restarts=sup.restarts(), protective_stops=list(sup.protective_stops), failed=failed)
+            restarts=sup.restarts(), protective_stops=list(sup.protective_stops), failed=failed,
+            actors={a.name: a for a in actors})
     finally:
         await bus.close()
 
@@ -185,6 +188,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"robotap-runtime: actors {', '.join(actors)}; bus {cfg.bus.backend} "
           f"mode={cfg.bus.mode} listen={cfg.bus.listen} connect={cfg.bus.connect} "
           f"namespace={cfg.bus.namespace}", flush=True)
+    if cfg.episodes.count > 0:
+        from robotap.episodes import main_episodes
+
+        try:
+            return main_episodes(cfg, actors)
+        except StartupError as exc:
+            print(f"robotap-runtime: could not start: {exc}", file=sys.stderr)
+            return EXIT_START
     try:
         report = asyncio.run(run(cfg, actors))
     except StartupError as exc:

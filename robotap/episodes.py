@@ -1,0 +1,198 @@
+"""The simulated main job: demos -> plan -> K evaluation episodes, all from one config.
+
+`robotap-runtime --config configs/sim_pick_place.toml` with `[episodes] count > 0`:
+1. records `episodes.demos` scripted demos into `episodes.demos_dir` if fewer are there;
+2. builds the motion plan at `plan.path` if it is missing (or `episodes.rebuild_plan`);
+3. runs `count` episodes on new seeds (`first_seed + k`, never a demo's seed), each with every
+   actor in this process over the bus, until the plan ends or `max_seconds` of simulated
+   time pass, and scores the task;
+4. prints one line per episode, the success rate, the median placement error, latency and
+   where the Rerun recordings are; the last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import msgspec
+import numpy as np
+
+if TYPE_CHECKING:
+    from robotap.config import RuntimeConfig
+
+_Seconds = Annotated[float, msgspec.Meta(gt=0)]
+
+
+class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The `[episodes]` table (simulation only). count = 0 runs the actors once instead."""
+
+    count: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
+    # Evaluation seeds start here; demo seeds are demo_seed .. demo_seed + demos - 1.
+    first_seed: Annotated[int, msgspec.Meta(ge=0)] = 1000
+    max_seconds: _Seconds = 60.0
+    settle_s: Annotated[float, msgspec.Meta(ge=0)] = 1.0
+    demos: Annotated[int, msgspec.Meta(ge=1, le=100)] = 6
+    demo_seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    demos_dir: str = ""
+    rebuild_plan: bool = False
+
+    def __post_init__(self) -> None:
+        if self.count and self.demo_seed <= self.first_seed < self.demo_seed + self.demos:
+            raise ValueError(f"first_seed {self.first_seed} is a demo seed "
+                             f"({self.demo_seed}..{self.demo_seed + self.demos - 1})")
+
+
+@dataclass
+class EpisodeOutcome:
+    seed: int
+    success: bool
+    plan_outcome: str
+    reason: str
+    sim_seconds: float
+    score: dict[str, float]
+    recording: str
+
+
+def demos_dir(cfg: RuntimeConfig) -> Path:
+    return Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
+
+
+def plan_path(cfg: RuntimeConfig) -> Path:
+    return Path(cfg.plan.path or f"plans/sim_{cfg.sim.task}_{cfg.tracker.backend}.plan")
+
+
+def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
+    """The demo files, recording the missing ones with the scripted demonstrator."""
+    from tqdm import tqdm
+
+    from robotap.demo_format import list_demos, write_demo
+    from robotap.sim.demonstrator import episode_to_demo, run_episode
+    from robotap.sim.physics import build_world
+    from robotap.sim.tasks import make_task
+
+    folder = demos_dir(cfg)
+    have = list_demos(folder) if folder.exists() else []
+    if len(have) >= cfg.episodes.demos:
+        return have[: cfg.episodes.demos]
+    task = make_task(cfg.sim.task)
+    physics = build_world(cfg.sim, task.add_objects)
+    seed = cfg.episodes.demo_seed
+    written = list(have)
+    bar = tqdm(total=cfg.episodes.demos, initial=len(have), desc=f"recording {cfg.sim.task} demos",
+               unit="demo", file=sys.stdout)
+    tries = 0
+    while len(written) < cfg.episodes.demos:
+        path = folder / f"{cfg.sim.task}_{seed:04d}.npz"
+        if path not in written:
+            result = run_episode(physics, task, seed, render=True)
+            tries += 1
+            if result.success:
+                written.append(write_demo(path, episode_to_demo(result, physics)))
+                bar.update(1)
+            if tries > 3 * cfg.episodes.demos:
+                raise RuntimeError(f"the scripted demonstrator failed {tries - len(written)} "
+                                   f"times on {cfg.sim.task}; no plan can be built")
+        seed += 1
+    bar.close()
+    physics.close()
+    return sorted(written)
+
+
+def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path]):
+    from robotap.motion_plan import load_plan, save_plan
+    from robotap.planning.build import build_plan_from_files
+
+    path = plan_path(cfg)
+    if path.exists() and not cfg.episodes.rebuild_plan:
+        return load_plan(path), path, False
+    plan = build_plan_from_files(demo_paths, cfg)
+    save_plan(path, plan)
+    return plan, path, True
+
+
+async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
+    from robotap.actors.registry import open_resources
+    from robotap.cli.runtime import run
+    from robotap.drivers.sim.devices import SimWorld
+    from robotap.tracking.factory import make_tracker
+
+    demo_paths = ensure_demos(cfg)
+    plan, path, built = ensure_plan(cfg, demo_paths)
+    print(f"plan {path} ({'built now' if built else 'cached'}): {len(plan.stages)} stages, "
+          f"tracker {plan.tracker_backend}", flush=True)
+    run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
+    world = SimWorld.create(cfg.sim)
+    tracker = make_tracker(cfg.tracker, world)
+    outcomes: list[EpisodeOutcome] = []
+    latencies: list[int] = []
+    ep_cfg = msgspec.structs.replace(
+        cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))
+    for k in range(cfg.episodes.count):
+        seed = cfg.episodes.first_seed + k
+        world.reset(seed)
+        run_dir = run_root / f"episode_{seed:05d}"
+        monitor = msgspec.structs.replace(cfg.monitor, path=f"episode_{seed:05d}.rrd")
+        this_cfg = msgspec.structs.replace(ep_cfg, monitor=monitor)
+        res = open_resources(this_cfg, actor_names, run_dir, world=world, plan=plan)
+        res.tracker = tracker if "tracker" in actor_names else None
+        t0 = world.clock.now_ns()
+        report = await run(this_cfg, actor_names, res)
+        sim_s = (world.clock.now_ns() - t0) / 1e9
+        # Let the scene come to rest with the arm stopped before scoring.
+        world.clock.advance_to(world.clock.now_ns() + int(cfg.episodes.settle_s * 1e9))
+        seq = report.actors.get("sequencer")
+        arm = report.actors.get("arm")
+        monitor_actor = report.actors.get("monitor")
+        if arm is not None:
+            latencies += list(arm.latencies_ns)
+        outcome = EpisodeOutcome(
+            seed=seed, success=bool(world.task.success(world.physics)),
+            plan_outcome=getattr(seq, "outcome", "?"),
+            reason=getattr(seq, "reason", "") or report.stop_reason, sim_seconds=sim_s,
+            score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
+            recording=str(getattr(monitor_actor, "recording_path", "") or ""))
+        outcomes.append(outcome)
+        score = ", ".join(f"{k2} {v:.1f}" for k2, v in outcome.score.items())
+        print(f"episode {k + 1}/{cfg.episodes.count} seed {seed}: "
+              f"{'SUCCESS' if outcome.success else 'FAILURE'} | plan {outcome.plan_outcome} "
+              f"({outcome.reason}) | {sim_s:.1f} s sim | {score}", flush=True)
+    world.physics.close()
+    return summarize(cfg, outcomes, latencies, run_root)
+
+
+def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: list[int],
+              run_root: Path) -> int:
+    n = len(outcomes)
+    k = sum(o.success for o in outcomes)
+    errors = [o.score.get("placement_error_mm", math.nan) for o in outcomes]
+    finite = [e for e in errors if math.isfinite(e)]
+    median_err = float(np.median(finite)) if finite else None
+    lat_ms = np.asarray(latencies_ns, np.float64) / 1e6
+    p99 = float(np.percentile(lat_ms, 99)) if lat_ms.size else None
+    print(f"\n{cfg.sim.task} with the {cfg.tracker.backend} tracker: {k}/{n} episodes succeeded "
+          f"({100.0 * k / max(n, 1):.0f}%)")
+    if median_err is not None:
+        print(f"placement error: median {median_err:.1f} mm over {len(finite)} episodes")
+    if p99 is not None:
+        print(f"latency frame -> arm command (tracker compute excluded): "
+              f"p50 {np.percentile(lat_ms, 50):.2f} ms, p99 {p99:.2f} ms over {lat_ms.size} commands")
+    recs = [o.recording for o in outcomes if o.recording]
+    if recs:
+        print(f"Rerun recordings: {run_root}/episode_*/ (view: rerun {recs[0]})")
+    print(json.dumps({
+        "task": cfg.sim.task, "tracker": cfg.tracker.backend, "episodes": n, "successes": k,
+        "success_rate": round(k / n, 4) if n else None,
+        "placement_error_mm_median": None if median_err is None else round(median_err, 2),
+        "latency_ms_p99": None if p99 is None else round(p99, 3),
+    }))
+    return 0
+
+
+def main_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
+    return asyncio.run(run_episodes(cfg, actor_names))
