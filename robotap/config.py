@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 import msgspec
 
 from robotap.actors.devices import CameraActorConfig, ForceTorqueActorConfig, GripperActorConfig
+from robotap.actors.recorder import RecorderConfig
 from robotap.actors.sequencer import SequencerConfig
 from robotap.actors.supervisor import RestartPolicy
 from robotap.algorithms.arm_watchdog import WatchdogConfig
@@ -78,3 +79,4 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     sequencer: SequencerConfig = SequencerConfig()
     monitor: RerunConfig = RerunConfig()
     episodes: EpisodesSection = EpisodesSection()
+    recorder: RecorderConfig = RecorderConfig()

@@ -16,6 +16,7 @@ from robotap.actors.base import Actor, ActorContext
 from robotap.actors.devices import CameraActor, ForceTorqueActor, GripperActor
 from robotap.actors.force import ForceActor
 from robotap.actors.monitor import MonitorActor
+from robotap.actors.recorder import RecorderActor
 from robotap.actors.sequencer import SequencerActor
 from robotap.actors.servo import ServoActor
 from robotap.actors.tracker import TrackerActor
@@ -71,9 +72,10 @@ ACTORS: dict[str, Builder] = {
         n, ctx, cfg.control.servo, _image_size(_need(r, "plan", n))),
     "force": lambda n, ctx, cfg, r: ForceActor(n, ctx, cfg.control.force),
     "monitor": lambda n, ctx, cfg, r: MonitorActor(n, ctx, cfg.monitor, r.run_dir),
+    "recorder": lambda n, ctx, cfg, r: RecorderActor(n, ctx, _need(r, "arm", n), cfg.recorder),
 }
 
-HARDWARE = {"camera", "arm", "gripper", "ft"}
+HARDWARE = {"camera", "arm", "gripper", "ft", "recorder"}
 NEEDS_PLAN = {"tracker", "sequencer", "servo"}
 
 

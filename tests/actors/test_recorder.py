@@ -1,0 +1,62 @@
+import asyncio
+
+import numpy as np
+
+from robotap import messages as m
+from robotap import topics
+from robotap.actors.base import ActorContext
+from robotap.actors.recorder import RecorderActor, RecorderConfig
+from robotap.bus import FakeBus
+from robotap.clock import FakeClock
+from robotap.demo_format import read_demo
+from robotap.drivers.protocols import ArmState
+
+from .helpers import MS, start
+
+
+class PoseArm:
+    dof = 4
+
+    def __init__(self, clock):
+        self.clock = clock
+
+    async def read(self):
+        t = self.clock.now_ns()
+        return ArmState(np.array([0.1 * t / 1e9, 0, 0.3]), np.array([1.0, 0, 0, 0]),
+                        np.array([0.1, 0, 0, 0, 0, 0]), t)
+
+
+async def test_keys_record_a_demo_in_the_demo_format_and_toggle_the_gripper(tmp_path):
+    bus, clock = FakeBus(), FakeClock()
+    keys: asyncio.Queue = asyncio.Queue()
+
+    async def key_stream():
+        while (k := await keys.get()) is not None:
+            yield k
+
+    cfg = RecorderConfig(out_dir=str(tmp_path), task="teach")
+    actor = RecorderActor("recorder", ActorContext(bus, clock), PoseArm(clock), cfg, key_stream())
+    task = await start(actor)
+    await keys.put("r")
+    await clock.advance(0)
+    for seq in range(5):
+        if seq == 2:
+            await keys.put("g")
+            await clock.advance(0)
+        t = clock.now_ns()
+        bus.publish(topics.GRIPPER_STATE, m.GripperState(stamp_ns=t, width_m=0.08, opening=0.94))
+        bus.publish(topics.WRENCH, m.Wrench(stamp_ns=t, force=[0, 0, -0.8], torque=[0, 0, 0]))
+        img = np.full((24, 32, 3), seq, np.uint8)
+        bus.publish(topics.CAMERA_FRAME, m.CameraFrame.from_image(img, frame_seq=seq, capture_ns=t, stamp_ns=t))
+        await clock.advance(100 * MS)
+    await keys.put("r")
+    await keys.put("q")
+    await asyncio.wait_for(task, 2)
+    [path] = actor.written
+    demo = read_demo(path)
+    assert demo.frames.shape == (5, 24, 32, 3) and demo.frames[3, 0, 0, 0] == 3
+    assert demo.metadata.source == "robot" and abs(demo.metadata.control_hz - 10.0) < 1e-6
+    np.testing.assert_allclose(demo.array("ee_pose")[:, 0], [0.0, 0.01, 0.02, 0.03, 0.04], atol=1e-9)
+    np.testing.assert_allclose(demo.array("wrench")[:, 2], -0.8)
+    [grip] = bus.sent(topics.GRIPPER_COMMAND)
+    assert grip.width_m == 0.0  # first toggle closes
