@@ -43,6 +43,9 @@ class ForceParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     press_direction: Literal[-1, 1] = -1
 
 
+_DEFAULT_FORCE = ForceParams()  # frozen: safe to share as a default
+
+
 class ForceCommand(NamedTuple):
     """vz: the z command (m/s). error_n: target - measured (NaN if the reading was not finite).
     within_tolerance: the force gate of the stage machine. reason: '' or why vz is 0."""
@@ -54,7 +57,7 @@ class ForceCommand(NamedTuple):
 
 
 def force_within_tolerance(
-    measured_force_n: float, target_force_n: float, params: ForceParams = ForceParams()
+    measured_force_n: float, target_force_n: float, params: ForceParams = _DEFAULT_FORCE
 ) -> bool:
     """True when |measured - target| <= tolerance (False for a non-finite reading)."""
     if not math.isfinite(measured_force_n):
@@ -65,7 +68,7 @@ def force_within_tolerance(
 def force_p_control(
     measured_force_n: float,
     target_force_n: float | None = None,
-    params: ForceParams = ForceParams(),
+    params: ForceParams = _DEFAULT_FORCE,
 ) -> ForceCommand:
     """vz = press_direction * gain * (target - measured), clipped to +-max_speed.
 

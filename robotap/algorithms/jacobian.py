@@ -55,6 +55,9 @@ class CameraModel(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
             )
 
 
+_DEFAULT_CAMERA = CameraModel()  # frozen: safe to share as a default
+
+
 def focal_length_px(image_size: tuple[int, int], camera: CameraModel) -> float:
     """The assumed focal length in pixels for an image of `image_size` = (H, W)."""
     height = float(image_size[0])
@@ -62,7 +65,7 @@ def focal_length_px(image_size: tuple[int, int], camera: CameraModel) -> float:
 
 
 def normalize_points(
-    points: np.ndarray, image_size: tuple[int, int], camera: CameraModel = CameraModel()
+    points: np.ndarray, image_size: tuple[int, int], camera: CameraModel = _DEFAULT_CAMERA
 ) -> np.ndarray:
     """Pixels to normalised image coordinates.
 
@@ -129,29 +132,19 @@ def orthogonalize_jacobian(jac: np.ndarray) -> np.ndarray:
     """J-perp: Gram-Schmidt of columns 2.. against the two translation columns (appendix,
     "Computing the Jacobian"), evaluated on this point set.
 
-    jac: [N, 2, D] stacked Jacobian (columns 0 and 1 the x and y translations, i.e. the unit
-        vectors of each point's u and v rows).
+    jac: [N, 2, D] stacked Jacobian from `image_jacobian` (columns 0 and 1 are the x and y
+        translations: the stacked 2x2 identity).
     Returns [N, 2, D] float64: columns 0 and 1 unchanged, every other column minus its
-    projection on span(col 0, col 1). The translation columns are orthogonal to each other with
-    squared norm N, so that projection is subtracting, per image axis, the column's mean over the
-    points: for the z column it centres the points, which stops the solver from explaining a
-    mean translation by zoom or rotation about an off-centre point cloud. The other columns are
-    not orthogonalised among themselves (the paper does not).
+    projection on span(col 0, col 1). Those two columns are orthogonal with squared norm N, so
+    the projection is, per image axis, the column's mean over the points: for the z column it
+    centres the points, which stops the solver from explaining a mean translation by zoom or
+    rotation about an off-centre point cloud. The remaining columns are not orthogonalised
+    among themselves (the paper does not).
     """
     jac = np.asarray(jac, dtype=np.float64)
     if jac.ndim != 3 or jac.shape[1] != 2 or jac.shape[2] < 2:
         raise ValueError(f"orthogonalize_jacobian: jac must be [N, 2, D>=2], got {jac.shape}")
     out = jac.copy()
-    if jac.shape[0] == 0:
-        return out
-    # General Gram-Schmidt against T = jac[:, :, :2] reduces to the per-row mean only when T is
-    # the stacked identity; check it rather than assume it (a custom Jacobian may differ).
-    t = jac[:, :, :2]
-    if np.array_equal(t, np.broadcast_to(np.eye(2), t.shape)):
-        out[:, :, 2:] -= jac[:, :, 2:].mean(axis=0, keepdims=True)
-        return out
-    t2 = t.reshape(-1, 2)
-    rest = jac[:, :, 2:].reshape(-1, jac.shape[2] - 2)
-    coeffs, *_ = np.linalg.lstsq(t2, rest, rcond=None)
-    out[:, :, 2:] = (rest - t2 @ coeffs).reshape(jac.shape[0], 2, -1)
+    if jac.shape[0]:
+        out[:, :, 2:] -= jac[:, :, 2:].mean(axis=0)
     return out

@@ -8,6 +8,7 @@ three are linear (m/s), the rest angular (rad/s).
 
 from __future__ import annotations
 
+import functools
 from typing import Annotated, NamedTuple
 
 import msgspec
@@ -65,8 +66,10 @@ class ClampResult(NamedTuple):
     report: ClampReport
 
 
+@functools.lru_cache(maxsize=64)
 def axis_limits(limits: ControlLimits, dof: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-axis (max speed, max accel (inf = none), deadband), each [dof] float64."""
+    """Per-axis (max speed, max accel (inf = none), deadband), each [dof] float64 (read-only,
+    cached per limits and dof)."""
     if dof not in (4, 6):
         raise ValueError(f"axis_limits: dof must be 4 or 6, got {dof}")
     linear = np.arange(dof) < 3
@@ -83,6 +86,8 @@ def axis_limits(limits: ControlLimits, dof: int) -> tuple[np.ndarray, np.ndarray
     ang_a = np.inf if limits.max_angular_accel is None else limits.max_angular_accel
     accel = np.where(linear, lin_a, ang_a)
     deadband = np.where(linear, limits.linear_deadband, limits.angular_deadband)
+    for a in (speed, accel, deadband):
+        a.flags.writeable = False
     return speed, accel, deadband
 
 
@@ -124,14 +129,15 @@ def clamp_velocity(
     deadbanded = (np.abs(v) < deadband) & (v != 0.0)
     out = np.where(deadbanded, 0.0, v)
     speed_limited = np.abs(out) > speed
-    out = np.clip(out, -speed, speed)
-    step = accel * dt
+    out = np.minimum(np.maximum(out, -speed), speed)
+    # inf * 0 is NaN: an axis without an acceleration limit gets an infinite step at any dt.
+    step = accel * dt if dt > 0.0 else np.where(np.isinf(accel), np.inf, 0.0)
     lo = prev - step
     hi = prev + step
     accel_limited = (out < lo) | (out > hi)
-    out = np.clip(out, lo, hi)
+    out = np.minimum(np.maximum(out, lo), hi)
     over = np.abs(out) > speed
     if over.any():
         speed_limited |= over
-        out = np.clip(out, -speed, speed)
+        out = np.minimum(np.maximum(out, -speed), speed)
     return ClampResult(out, ClampReport(speed_limited, accel_limited, deadbanded, ""))

@@ -33,6 +33,9 @@ class PointSelectionParams(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
 
 
+_DEFAULT_SELECTION = PointSelectionParams()  # frozen: safe to share as a default
+
+
 class PointSelection(NamedTuple):
     """mask: [N] bool, the points used. count: mask.sum(). reason: '' when count >= min_points,
     otherwise why there is no command."""
@@ -47,7 +50,7 @@ def select_active_points(
     current_visibility: np.ndarray,
     target_points: np.ndarray,
     target_visibility: np.ndarray,
-    params: PointSelectionParams = PointSelectionParams(),
+    params: PointSelectionParams = _DEFAULT_SELECTION,
 ) -> PointSelection:
     """The points to servo on this step.
 

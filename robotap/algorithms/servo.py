@@ -62,6 +62,9 @@ class ServoLaw(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     ridge: Annotated[float, msgspec.Meta(ge=0.0)] = 1e-6
 
 
+_DEFAULT_LAW = ServoLaw()  # frozen: safe to share as a default
+
+
 class ServoGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Command per unit of raw servo velocity, per axis group.
 
@@ -82,6 +85,9 @@ class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     gains: ServoGains = ServoGains()
     selection: PointSelectionParams = PointSelectionParams()
     camera: CameraModel = CameraModel()
+
+
+_DEFAULT_SERVO = ServoParams()  # frozen: safe to share as a default
 
 
 class ServoResult(NamedTuple):
@@ -107,6 +113,21 @@ def gain_vector(gains: ServoGains, dof: int) -> np.ndarray:
     raise ValueError(f"gain_vector: dof must be 4 or 6, got {dof}")
 
 
+def _normal_equations(
+    jac: np.ndarray, error: np.ndarray, ridge: float
+) -> tuple[np.ndarray, np.ndarray]:
+    d = jac.shape[2]
+    a = jac.reshape(-1, d)
+    ata = a.T @ a
+    atb = a.T @ error.reshape(-1)
+    # Ridge on the zoom/rotation/tilt entries only: the translation columns always have squared
+    # norm N and need none, and leaving them alone keeps vx, vy exactly the mean error.
+    lam = ridge * (np.trace(ata) / d) + 1e-300
+    diag = ata.reshape(-1)[:: d + 1]
+    ata.reshape(-1)[2 * (d + 1) :: d + 1] = diag[2:] + lam
+    return ata, atb
+
+
 def solve_servo_lstsq(jac: np.ndarray, error: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
     """argmin_v ||J v - e||^2 over the stacked points.
 
@@ -116,17 +137,12 @@ def solve_servo_lstsq(jac: np.ndarray, error: np.ndarray, ridge: float = 1e-6) -
     matrix and one `solve` costs microseconds. After orthogonalisation JᵀJ is (block-)diagonal
     with entries N (translations) and ~N·spread² (zoom, rotation), so its conditioning is only bad
     when the point cloud collapses to a point; there zoom and rotation are genuinely unobservable,
-    and a ridge relative to trace(JᵀJ)/D shrinks them to zero instead of amplifying pixel noise
-    into huge z/rz commands. With 1e-6 the shrink is lam / (N spread²) ≈ 0.5e-6 / spread²:
-    3 % for a cloud of 1 px radius in a 480 px image (spread² ≈ 1.7e-5), 0.03 % at 10 px, so it
-    never biases a solve on a usable point set.
+    and a ridge relative to trace(JᵀJ)/D on those columns shrinks them to zero instead of
+    amplifying pixel noise into huge z/rz commands. With 1e-6 the shrink is about
+    lam / (N spread²) ≈ 0.5e-6 / spread²: 3 % for a cloud of 1 px radius in a 480 px image
+    (spread² ≈ 1.7e-5), 0.03 % at 10 px, so it never biases a solve on a usable point set.
     """
-    d = jac.shape[2]
-    a = jac.reshape(-1, d)
-    ata = a.T @ a
-    atb = a.T @ error.reshape(-1)
-    lam = ridge * (np.trace(ata) / d) + 1e-300
-    ata.flat[:: d + 1] += lam
+    ata, atb = _normal_equations(jac, error, ridge)
     return np.linalg.solve(ata, atb)
 
 
@@ -135,22 +151,26 @@ def _jacobian(uv: np.ndarray, law: ServoLaw) -> np.ndarray:
     return orthogonalize_jacobian(jac) if law.orthogonalize else jac
 
 
-def servo_step(p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = ServoLaw()) -> np.ndarray:
+def servo_step(p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = _DEFAULT_LAW) -> np.ndarray:
     """The servo law on normalised coordinates of the used points only, unit gain.
 
     p_uv: [N, 2] current points, g_uv: [N, 2] goal points (normalised image coordinates).
     Returns [dof] float64: the bidirectional update of eq. (velocity_controller), or with
     `law.bidirectional = False` the single solve of eq. (simple_velocity_controller).
     """
-    forward = solve_servo_lstsq(_jacobian(p_uv, law), g_uv - p_uv, law.ridge)
+    e = g_uv - p_uv
     if not law.bidirectional:
-        return forward
-    inverse = solve_servo_lstsq(_jacobian(g_uv, law), p_uv - g_uv, law.ridge)
-    return 0.5 * (forward - inverse)
+        return solve_servo_lstsq(_jacobian(p_uv, law), e, law.ridge)
+    # Forward solve with J at p towards g, inverse solve with J at g towards p: one batched
+    # solve of both 4x4 (6x6) systems.
+    a_p, b_p = _normal_equations(_jacobian(p_uv, law), e, law.ridge)
+    a_g, b_g = _normal_equations(_jacobian(g_uv, law), -e, law.ridge)
+    v = np.linalg.solve(np.stack((a_p, a_g)), np.stack((b_p, b_g))[..., None])[..., 0]
+    return 0.5 * (v[0] - v[1])
 
 
 def bidirectional_servo_step(
-    p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = ServoLaw()
+    p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = _DEFAULT_LAW
 ) -> np.ndarray:
     """Eq. (velocity_controller): `servo_step` with the bidirectional update forced on."""
     if not law.bidirectional:
@@ -164,7 +184,7 @@ def servo_velocity(
     goal_points: np.ndarray,
     goal_visibility: np.ndarray,
     image_size: tuple[int, int],
-    params: ServoParams = ServoParams(),
+    params: ServoParams = _DEFAULT_SERVO,
 ) -> ServoResult:
     """One servo step from tracker output: point selection, J⊥ at p and g, both solves, gains.
 

@@ -1,0 +1,137 @@
+"""Target selection and stage progress (appendix "Controller Implementation Details", "Target
+selection").
+
+Every servo stage has two phases. Follow: at stage start pick the demo whose first frame is
+nearest the current detections, servo to its frame k and advance k when the 30th percentile of
+per-point errors is under 12 px. Final: servo to the visibility-weighted average of all demos'
+last frame; the stage is done when that error is under 2 px, a threshold that grows x1.01 per
+step so that noise cannot keep a stage from ending.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, NamedTuple
+
+import msgspec
+import numpy as np
+
+__all__ = [
+    "TargetParams",
+    "DemoChoice",
+    "choose_nearest_demo",
+    "final_phase_target",
+    "percentile_error_px",
+    "final_threshold_px",
+    "follow_should_advance",
+    "final_reached",
+]
+
+
+class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """follow_threshold_px: advance to the next demo frame below this error (paper: 12).
+    final_threshold_px: initial threshold of the final phase (paper: 2).
+    final_threshold_growth: its factor per step in the final phase (paper: 1.01).
+    error_percentile: which percentile of per-point errors is compared (paper: 30).
+    visibility_threshold: visible means visibility >= this, for demo choice.
+    min_common_points: a demo needs this many points visible in both its first frame and the
+        current detections to be chosen.
+    """
+
+    follow_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 12.0
+    final_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
+    final_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.01
+    error_percentile: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 30.0
+    visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
+    min_common_points: Annotated[int, msgspec.Meta(ge=1)] = 8
+
+
+_DEFAULT_TARGETS = TargetParams()  # frozen: safe to share as a default
+
+
+class DemoChoice(NamedTuple):
+    """index: the chosen demo, or -1 when no demo shares enough visible points.
+    distances: [D] mean distance in pixels over the shared visible points (inf where too few)."""
+
+    index: int
+    distances: np.ndarray
+
+
+def choose_nearest_demo(
+    current_points: np.ndarray,
+    current_visibility: np.ndarray,
+    demo_first_points: np.ndarray,
+    demo_first_visibility: np.ndarray,
+    params: TargetParams = _DEFAULT_TARGETS,
+) -> DemoChoice:
+    """The demo to follow: the lowest mean Euclidean distance between its first frame and the
+    current detections, over points visible in both (mean, not sum, so that demos with more
+    visible points are not penalised).
+
+    current_points: [N, 2] px; current_visibility: [N]; demo_first_points: [D, N, 2] px;
+    demo_first_visibility: [D, N].
+    """
+    cur = np.asarray(current_points, dtype=np.float64)
+    demo = np.asarray(demo_first_points, dtype=np.float64)
+    thr = params.visibility_threshold
+    both = (np.asarray(demo_first_visibility) >= thr) & (
+        np.asarray(current_visibility) >= thr
+    )[None, :]
+    both &= np.isfinite(demo).all(axis=2) & np.isfinite(cur).all(axis=1)[None, :]
+    dist = np.linalg.norm(np.where(both[..., None], demo - cur[None], 0.0), axis=2)
+    count = both.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = dist.sum(axis=1) / count
+    mean = np.where(count >= params.min_common_points, mean, np.inf)
+    if not np.isfinite(mean).any():
+        return DemoChoice(-1, mean)
+    return DemoChoice(int(np.argmin(mean)), mean)
+
+
+def final_phase_target(
+    demo_last_points: np.ndarray, demo_last_visibility: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The final-phase goal: each point's visibility-weighted mean over demos of its last-frame
+    location.
+
+    demo_last_points: [D, N, 2] px; demo_last_visibility: [D, N] in [0, 1].
+    Returns (points [N, 2] float64 px, visibility [N] float64): the visibility is the mean over
+    demos, so a point seen at the end of only a few demos is a weak target for point selection.
+    A point no demo sees gets NaN coordinates and visibility 0.
+    """
+    pts = np.asarray(demo_last_points, dtype=np.float64)
+    w = np.asarray(demo_last_visibility, dtype=np.float64)
+    w = np.where(np.isfinite(w) & np.isfinite(pts).all(axis=2), np.clip(w, 0.0, 1.0), 0.0)
+    total = w.sum(axis=0)
+    safe = np.where(total > 0, total, 1.0)
+    mean = (np.where(w[..., None] > 0, pts, 0.0) * w[..., None]).sum(axis=0) / safe[:, None]
+    mean[total <= 0] = np.nan
+    return mean, w.mean(axis=0)
+
+
+def percentile_error_px(
+    current_points: np.ndarray, target_points: np.ndarray, mask: np.ndarray, percentile: float
+) -> float:
+    """The `percentile`-th percentile of per-point pixel distances over `mask` ([N] bool);
+    inf when the mask is empty (no evidence of progress)."""
+    if not np.any(mask):
+        return math.inf
+    d = np.linalg.norm(np.asarray(current_points)[mask] - np.asarray(target_points)[mask], axis=1)
+    return float(np.percentile(d, percentile))
+
+
+def final_threshold_px(steps_in_final: int, params: TargetParams = _DEFAULT_TARGETS) -> float:
+    """2 px x 1.01^steps: the final-phase termination threshold after `steps_in_final` steps."""
+    return params.final_threshold_px * params.final_threshold_growth ** int(steps_in_final)
+
+
+def follow_should_advance(error_px: float, params: TargetParams = _DEFAULT_TARGETS) -> bool:
+    """Follow phase: advance to the next demo frame when the error is below 12 px."""
+    return error_px < params.follow_threshold_px
+
+
+def final_reached(
+    error_px: float, steps_in_final: int, params: TargetParams = _DEFAULT_TARGETS
+) -> bool:
+    """Final phase: the stage is done when the error is below the grown threshold."""
+    return error_px < final_threshold_px(steps_in_final, params)

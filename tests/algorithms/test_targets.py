@@ -1,0 +1,78 @@
+"""Target selection: nearest demo, the final-phase average, the 12 px / 2 px x1.01 thresholds."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robotap.algorithms.targets import (
+    TargetParams,
+    choose_nearest_demo,
+    final_phase_target,
+    final_reached,
+    final_threshold_px,
+    follow_should_advance,
+    percentile_error_px,
+)
+
+
+def test_nearest_demo_by_mean_distance_over_shared_visible_points():
+    n = 10
+    cur = np.zeros((n, 2))
+    demos = np.zeros((3, n, 2))
+    demos[0, :, 0] = 5.0  # 5 px everywhere
+    demos[1, :, 1] = 3.0  # 3 px everywhere ...
+    demos[1, 0] = [1000.0, 0.0]  # ... except one point, invisible in that demo
+    demos[2, :, 0] = 4.0
+    vis = np.ones((3, n))
+    vis[1, 0] = 0.0
+    choice = choose_nearest_demo(cur, np.ones(n), demos, vis, TargetParams(min_common_points=5))
+    assert choice.index == 1
+    np.testing.assert_allclose(choice.distances, [5.0, 3.0, 4.0])
+
+
+def test_a_demo_with_too_few_shared_points_cannot_be_chosen():
+    n = 10
+    cur_vis = np.zeros(n)
+    cur_vis[:4] = 1.0  # 4 < min_common_points = 8
+    choice = choose_nearest_demo(np.zeros((n, 2)), cur_vis, np.zeros((2, n, 2)), np.ones((2, n)))
+    assert choice.index == -1
+    assert np.isinf(choice.distances).all()
+
+
+def test_final_target_is_the_visibility_weighted_mean_over_demos():
+    pts = np.array([[[0.0, 0.0], [1.0, 1.0], [5.0, 5.0]],
+                    [[10.0, 20.0], [3.0, 3.0], [7.0, 7.0]]])  # [D=2, N=3, 2]
+    vis = np.array([[1.0, 0.0, 0.0],
+                    [0.25, 1.0, 0.0]])
+    goal, goal_vis = final_phase_target(pts, vis)
+    np.testing.assert_allclose(goal[0], [2.0, 4.0])  # (0 * 1 + 10 * 0.25) / 1.25
+    np.testing.assert_allclose(goal[1], [3.0, 3.0])  # only demo 1 sees it
+    assert np.isnan(goal[2]).all()  # no demo sees it
+    np.testing.assert_allclose(goal_vis, [0.625, 0.5, 0.0])
+
+
+def test_percentile_error_is_the_30th_percentile_of_used_points():
+    cur = np.zeros((6, 2))
+    tgt = np.array([[1, 0], [2, 0], [3, 0], [4, 0], [5, 0], [100, 0]], dtype=float)
+    mask = np.array([True, True, True, True, True, False])
+    assert percentile_error_px(cur, tgt, mask, 30.0) == pytest.approx(2.2)  # linear interp.
+    assert percentile_error_px(cur, tgt, np.zeros(6, bool), 30.0) == math.inf
+
+
+def test_follow_threshold_is_strictly_below_12px():
+    assert follow_should_advance(11.99)
+    assert not follow_should_advance(12.0)
+
+
+def test_final_threshold_grows_1_01_per_step():
+    assert final_threshold_px(0) == 2.0
+    assert final_threshold_px(1) == pytest.approx(2.02)
+    assert final_threshold_px(100) == pytest.approx(2.0 * 1.01**100)  # 5.41 px
+    # A constant 2.5 px error ends the final phase after exactly 23 steps: 2 * 1.01^22 = 2.496.
+    steps = next(k for k in range(1000) if final_reached(2.5, k))
+    assert steps == 23
+    custom = TargetParams(final_threshold_px=1.0, final_threshold_growth=1.1)
+    assert final_threshold_px(2, custom) == pytest.approx(1.21)
