@@ -144,12 +144,17 @@ class ForceStage(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_field
 
 class ConstantMotionStage(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True,
                           tag_field="kind", tag="constant_motion"):
-    """Open-loop `velocity` (action frame of `robotap.algorithms.jacobian`, length = plan dof,
-    m/s and rad/s) for `duration_s` seconds."""
+    """Open-loop `velocity` for `duration_s` seconds: a twist of length = plan dof (4-DoF
+    [vx, vy, vz, wz], 6-DoF [vx, vy, vz, wx, wy, wz]; m/s, rad/s) in `frame`: `camera` is the
+    camera's own twist in its frame (x right, y down, z along the optical axis: lifting away
+    from a table below is -z), exactly what the stage machine sends; `base` the arm's base
+    frame. (Not the servo law's action frame of `robotap.algorithms.jacobian`, which is the
+    negated camera twist.)"""
 
     name: str
     velocity: tuple[float, ...]
     duration_s: _PositiveSeconds
+    frame: Literal["camera", "base"] = "camera"
 
 
 Stage = ServoStage | GripperStage | ForceStage | ConstantMotionStage
@@ -420,7 +425,7 @@ def _stage_row(i: int, stage: Stage) -> list[str]:
         detail = f"{stage.action} to {stage.target_width_m * 1000:.1f} mm"
     else:
         vel = ", ".join(f"{x:+.3f}" for x in stage.velocity)
-        detail = f"velocity ({vel}) for {stage.duration_s:g} s"
+        detail = f"{stage.frame} twist ({vel}) for {stage.duration_s:g} s"
         timeout = stage.duration_s
     kind = {"ServoStage": "servo", "GripperStage": "gripper", "ForceStage": "force",
             "ConstantMotionStage": "constant_motion"}[kind]

@@ -548,8 +548,7 @@ class StageMachine:
         status = self._status(state, now)
         done = elapsed >= stage.duration_s
         requested = np.zeros(self.dof) if done else np.asarray(stage.velocity, dtype=np.float64)
-        frame = getattr(stage, "frame", "camera")
-        state_out, outputs = self._finish(state, now, requested, frame, "", status)
+        state_out, outputs = self._finish(state, now, requested, stage.frame, "", status)
         if done:
             state_out = self._advance(state_out)
             outputs = msgspec.structs.replace(

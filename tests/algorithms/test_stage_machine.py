@@ -265,14 +265,14 @@ def test_gripper_stage_waits_for_width_or_stop_and_times_out():
 
 def test_constant_motion_is_rate_limited_and_ends_after_duration():
     tracks, _ = _follow_plan()
-    plan = _plan(ConstantMotionStage(name="lift", velocity=(0.0, 0.0, 0.08, 0.0), duration_s=1.0),
+    plan = _plan(ConstantMotionStage(name="lift", velocity=(0.0, 0.0, 0.08, 0.0), duration_s=1.0,
+                                     frame="base"),
                  ServoStage(name="next", segment=_segment(tracks)))
     sm = StageMachine(plan)  # default accel limit 0.5 m/s^2, max dt 0.2 s
     s = sm.initial_state()
     s, out = sm.step(s, Observation(time_s=0.0))
     # First step: dt = max_dt 0.2 s, so at most 0.1 m/s: 0.08 passes.
-    assert out.velocity == pytest.approx((0.0, 0.0, 0.08, 0.0))
-    assert out.velocity_frame == getattr(plan.stages[0], "frame", "camera")
+    assert out.velocity == pytest.approx((0.0, 0.0, 0.08, 0.0)) and out.velocity_frame == "base"
     assert out.query_stage == 1  # the tracker can load the next stage's points already
     plan_fast = _plan(ConstantMotionStage(name="lift", velocity=(0.3, 0.0, 0.0, 0.0),
                                           duration_s=1.0))
