@@ -1,0 +1,218 @@
+"""The paper's simulated controller ablation (appendix "Simulated ablations", table
+`sim_results`): success rate of four controller variants on the same camera trajectories.
+
+    robotap-bench ablation [--trajectories N] [--tracker oracle|classical|tapir] [--jobs J]
+                           [--out results.json]
+
+Scene, trajectories and success criterion: `robotap/sim/servo_bench/` (a free camera over one
+of 20 procedural objects, 24 motions each, backgrounds differing between demo, query video and
+controller run; 256 x 256 frames). N trajectories are spread over the 480
+(`trajectories.spread_indices`), each run with all four variants; the work is spread over J
+processes (default: all cores), each with its own MuJoCo scene and GL context. The oracle
+tracker's noise imitates a real tracker (`--oracle-noise-px`, `--oracle-outliers`,
+`--oracle-dropout`). The table gives success rate +- binomial standard error next to the
+paper's figures (TAPIR in the paper; the tracker used here is named in the output). The
+per-trajectory results go to `--out` as JSON (written atomically); the last line printed is
+one JSON object of headline figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import multiprocessing
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgspec
+from tqdm import tqdm
+
+from robotap.sim.oracle import OracleConfig
+from robotap.sim.servo_bench import runner, trajectories
+
+PAPER = {  # table sim_results: success %, standard error
+    "full": (83.8, 1.7),
+    "six_dof": (37.5, 2.2),
+    "single_direction": (61.3, 2.2),
+    "no_ortho": (74.6, 2.0),
+}
+
+
+def success_rate(results: list[runner.TrajectoryResult], variant: str) -> tuple[float, float]:
+    """(rate in [0, 1], binomial standard error) of `variant` over `results`."""
+    wins = [r.success for t in results for r in t.runs if r.variant == variant]
+    n = len(wins)
+    if n == 0:
+        return math.nan, math.nan
+    p = sum(wins) / n
+    return p, math.sqrt(p * (1 - p) / n)
+
+
+def _outcomes(results: list[runner.TrajectoryResult], variant: str) -> str:
+    counts: dict[str, int] = {}
+    for t in results:
+        for r in t.runs:
+            if r.variant == variant:
+                counts[r.outcome] = counts.get(r.outcome, 0) + 1
+    return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+
+
+def _write_atomic(path: Path, payload: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConfig) -> None:
+    n = len(results)
+    tracker = config.tracker
+    if tracker == "oracle":
+        o = config.oracle
+        tracker = (f"oracle (noise {o.noise_px:g} px, outliers {100 * o.outlier_prob:g} %, "
+                   f"dropout {100 * o.dropout_prob:g} %)")
+    h, w = config.image_size
+    print(f"Simulated controller ablation: {n} trajectories x {len(config.variants)} variants, "
+          f"tracker {tracker}, {w}x{h} frames")
+    print(f"success: {config.tolerance.describe()}")
+    print()
+    print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s}   outcomes")
+    print("-" * 100)
+    for name in config.variants:
+        p, se = success_rate(results, name)
+        paper = PAPER.get(name)
+        paper_s = f"{paper[0]:.1f} +- {paper[1]:.1f}" if paper else ""
+        print(f"{runner.VARIANT_LABELS.get(name, name):30s} {100 * p:>16.1f} +- {100 * se:<4.1f}"
+              f" {paper_s:>15s}   {_outcomes(results, name)}")
+    print("-" * 100)
+    # The paper notes the ablated variants suffer most under large changes of scale.
+    big = [t for t in results if t.scale_change >= 2.0]
+    small = [t for t in results if t.scale_change < 2.0]
+    print(f"by scale change: {'':9s}" + "".join(
+        f"{name:>18s}" for name in config.variants))
+    for label, subset in ((f"< 2x   (n={len(small)})", small), (f">= 2x  (n={len(big)})", big)):
+        cells = []
+        for name in config.variants:
+            p, se = success_rate(subset, name)
+            cells.append(f"{100 * p:>10.1f} +- {100 * se:<4.1f}" if subset else f"{'-':>18s}")
+        print(f"  {label:24s}" + "".join(cells))
+    seconds = sum(t.seconds for t in results)
+    print(f"compute: {seconds:.0f} s of worker time, {seconds / max(n, 1):.1f} s per trajectory "
+          "(all variants)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="robotap-bench ablation",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--trajectories", type=int, default=trajectories.NUM_TRAJECTORIES,
+                    help=f"how many of the {trajectories.NUM_TRAJECTORIES} trajectories")
+    ap.add_argument("--tracker", choices=("oracle", "classical", "tapir"), default="oracle")
+    ap.add_argument("--checkpoint", default=os.environ.get("ROBOTAP_TAPIR_CHECKPOINT", ""),
+                    help="TAPIR checkpoint for --tracker tapir (default: "
+                         "$ROBOTAP_TAPIR_CHECKPOINT)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="worker processes (default: all cores)")
+    ap.add_argument("--out", type=Path, default=Path("ablation_results.json"),
+                    help="JSON file for the per-trajectory results")
+    ap.add_argument("--seed", type=int, default=0, help="dataset seed")
+    ap.add_argument("--oracle-noise-px", type=float, default=1.0)
+    ap.add_argument("--oracle-outliers", type=float, default=0.005,
+                    help="oracle: probability per point and frame of a random pixel "
+                         "reported visible")
+    ap.add_argument("--oracle-dropout", type=float, default=0.05,
+                    help="oracle: probability per point and frame of a false occlusion")
+    ap.add_argument("--variants", default=",".join(runner.VARIANTS),
+                    help="comma-separated subset of " + ", ".join(runner.VARIANTS))
+    args = ap.parse_args(argv)
+
+    variants = tuple(v for v in args.variants.split(",") if v)
+    unknown = [v for v in variants if v not in runner.VARIANTS]
+    if unknown:
+        print(f"ablation: unknown variants {unknown}; known: {list(runner.VARIANTS)}",
+              file=sys.stderr)
+        return 2
+    try:
+        indices = trajectories.spread_indices(args.trajectories)
+        oracle = OracleConfig(noise_px=args.oracle_noise_px, outlier_prob=args.oracle_outliers,
+                              dropout_prob=args.oracle_dropout)
+    except ValueError as exc:
+        print(f"ablation: {exc}", file=sys.stderr)
+        return 2
+    if args.tracker == "tapir":
+        # Fail before starting workers: without weights TAPIR cannot run at all.
+        from robotap.tracking.factory import TrackerSection, checkpoint_path
+
+        try:
+            path = checkpoint_path(TrackerSection(backend="tapir", checkpoint=args.checkpoint))
+        except ValueError as exc:
+            print(f"ablation: --tracker tapir: {exc} (pass --checkpoint PATH or set "
+                  "ROBOTAP_TAPIR_CHECKPOINT)", file=sys.stderr)
+            return 2
+        if not path.exists():
+            print(f"ablation: --tracker tapir: checkpoint {path} does not exist",
+                  file=sys.stderr)
+            return 2
+    config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
+                                oracle=oracle, dataset_seed=args.seed, variants=variants)
+
+    t0 = time.perf_counter()
+    results: list[runner.TrajectoryResult] = []
+    # A function of an importable module: this file runs as `robotap_bench`, which spawned
+    # workers cannot import.
+    job = functools.partial(runner.run_trajectory, config=config)
+    bar = tqdm(total=len(indices), desc="trajectories", unit="traj", file=sys.stderr)
+    try:
+        if args.jobs <= 1:
+            for i in indices:
+                results.append(job(i))
+                bar.update()
+        else:
+            # spawn: each worker makes its own GL context (a forked one would share ours).
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(min(args.jobs, len(indices))) as pool:
+                for res in pool.imap_unordered(job, indices):
+                    results.append(res)
+                    bar.update()
+    finally:
+        bar.close()
+    results.sort(key=lambda t: t.index)
+    wall = time.perf_counter() - t0
+
+    print_table(results, config)
+    print(f"wall time: {wall:.0f} s with {max(1, min(args.jobs, len(indices)))} processes")
+    rates = {name: success_rate(results, name) for name in variants}
+    payload = {
+        "bench": "ablation",
+        "config": msgspec.to_builtins(config),
+        "tolerance": config.tolerance.describe(),
+        "wall_s": wall,
+        "summary": {name: {"success": p, "se": se} for name, (p, se) in rates.items()},
+        "paper": {name: {"success": v[0] / 100, "se": v[1] / 100} for name, v in PAPER.items()},
+        "trajectories": msgspec.to_builtins(results),
+    }
+    _write_atomic(args.out, json.dumps(payload, indent=1).encode())
+    print(f"results: {args.out}")
+    line: dict[str, object] = {"bench": "ablation", "n": len(results), "tracker": args.tracker}
+    for name in runner.VARIANTS:
+        if name in rates:
+            line[name] = round(rates[name][0], 4)
+    line["se"] = {name: round(se, 4) for name, (_, se) in rates.items()}
+    if args.tracker == "oracle":
+        line["oracle"] = {"noise_px": oracle.noise_px, "outliers": oracle.outlier_prob,
+                          "dropout": oracle.dropout_prob}
+    print(json.dumps(line))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
