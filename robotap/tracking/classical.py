@@ -77,6 +77,7 @@ class ClassicalTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=
     min_votes: Annotated[int, msgspec.Meta(ge=1)] = 2
     acquire_search_radius_px: Annotated[int, msgspec.Meta(ge=1, le=64)] = 6
     drift_correction: bool = True
+    reference_renew_below_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.8
     drift_correction_max_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     window_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 1
     full_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 5
@@ -295,6 +296,9 @@ class _PointSet:
         r = config.patch_radius_px
         self.reference_big = features["patches"].copy()  # [N, 4r+1, 4r+1], for drift correction
         self.reference = _patch_stack(self.reference_big, r)  # [N, 2r+1, 2r+1], for NCC
+        # [N, 2, 2]: how the reference patch maps into the current frame (the similarity the
+        # neighbours' motion accumulates since the reference was taken: zoom, rotation).
+        self.warp = np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))
         self.active = np.ones(n, bool)
         self.prev_gray: np.ndarray | None = None
         self.windowed = True
@@ -350,10 +354,13 @@ class _PointSet:
             # A point LK gives up on is not moved by LK: where it went is usually the occluder's
             # motion. It follows its visible neighbours instead (below).
             self.visible[tracked[~ok]] = False
+            if good.size:
+                self.warp[good] = _similarity_steps(p0.reshape(-1, 2)[ok], p1[ok],
+                                                    cfg.neighbour_radius_px) @ self.warp[good]
             if good.size and cfg.drift_correction:
                 self._correct_drift(gray, good)
             if good.size:
-                self.ncc[good] = _ncc(_patches(gray, self.xy[good], cfg.patch_radius_px),
+                self.ncc[good] = _ncc(_warped_patches(gray, self.xy[good], self.warp[good], r),
                                       self.reference[good])
                 # Near the edge the patch is partly replicated border and cannot correlate;
                 # there the forward-backward check alone decides.
@@ -362,12 +369,21 @@ class _PointSet:
                             & (p[:, 1] >= r) & (p[:, 1] < h - 1 - r))
                 drifted = good[(self.ncc[good] < cfg.track_min_ncc) & interior]
                 self.visible[drifted] = False
+                # Appearance also changes in ways the similarity does not explain (perspective,
+                # lighting): a point that still looks like its reference, but less so, takes
+                # its current look as the new reference. A sudden change (an occluder) fails
+                # the check above instead. Renewing only then keeps the reference an anchor
+                # against frame-to-frame drift.
+                renew = good[(self.ncc[good] < cfg.reference_renew_below_ncc) & interior
+                             & (self.ncc[good] >= cfg.track_min_ncc)]
+                self._renew_reference(gray, renew)
 
         if start is not None and start.any():
             idx = np.flatnonzero(start)
             self.xy[idx] = self.f["query_xy"][idx] - 0.5
             self.reference_big[idx] = self.f["patches"][idx]
             self.reference[idx] = _patch_stack(self.f["patches"][idx], cfg.patch_radius_px)
+            self.warp[idx] = np.eye(2, dtype=np.float32)
             self.visible[idx] = True
             self.acquired[idx] = True
             self.ncc[idx] = 1.0
@@ -436,8 +452,18 @@ class _PointSet:
     def _correct_drift(self, gray: np.ndarray, idx: np.ndarray) -> None:
         """Re-align points with the patch they had when acquired (frame-to-frame LK drifts)."""
         shift, ok = _lk_align(gray, self.reference_big[idx], self.xy[idx],
-                              self.cfg.patch_radius_px, self.cfg.drift_correction_max_px)
+                              self.cfg.patch_radius_px, self.cfg.drift_correction_max_px,
+                              self.warp[idx])
         self.xy[idx[ok]] += shift[ok]
+
+    def _renew_reference(self, gray: np.ndarray, idx: np.ndarray) -> None:
+        """The current look of points `idx` becomes their reference (warp back to identity)."""
+        if idx.size == 0:
+            return
+        r = self.cfg.patch_radius_px
+        self.reference_big[idx] = _patches(gray, self.xy[idx], 2 * r)
+        self.reference[idx] = _patch_stack(self.reference_big[idx], r)
+        self.warp[idx] = np.eye(2, dtype=np.float32)
 
     def _carry_with_neighbours(self, lost: np.ndarray, motion: np.ndarray, moved: np.ndarray) -> None:
         """Lost points follow the median motion of moving points within `neighbour_radius_px`."""
@@ -454,14 +480,18 @@ class _PointSet:
         """Find each lost point's acquisition patch near its current guess."""
         cfg = self.cfg
         for i in lost:
-            found = _match_template(gray, self.reference[i], self.xy[i], cfg.local_search_radius_px)
+            template = self.reference[i]
+            if not np.allclose(self.warp[i], np.eye(2), atol=1e-3):
+                template = _warp_patch(self.reference_big[i], 1.0, 0.0, cfg.patch_radius_px,
+                                       2 * cfg.patch_radius_px, self.warp[i])
+            found = _match_template(gray, template, self.xy[i], cfg.local_search_radius_px)
             if found is None:
                 continue
             xy, score = found
             self.ncc[i] = score
             if score >= cfg.reacquire_min_ncc:
                 shift, ok = _lk_align(gray, self.reference_big[i][None], xy[None],
-                                      cfg.patch_radius_px, 2.0)
+                                      cfg.patch_radius_px, 2.0, self.warp[i][None])
                 self.xy[i] = xy + shift[0] if ok[0] else xy
                 self.visible[i] = True
 
@@ -531,8 +561,7 @@ class _PointSet:
                 self.visible[i] = True
                 self.acquired[i] = True
                 # From now on the point must look like it looks in *this* video.
-                self.reference_big[i] = _patch(gray, xy, r2)
-                self.reference[i] = _patch(gray, xy, cfg.patch_radius_px)
+                self._renew_reference(gray, np.array([i]))
                 self.ncc[i] = 1.0
 
 
@@ -540,21 +569,25 @@ class _PointSet:
 
 
 def _lk_align(gray: np.ndarray, references: np.ndarray, xy: np.ndarray, radius: int,
-              max_shift: float) -> tuple[np.ndarray, np.ndarray]:
+              max_shift: float, warps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where each reference patch [n, B, B] (centred on its point) lies near `xy` [n, 2].
 
     One LK call on two tall images, the reference patches stacked and the patches of `gray`
-    around `xy` stacked; the flow at each tile centre is the correction. Returns shift [n, 2]
-    and ok [n] (converged and shorter than `max_shift`).
+    around `xy` stacked (sampled through `warps` [n, 2, 2], reference -> image, if given); the
+    flow at each tile centre is the correction. Returns shift [n, 2] in image pixels and
+    ok [n] (converged and shorter than `max_shift`).
     """
     n, big = references.shape[0], references.shape[1]
     centre = big // 2
     # Each tile normalised to the same mean and contrast: LK minimises squared differences, so
     # a gain change between videos (other lighting) would otherwise bias the shift.
     ref = _normalised_tiles(np.asarray(references, np.float32)).reshape(-1, big)
-    cur = _normalised_tiles(np.stack([
-        cv2.getRectSubPix(gray, (big, big), (float(x), float(y)), patchType=cv2.CV_32F)
-        for x, y in xy])).reshape(-1, big)
+    if warps is None:
+        tiles = np.stack([cv2.getRectSubPix(gray, (big, big), (float(x), float(y)),
+                                            patchType=cv2.CV_32F) for x, y in xy])
+    else:
+        tiles = _warped_patches(gray, xy, warps, centre)
+    cur = _normalised_tiles(tiles).reshape(-1, big)
     centres = np.stack([np.full(n, centre, np.float32),
                         centre + big * np.arange(n, dtype=np.float32)], axis=-1)
     win = 2 * radius - 1
@@ -562,8 +595,52 @@ def _lk_align(gray: np.ndarray, references: np.ndarray, xy: np.ndarray, radius: 
         ref, cur, centres.reshape(-1, 1, 2), None, winSize=(win, win), maxLevel=0,
         criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001))
     shift = found.reshape(-1, 2) - centres
+    if warps is not None:
+        shift = np.einsum("nij,nj->ni", warps, shift)
     ok = (status.ravel() == 1) & (np.linalg.norm(shift, axis=1) < max_shift)
     return shift, ok
+
+
+def _warped_patches(gray: np.ndarray, xy: np.ndarray, warps: np.ndarray, radius: int) -> np.ndarray:
+    """Patches [n, 2r+1, 2r+1] float32 of `gray` around `xy` [n, 2], sampled through `warps`
+    [n, 2, 2] (patch offset -> image offset), so they line up with the reference patches."""
+    size = 2 * radius + 1
+    out = np.empty((len(xy), size, size), np.float32)
+    centre = np.array([radius, radius], np.float64)
+    m = np.zeros((2, 3))
+    for k, (p, a) in enumerate(zip(xy, warps, strict=True)):
+        m[:, :2] = a
+        m[:, 2] = p - a @ centre
+        out[k] = cv2.warpAffine(gray, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    return out
+
+
+def _similarity_steps(before: np.ndarray, after: np.ndarray, radius: float) -> np.ndarray:
+    """Per point, the 2x2 similarity (zoom, rotation) that best maps the positions of its
+    neighbours within `radius` from `before` [n, 2] to `after` [n, 2] (least squares about
+    their centroid). Identity where fewer than 4 neighbours, too little spread, or an
+    implausible step (scale outside 0.8..1.25)."""
+    n = before.shape[0]
+    eye = np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))
+    if n < 4:
+        return eye
+    near = np.linalg.norm(before[:, None] - before[None], axis=-1) < radius  # [n, n]
+    count = near.sum(axis=1)
+    w = near.astype(np.float64)
+    mb = (w @ before) / count[:, None]
+    ma = (w @ after) / count[:, None]
+    # Centred coordinates of every neighbour j for every point i: [n, n, 2].
+    pb = before[None] - mb[:, None]
+    pa = after[None] - ma[:, None]
+    norm = np.sum(w * np.sum(pb * pb, axis=-1), axis=1)
+    a = np.sum(w * (pb[..., 0] * pa[..., 0] + pb[..., 1] * pa[..., 1]), axis=1) / np.maximum(norm, 1e-9)
+    b = np.sum(w * (pb[..., 0] * pa[..., 1] - pb[..., 1] * pa[..., 0]), axis=1) / np.maximum(norm, 1e-9)
+    scale = np.hypot(a, b)
+    good = (count >= 4) & (norm > 4 * 100.0) & (scale > 0.8) & (scale < 1.25)
+    out = np.stack([np.stack([a, -b], -1), np.stack([b, a], -1)], -2).astype(np.float32)
+    out[~good] = np.eye(2, dtype=np.float32)
+    return out
 
 
 def _normalised_tiles(tiles: np.ndarray) -> np.ndarray:
@@ -616,9 +693,16 @@ def _ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(den > 1e-6, (a * b).sum(axis=1) / np.maximum(den, 1e-6), 0.0).astype(np.float32)
 
 
-def _warp_patch(big: np.ndarray, scale: float, angle: float, radius: int, big_radius: int) -> np.ndarray:
-    """The query patch as it should look in a frame related by (scale, angle rad) -> [2r+1]^2."""
-    m = cv2.getRotationMatrix2D((float(big_radius), float(big_radius)), -np.rad2deg(angle), scale)
+def _warp_patch(big: np.ndarray, scale: float, angle: float, radius: int, big_radius: int,
+                linear: np.ndarray | None = None) -> np.ndarray:
+    """The patch as it should look in a frame related by (scale, angle rad), or by the 2x2
+    `linear` map if given -> [2r+1]^2."""
+    if linear is None:
+        m = cv2.getRotationMatrix2D((float(big_radius), float(big_radius)), -np.rad2deg(angle), scale)
+    else:
+        m = np.zeros((2, 3))
+        m[:, :2] = linear
+        m[:, 2] = big_radius - linear @ np.array([big_radius, big_radius], np.float64)
     m[:, 2] += radius - big_radius
     size = 2 * radius + 1
     return cv2.warpAffine(big, m, (size, size), flags=cv2.INTER_LINEAR,
