@@ -15,6 +15,7 @@ from robotap.algorithms.arm_watchdog import WatchdogConfig
 from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.bus.config import BusConfig
 from robotap.episodes import EpisodesSection
+from robotap.planning.build import PlanningSection
 from robotap.rerun_view import RerunConfig
 from robotap.sim.config import SimConfig
 from robotap.tracking.factory import TrackerSection
@@ -80,3 +81,4 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     monitor: RerunConfig = RerunConfig()
     episodes: EpisodesSection = EpisodesSection()
     recorder: RecorderConfig = RecorderConfig()
+    planning: PlanningSection = PlanningSection()

@@ -85,7 +85,7 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
     seed = cfg.episodes.demo_seed
     written = list(have)
     bar = tqdm(total=cfg.episodes.demos, initial=len(have), desc=f"recording {cfg.sim.task} demos",
-               unit="demo", file=sys.stdout)
+               unit="demo", file=sys.stdout, disable=None)
     tries = 0
     while len(written) < cfg.episodes.demos:
         path = folder / f"{cfg.sim.task}_{seed:04d}.npz"

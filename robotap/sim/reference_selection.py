@@ -1,0 +1,57 @@
+"""Ground-truth active points (simulation only): the points on the body a stage moves.
+
+A reference for the paper's selection: it uses what no real robot has, the body each query
+point lies on (recovered from the demo's recorded simulator state). Servo stage s of a
+pick-and-place moves the task's object into the gripper (s = 0) and then onto the target
+(s = 1): the points that matter are on `object_body`, then on `target_body`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robotap.demo_format import Demo
+from robotap.planning.build import PlanningSection, Selector
+from robotap.planning.dense_tracking import DenseTracks
+from robotap.sim import ground_truth
+
+
+def query_bodies(world, demos: list[Demo], dense: DenseTracks) -> np.ndarray:
+    """[N] body id of every query point (-1 where the pixel sees nothing)."""
+    physics = world.physics
+    out = np.full(len(dense.queries), -1, np.int64)
+    for d, demo in enumerate(demos):
+        qpos = demo.array("sim_qpos")
+        h, w = demo.frames.shape[1:3]
+        sel = np.flatnonzero(dense.queries[:, 0] == d)
+        for t in np.unique(dense.queries[sel, 1].astype(int)):
+            rows = sel[dense.queries[sel, 1].astype(int) == t]
+            data = physics.scratch_data(qpos[t])
+            xy = dense.queries[rows][:, [3, 2]]
+            try:  # one depth render for the whole frame
+                out[rows] = ground_truth.unproject(physics, xy, w, h, data)[0]
+            except ValueError:  # some pixel sees nothing: label the rest one by one
+                for r, p in zip(rows, xy, strict=True):
+                    try:
+                        out[r] = int(ground_truth.unproject(physics, p[None], w, h, data)[0][0])
+                    except ValueError:
+                        out[r] = -1
+    return out
+
+
+def stage_body(world, s: int) -> str:
+    task = world.task
+    bodies = getattr(task, "stage_bodies", None) or (task.object_body, task.target_body)
+    return bodies[min(s, len(bodies) - 1)]
+
+
+def ground_truth_selector(world, demos: list[Demo], dense: DenseTracks,
+                          params: PlanningSection) -> Selector:
+    bodies = query_bodies(world, demos, dense)
+
+    def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:
+        body = world.physics.model.body(stage_body(world, s)).id
+        seen_at_end = (visible[:, -1] > 0.5).mean(axis=0) >= 0.5
+        return np.flatnonzero((bodies == body) & seen_at_end)
+
+    return select
