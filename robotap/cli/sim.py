@@ -108,10 +108,13 @@ def cmd_tapvid(args: argparse.Namespace) -> int:
 def cmd_view(args: argparse.Namespace) -> int:
     from robotap.sim.demonstrator import run_episode
 
+    suffix = args.out.suffix.lower()
+    if suffix not in (".mp4", ".rrd"):
+        print(f"robotap-sim: --out must end in .mp4 or .rrd, got {args.out}", file=sys.stderr)
+        return 2
     task, physics = _world(args.task, args.width, args.height)
     result = run_episode(physics, task, args.seed, render=True)
     frames = [s.frame for s in result.steps]
-    suffix = args.out.suffix.lower()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(f".{args.out.stem}.tmp{suffix}")
     if suffix == ".mp4":
@@ -125,7 +128,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         for f in frames:
             writer.write(np.ascontiguousarray(f[..., ::-1]))
         writer.release()
-    elif suffix == ".rrd":
+    else:
         import rerun as rr
 
         rec = rr.RecordingStream(f"robotap-sim-{args.task}")
@@ -136,9 +139,6 @@ def cmd_view(args: argparse.Namespace) -> int:
             rec.log("gripper/width", rr.Scalars([s.gripper_width]))
             rec.log("ft/wrench", rr.Scalars(s.wrench))
         rec.save(str(tmp))
-    else:
-        print(f"robotap-sim: --out must end in .mp4 or .rrd, got {args.out}", file=sys.stderr)
-        return 2
     os.replace(tmp, args.out)
     print(f"{args.task} seed {args.seed}: success={result.success} score={result.score}; "
           f"{len(frames)} frames -> {args.out}")

@@ -38,14 +38,16 @@ class Style:
     yaw_speed: float = 0.8  # rad/s
     pause_max: float = 0.5  # s
     via_jitter: float = 0.02  # m, random offset of via-points
-    clearance: float = 0.13  # m, TCP height when moving between objects
+    # m, TCP height when moving between objects: high enough that the wrist camera sees the
+    # target after a grasp (as a person lifts to look), which is what servoing to it needs.
+    clearance: float = 0.26
     aim_error: tuple[float, float] = (0.0, 0.0)  # m, where this "hand" misjudges the target
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> Style:
         return cls(speed=float(rng.uniform(0.08, 0.15)), yaw_speed=float(rng.uniform(0.5, 1.0)),
                    pause_max=float(rng.uniform(0.1, 0.6)), via_jitter=float(rng.uniform(0, 0.03)),
-                   clearance=float(rng.uniform(0.10, 0.16)),
+                   clearance=float(rng.uniform(0.23, 0.29)),
                    aim_error=tuple(np.clip(rng.normal(0, 0.0015, 2), -0.004, 0.004)))
 
 
@@ -190,12 +192,19 @@ class Demonstrator:
             yield self._act(np.array([0.0, 0.0, approach_speed, 0.0]))
         # Slide along the path with force control in z and P control in x, y.
         tool_offset = self.tcp_offset_to_tool
+        # A hand wobbles across the line and presses a little harder or softer than asked.
+        wobble = float(self.rng.uniform(0.0, 0.0015))
+        wobble_hz = float(self.rng.uniform(0.2, 0.6))
+        force = force * float(self.rng.uniform(0.95, 1.05))
+        t = 0.0
         for a, b in zip(path[:-1], path[1:], strict=True):
             seg = b - a
             length = float(np.linalg.norm(seg[:2]))
+            normal = np.array([-seg[1], seg[0], 0.0]) / max(length, 1e-9)
             steps = max(1, int(length / (speed * self.dt)))
             for k in range(1, steps + 1):
-                want = a + seg * k / steps
+                t += self.dt
+                want = a + seg * k / steps + normal * wobble * math.sin(2 * math.pi * wobble_hz * t)
                 tool = self.physics.tcp_position() + tool_offset()
                 pos, rot = self.physics.ee_pose()
                 v_xy = (want[:2] - tool[:2]) * 3.0 + seg[:2] / length * speed

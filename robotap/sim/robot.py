@@ -52,8 +52,8 @@ LEASH_M = 0.03
 LEASH_RAD = 0.3
 
 ARM_JOINTS = ("arm_x", "arm_y", "arm_z", "arm_yaw")
-WORKSPACE_LOW = np.array([-0.5, -0.5, 0.05, -math.pi * 2])
-WORKSPACE_HIGH = np.array([0.5, 0.5, 0.8, math.pi * 2])
+WORKSPACE_LOW = (-0.5, -0.5, 0.05, -math.pi * 2)
+WORKSPACE_HIGH = (0.5, 0.5, 0.8, math.pi * 2)
 
 _MASSES = {"wrist": 0.3, "gripper": 0.5, "finger": 0.05, "camera": 0.05, "link": 0.05}
 
@@ -163,8 +163,7 @@ class ImpedanceController:
     """
 
     def __init__(self, model: mujoco.MjModel) -> None:
-        self._qadr = np.array([model.jnt_qposadr[model.joint(j).id] for j in ARM_JOINTS])
-        self._dadr = np.array([model.jnt_dofadr[model.joint(j).id] for j in ARM_JOINTS])
+        self._qadr = [int(model.jnt_qposadr[model.joint(j).id]) for j in ARM_JOINTS]
         self._spring = [model.actuator(f"{j}_spring").id for j in ARM_JOINTS]
         self._damper = [model.actuator(f"{j}_damper").id for j in ARM_JOINTS]
         self.setpoint_pos = np.zeros(3)
@@ -181,26 +180,41 @@ class ImpedanceController:
         return np.array([wrist[0], wrist[1], wrist[2], self.setpoint_yaw])
 
     def apply(self, data: mujoco.MjData, dt: float) -> None:
-        vx, vy, vz, wz = self.command
-        c, s = math.cos(self.setpoint_yaw), math.sin(self.setpoint_yaw)
+        # Scalar Python on purpose: this runs every physics step, and small numpy calls would
+        # cost more than the physics step itself.
+        vx, vy, vz, wz = (float(v) for v in self.command)
+        yaw = self.setpoint_yaw
+        c, s = math.cos(yaw), math.sin(yaw)
         # EE axes in world: x = (c, s, 0), y = -(-s, c, 0), z = (0, 0, -1).
-        v_world = np.array([c * vx + s * vy, s * vx - c * vy, -vz])
+        wx_, wy_, wz_ = c * vx + s * vy, s * vx - c * vy, -vz
         yaw_rate = -wz
-        q = data.qpos[self._qadr]
-        self.setpoint_pos = self.setpoint_pos + v_world * dt
-        self.setpoint_yaw = self.setpoint_yaw + yaw_rate * dt
-        target = self.joint_targets()
-        # Leash: keep the setpoint within reach of where the wrist actually is.
-        lead = target - q
-        lim = np.array([LEASH_M, LEASH_M, LEASH_M, LEASH_RAD])
-        if np.any(np.abs(lead) > lim):
-            target = q + np.clip(lead, -lim, lim)
-            self.setpoint_yaw = float(target[3])
-            self.setpoint_pos = target[:3] + rot_z(self.setpoint_yaw) @ CAMERA_IN_WRIST
-        target = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
-        cx, cy = CAMERA_IN_WRIST[0], CAMERA_IN_WRIST[1]
-        c, s = math.cos(self.setpoint_yaw), math.sin(self.setpoint_yaw)
+        px = self.setpoint_pos[0] + wx_ * dt
+        py = self.setpoint_pos[1] + wy_ * dt
+        pz = self.setpoint_pos[2] + wz_ * dt
+        yaw = yaw + yaw_rate * dt
+        c, s = math.cos(yaw), math.sin(yaw)
+        cx, cy, cz = CAMERA_IN_WRIST
+        target = [px - (c * cx - s * cy), py - (s * cx + c * cy), pz - cz, yaw]
+        qpos = data.qpos
+        leashed = False
+        for i, lim in enumerate((LEASH_M, LEASH_M, LEASH_M, LEASH_RAD)):
+            q = float(qpos[self._qadr[i]])
+            # Leash: keep the setpoint within reach of where the wrist actually is.
+            if target[i] - q > lim:
+                target[i], leashed = q + lim, True
+            elif target[i] - q < -lim:
+                target[i], leashed = q - lim, True
+            target[i] = min(max(target[i], WORKSPACE_LOW[i]), WORKSPACE_HIGH[i])
+        if leashed:
+            yaw = target[3]
+            c, s = math.cos(yaw), math.sin(yaw)
+            px, py, pz = target[0] + c * cx - s * cy, target[1] + s * cx + c * cy, target[2] + cz
+        self.setpoint_pos = np.array([px, py, pz])
+        self.setpoint_yaw = yaw
         # d/dt of (p - Rz(yaw) c): the flange swings around the camera when yawing.
-        dwrist = v_world - yaw_rate * np.array([-s * cx - c * cy, c * cx - s * cy, 0.0])
-        data.ctrl[self._spring] = target
-        data.ctrl[self._damper] = (dwrist[0], dwrist[1], dwrist[2], yaw_rate)
+        rates = (wx_ + yaw_rate * (s * cx + c * cy), wy_ - yaw_rate * (c * cx - s * cy), wz_,
+                 yaw_rate)
+        ctrl = data.ctrl
+        for i in range(4):
+            ctrl[self._spring[i]] = target[i]
+            ctrl[self._damper[i]] = rates[i]

@@ -47,3 +47,20 @@ def test_tapvid_format(tmp_path):
     assert np.all((points[vis] >= 0) & (points[vis] <= 1))
     # every point is visible on the frame it was queried on (first, middle or last)
     assert np.all(vis[:, [0, t // 2, t - 1]].any(axis=1))
+
+
+def test_view_writes_mp4_and_rrd(tmp_path):
+    import cv2
+
+    mp4 = tmp_path / "ep.mp4"
+    assert sim.main(["view", "--task", "pick_place", "--seed", "2", "--width", "64",
+                     "--height", "48", "--out", str(mp4)]) == 0
+    cap = cv2.VideoCapture(str(mp4))
+    frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, img = cap.read()
+    assert ok and img.shape == (48, 64, 3) and frames > 50
+    rrd = tmp_path / "ep.rrd"
+    assert sim.main(["view", "--task", "pick_place", "--seed", "2", "--width", "32",
+                     "--height", "24", "--out", str(rrd)]) == 0
+    assert rrd.stat().st_size > 10_000
+    assert sim.main(["view", "--task", "pick_place", "--out", str(tmp_path / "x.gif")]) == 2

@@ -50,3 +50,17 @@ def test_pick_place_score_is_placement_error_in_mm():
     ph.set_free_body_pose("cube", pad + np.array([0.03, 0.0, 0.0225 + 0.002]), 0.0)
     ph.step(200)
     assert not task.success(ph)
+
+
+def test_episode_is_deterministic_and_style_varies_by_seed():
+    task, ph = _world("stack")
+    a = run_episode(ph, task, 5)
+    b = run_episode(ph, task, 5)
+    c = run_episode(ph, task, 6)
+    assert len(a.steps) == len(b.steps)
+    np.testing.assert_array_equal(a.steps[-1].qpos, b.steps[-1].qpos)
+    np.testing.assert_array_equal([s.command for s in a.steps], [s.command for s in b.steps])
+    speed = lambda r: max(np.linalg.norm(s.command[:3]) for s in r.steps)  # noqa: E731
+    assert abs(speed(a) - speed(c)) > 0.005 or len(a.steps) != len(c.steps)
+    # 10 Hz records, exactly 100 ms apart
+    assert set(np.diff([s.t_ns for s in a.steps])) == {100_000_000}
