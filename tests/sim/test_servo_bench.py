@@ -1,0 +1,158 @@
+"""The servo benchmark (robotap/sim/servo_bench): deterministic scene and dataset, and a closed
+loop that a working controller wins and a sign-flipped one loses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from robotap.sim.oracle import OracleConfig
+from robotap.sim.servo_bench import runner, trajectories
+from robotap.sim.servo_bench.scene import ServoScene
+from robotap.sim.servo_bench.trajectories import Trajectory, View
+
+SIZE = 256
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = ServoScene(seed=5, num_objects=2, num_backgrounds=4)
+    yield s
+    s.close()
+
+
+def test_scene_is_a_function_of_its_seed(scene):
+    again = ServoScene(seed=5, num_objects=2, num_backgrounds=4)
+    other = ServoScene(seed=6, num_objects=2, num_backgrounds=4)
+    try:
+        assert np.array_equal(scene.model.tex_data, again.model.tex_data)
+        assert np.array_equal(scene.model.geom_size, again.model.geom_size)
+        assert np.array_equal(scene.model.geom_pos, again.model.geom_pos)
+        assert not np.array_equal(scene.model.tex_data, other.model.tex_data)
+    finally:
+        again.close()
+        other.close()
+
+
+def test_show_hides_every_other_object_and_background(scene):
+    traj = trajectories.make_trajectory(0, num_backgrounds=4)
+    pose = trajectories.demo_poses(traj, scene.object_centre(1))[-1]
+    scene.set_camera_pose(pose)
+    scene.show(1, 2)
+    seg = scene.render_segmentation(SIZE, SIZE)
+    seen = set(np.unique(seg).tolist())
+    assert int(scene.object_body_ids[1]) in seen
+    assert int(scene.object_body_ids[0]) not in seen
+    colour_bg2 = scene.render(SIZE, SIZE).copy()
+    scene.show(1, 3)
+    colour_bg3 = scene.render(SIZE, SIZE)
+    obj = seg == scene.object_body_ids[1]
+    # Same object pixels, different background pixels.
+    assert np.array_equal(colour_bg2[obj], colour_bg3[obj])
+    assert np.mean(np.abs(colour_bg2[~obj].astype(int) - colour_bg3[~obj])) > 10
+
+
+def test_dataset_is_reproducible_and_within_its_stated_ranges():
+    assert trajectories.NUM_TRAJECTORIES >= 480
+    assert len(set(trajectories.spread_indices(480))) == 480
+    assert len({i // 24 for i in trajectories.spread_indices(20)}) == 20
+    scales = []
+    for i in trajectories.spread_indices(60):
+        a = trajectories.make_trajectory(i)
+        assert a == trajectories.make_trajectory(i)
+        assert len(set(a.backgrounds)) == 3
+        scales.append(max(a.start.distance, a.end.distance)
+                      / min(a.start.distance, a.end.distance))
+        poses = trajectories.demo_poses(a, np.zeros(3))
+        for p in poses:  # look-down throughout: reachable by the 4-DoF command
+            assert np.allclose(p.rotation[:, 2], [0, 0, -1])
+        assert np.allclose(poses[0].position, trajectories.view_pose(a.start, np.zeros(3))[0])
+        assert np.allclose(poses[-1].position, trajectories.view_pose(a.end, np.zeros(3))[0])
+    assert max(scales) <= 5.0 + 1e-9
+    assert max(scales) > 3.0
+
+
+def test_demo_video_is_reproducible(scene):
+    traj = trajectories.make_trajectory(3, num_backgrounds=4)
+    poses = trajectories.demo_poses(traj, scene.object_centre(0))
+    again = trajectories.demo_poses(traj, scene.object_centre(0))
+    scene.show(0, traj.backgrounds[0])
+    frames = []
+    for p in (poses[0], again[0], poses[-1], again[-1]):
+        scene.set_camera_pose(p)
+        frames.append(scene.render(SIZE, SIZE).copy())
+    assert np.array_equal(frames[0], frames[1])
+    assert np.array_equal(frames[2], frames[3])
+    assert not np.array_equal(frames[0], frames[2])
+
+
+def test_integrate_camera_follows_the_action_frame_convention():
+    pose = trajectories.view_pose(View(0.0, 0.0, 0.3, 0.4), np.zeros(3))
+    away = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.5, 0.0]), 0.1)
+    # +z in the action frame moves the camera back along its optical axis, by 5 cm.
+    assert away.position[2] == pytest.approx(pose.position[2] + 0.05)
+    turned = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 1.0]), 0.1)
+    dt, dr = runner.pose_error(turned, pose)
+    assert dt == pytest.approx(0.0, abs=1e-12)
+    assert dr == pytest.approx(math.degrees(0.1))
+    tilted = runner.integrate_camera(pose, np.array([0, 0, 0, 0.5, 0, 0.0]), 0.1)
+    assert runner.pose_error(tilted, pose)[1] == pytest.approx(math.degrees(0.05))
+
+
+EASY = [
+    Trajectory(0, 0, 0, (0, 1, 2), View(0.15, -0.1, 0.30, 0.3), View(-0.05, 0.05, 0.22, 0.0),
+               20, 11),
+    Trajectory(1, 1, 0, (1, 2, 3), View(-0.2, 0.1, 0.25, -0.4), View(0.1, 0.0, 0.18, -0.2),
+               20, 12),
+    Trajectory(2, 0, 1, (3, 0, 1), View(0.0, 0.2, 0.20, 0.5), View(0.0, -0.1, 0.26, 0.9),
+               20, 13),
+]
+
+
+def _sign_flipped(controller: runner.Controller) -> runner.Controller:
+    def broken(p, vis, g, gv, size):
+        res = controller(p, vis, g, gv, size)
+        return res._replace(velocity=-res.velocity)
+    return broken
+
+
+def test_full_controller_with_the_oracle_converges_and_a_flipped_one_does_not(scene):
+    config = runner.BenchConfig(
+        oracle=OracleConfig(noise_px=0.5, dropout_prob=0.05), num_points=64,
+        max_steps_extra=60)
+    good = runner.servo_controller(runner.VARIANTS["full"], config)
+    bad = _sign_flipped(good)
+    for traj in EASY:
+        def factory(seed: int):
+            return runner.make_tracker(config, scene, seed)
+
+        data = runner.prepare_trajectory(scene, traj, config, factory)
+        scene.show(traj.object_index, traj.backgrounds[2])
+        won = runner.run_controller(scene, data, config, factory(1), good, "full")
+        lost = runner.run_controller(scene, data, config, factory(1), bad, "flipped")
+        assert won.success, won
+        assert won.outcome == "converged"
+        assert won.frames_followed == traj.frames
+        assert won.translation_error_rel < 0.05 and won.rotation_error_deg < 2.0
+        assert not lost.success, lost
+        assert lost.frames_followed < traj.frames // 2
+
+
+def test_goal_tracks_put_each_query_where_it_was_queried(scene):
+    """Queries made on the query video (one background) are tracked in the demo (another
+    background) along the same camera motion: a noise-free oracle finds each point at its
+    query pixel in its query frame."""
+    config = runner.BenchConfig(oracle=OracleConfig(), num_points=32)
+    traj = EASY[0]
+    queries = runner._sample_queries(scene, traj, trajectories.demo_poses(
+        traj, scene.object_centre(traj.object_index)), config)
+    data = runner.prepare_trajectory(
+        scene, traj, config, lambda seed: runner.make_tracker(config, scene, seed))
+    t = queries[:, 0].astype(int)
+    at_query = data.goal_points[t, np.arange(len(t))]
+    seen = data.goal_visibility[t, np.arange(len(t))] > 0.5
+    assert seen.mean() > 0.9
+    assert np.allclose(at_query[seen], queries[seen][:, [2, 1]], atol=0.75)
+    assert data.goal_visibility[0].mean() > 0.6 and data.goal_visibility[-1].mean() > 0.6
