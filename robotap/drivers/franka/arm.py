@@ -1,0 +1,278 @@
+"""Franka Panda/FR3: end-effector (camera-frame) velocity control behind the `Arm` protocol.
+
+Binding: franky (`pip install franky-control`), not pylibfranka. franky runs libfranka's
+1 kHz control loop in its own C++ thread and takes a new Cartesian velocity target at any
+time from Python (`robot.move(motion, asynchronous=True)` preempts the running motion
+seamlessly), with a jerk-limited trajectory generator (Ruckig) that keeps every command
+within the robot's velocity/acceleration/jerk limits. pylibfranka exposes the raw 1 kHz
+callback: the real-time loop would run in Python, under the GIL, next to JAX and asyncio,
+and every missed millisecond is a communication_constraints_violation. franky also ships
+manylinux wheels with libfranka inside, and a libfranka-protocol simulator (franky-sim)
+exists to test against.
+
+Threads: every binding call runs on one worker thread owned by `FrankaArm` (never on the
+event loop), bounded by `call_timeout_s`; franky's real-time loop is franky's own thread.
+
+Commands: a 10 Hz [vx, vy, vz, wz] (or 6-DoF) twist in the camera frame -> `expand_twist`
+-> `limit_twist` (driver caps, direction kept) -> `camera_twist_to_base` (the tool point's
+twist in base-parallel axes, libfranka's O_dP_EE) -> a CartesianVelocityMotion held for
+`hold_s`: if commands stop coming, the robot ramps to rest by itself.
+
+Errors: whatever franky raises (reflex, communication constraints, network, refused
+command) becomes `ArmFault` with libfranka's reason (`faults.arm_fault`), is raised by the
+call that finds it, and stays latched: `command_velocity` refuses motion until `recover()`.
+`stop()` does not re-raise a latched fault (the robot has already stopped itself).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+
+from robotap.drivers.errors import ArmFault
+from robotap.drivers.franka.config import FrankaConfig
+from robotap.drivers.franka.faults import arm_fault
+from robotap.drivers.franka.frames import (
+    base_twist_to_camera,
+    camera_twist_to_base,
+    expand_twist,
+    invert,
+    limit_twist,
+    matrix_to_quat,
+)
+from robotap.drivers.protocols import ArmState
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class FrankaBackend(Protocol):
+    """What `FrankaArm` needs from the binding (all calls blocking, on the worker thread)."""
+
+    def connect(self, config: FrankaConfig) -> None: ...
+    def flange_to_tool(self) -> np.ndarray: ...  # F_T_EE [4, 4]: the tool frame franky moves
+    def tool_pose(self) -> np.ndarray: ...  # O_T_EE [4, 4]
+    def tool_twist(self) -> np.ndarray: ...  # [6] measured, base-parallel, at the tool point
+    def send_velocity(self, twist_base: np.ndarray, hold_s: float) -> None: ...
+    def poll(self) -> None: ...  # raises the error of a failed motion, if any
+    def recover(self) -> None: ...
+    def set_guiding(self, axes: list[bool], elbow: bool) -> None: ...
+    def close(self) -> None: ...
+
+
+class FrankyBackend:
+    """`FrankaBackend` on franky (imported here, lazily: it needs the `franka` extra)."""
+
+    def __init__(self) -> None:
+        self.robot: Any = None
+        self.franky: Any = None
+
+    def connect(self, config: FrankaConfig) -> None:
+        try:
+            import franky
+        except ImportError as e:
+            raise ImportError("the Franka driver needs franky: pip install 'robotap[franka]'"
+                              ) from e
+        self.franky = franky
+        mode = (franky.ControllerMode.CartesianImpedance
+                if config.controller == "cartesian_impedance"
+                else franky.ControllerMode.JointImpedance)
+        realtime = (franky.RealtimeConfig.Enforce if config.realtime == "enforce"
+                    else franky.RealtimeConfig.Ignore)
+        self.robot = franky.Robot(
+            config.host, relative_dynamics_factor=config.relative_dynamics_factor,
+            default_torque_threshold=config.collision_torque_nm,
+            default_force_threshold=config.collision_force_n, controller_mode=mode,
+            realtime_config=realtime)
+        if config.recover_on_connect:
+            self.robot.recover_from_errors()
+        if config.controller == "cartesian_impedance":
+            self.robot.set_cartesian_impedance(list(config.cartesian_stiffness))
+
+    def flange_to_tool(self) -> np.ndarray:
+        return np.asarray(self.robot.state.F_T_EE.matrix, dtype=float)
+
+    def tool_pose(self) -> np.ndarray:
+        return np.asarray(self.robot.current_cartesian_state.pose.end_effector_pose.matrix,
+                          dtype=float)
+
+    def tool_twist(self) -> np.ndarray:
+        twist = self.robot.current_cartesian_state.velocity.end_effector_twist
+        return np.concatenate([np.asarray(twist.linear, float), np.asarray(twist.angular, float)])
+
+    def send_velocity(self, twist_base: np.ndarray, hold_s: float) -> None:
+        f = self.franky
+        motion = f.CartesianVelocityMotion(
+            f.RobotVelocity(f.Twist(twist_base[:3], twist_base[3:])),
+            duration=f.Duration(int(round(hold_s * 1000))))
+        self.robot.move(motion, asynchronous=True)
+
+    def poll(self) -> None:
+        self.robot.poll_motion()
+
+    def recover(self) -> None:
+        if not self.robot.recover_from_errors():
+            raise ArmFault(self.robot.fci_hostname, "automatic error recovery failed",
+                           "robot_mode", False)
+
+    def set_guiding(self, axes: list[bool], elbow: bool) -> None:
+        self.robot.set_guiding_mode(list(axes), elbow)
+
+    def close(self) -> None:
+        self.robot = None
+
+
+class FrankaArm:
+    """The `Arm` protocol on a Franka. `async with FrankaArm(cfg) as arm:`."""
+
+    def __init__(self, config: FrankaConfig, backend: FrankaBackend | None = None,
+                 call_timeout_s: float = 2.0) -> None:
+        self.config = config
+        self.dof = config.dof
+        self.device = f"franka at {config.host}"
+        self.backend = backend if backend is not None else FrankyBackend()
+        self.call_timeout_s = call_timeout_s
+        self.t_flange_cam = config.camera.matrix()
+        self.t_tool_cam: np.ndarray | None = None
+        self.fault: ArmFault | None = None
+        self.teaching = False
+        self.commands = 0
+        self.clipped = 0
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+
+    async def __aenter__(self) -> FrankaArm:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.disconnect()
+
+    async def connect(self) -> None:
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="franka")
+        await self._call(lambda: self.backend.connect(self.config), "connect")
+        f_t_tool = await self._call(self.backend.flange_to_tool, "read F_T_EE")
+        # The camera in franky's tool frame (Desk's end-effector configuration sets F_T_EE).
+        self.t_tool_cam = invert(f_t_tool) @ self.t_flange_cam
+
+    async def disconnect(self) -> None:
+        if self._executor is None:
+            return
+        try:
+            if self.fault is None and not self.teaching:
+                await self.stop()
+        finally:
+            executor, self._executor = self._executor, None
+            await asyncio.get_running_loop().run_in_executor(executor, self.backend.close)
+            executor.shutdown(wait=False)
+
+    # -- Arm protocol ---------------------------------------------------------------------
+    async def command_velocity(self, velocity: np.ndarray) -> None:
+        if self.fault is not None:
+            raise self.fault
+        if self.teaching:
+            raise ArmFault(self.device, "velocity command while in teaching mode",
+                           "robot_mode", True)
+        twist = expand_twist(velocity, self.dof)
+        limited, scale = limit_twist(twist, self.config.max_linear_speed,
+                                     self.config.max_angular_speed)
+        if scale < 1.0:
+            self.clipped += 1
+        await self._call(lambda: self._send(limited), "command velocity")
+        self.commands += 1
+
+    async def stop(self) -> None:
+        if self.fault is not None or self._executor is None:
+            return  # a faulted robot has stopped itself; nothing to send
+        await self._call(lambda: self._send(np.zeros(6)), "stop")
+
+    async def read(self) -> ArmState:
+        t_ns, t_base_tool, tool_twist = await self._call(self._read_state, "read state")
+        t_tool_cam = self._tool_cam()
+        t_base_cam = t_base_tool @ t_tool_cam
+        velocity = base_twist_to_camera(tool_twist, t_base_tool[:3, :3], t_tool_cam)
+        return ArmState(t_base_cam[:3, 3].copy(), matrix_to_quat(t_base_cam[:3, :3]),
+                        velocity, t_ns)
+
+    # -- beyond the protocol --------------------------------------------------------------
+    async def set_teaching(self, enabled: bool) -> None:
+        """Kinesthetic teaching (the paper's demos): stop, then free the configured axes
+        for guiding by hand (hold the pilot's guiding button). `read()` keeps working, so a
+        recorder logs poses at 10 Hz; velocity commands are refused until disabled."""
+        if enabled and not self.teaching:
+            await self.stop()
+            await self._call(lambda: self.backend.set_guiding(
+                list(self.config.teaching_axes), self.config.teaching_elbow), "guiding mode")
+        self.teaching = enabled
+
+    async def recover(self) -> None:
+        """libfranka's automatic error recovery; clears the latched fault. Call only after a
+        person has checked the robot (the protective stop's release is theirs)."""
+        await self._call(self.backend.recover, "recover", latch=False)
+        self.fault = None
+
+    async def check(self) -> None:
+        """Raise `ArmFault` if the running motion has failed (cheap; no command sent)."""
+        if self.fault is not None:
+            raise self.fault
+        await self._call(self.backend.poll, "poll")
+
+    # -- worker thread --------------------------------------------------------------------
+    def _tool_cam(self) -> np.ndarray:
+        if self.t_tool_cam is None:
+            raise ArmFault(self.device, "not connected (call connect() first)", "connection")
+        return self.t_tool_cam
+
+    def _send(self, twist_cam: np.ndarray) -> None:
+        self.backend.poll()
+        r_base_tool = self.backend.tool_pose()[:3, :3]
+        twist_base = camera_twist_to_base(twist_cam, r_base_tool, self._tool_cam())
+        self.backend.send_velocity(twist_base, self.config.hold_s)
+
+    def _read_state(self) -> tuple[int, np.ndarray, np.ndarray]:
+        import time
+
+        self.backend.poll()
+        return time.monotonic_ns(), self.backend.tool_pose(), self.backend.tool_twist()
+
+    async def _call(self, fn: Callable[[], T], what: str, latch: bool = True) -> T:
+        if self._executor is None:
+            raise ArmFault(self.device, f"{what}: not connected (call connect() first)",
+                           "connection")
+        fut = asyncio.get_running_loop().run_in_executor(self._executor, _capture(fn))
+        try:
+            result = await asyncio.wait_for(fut, self.call_timeout_s)
+        except TimeoutError:
+            error: BaseException = ArmFault(
+                self.device, f"{what}: the binding did not return within "
+                f"{self.call_timeout_s:g} s", "connection", False)
+        else:
+            if not isinstance(result, _Failure):
+                return result
+            error = result.error
+            if isinstance(error, ValueError | TypeError) and not isinstance(error, ArmFault):
+                raise error  # our own bad argument, not a robot fault
+        fault = arm_fault(error, self.device)
+        if latch:
+            self.fault = fault
+            log.error("%s", fault)
+        raise fault from (error if error is not fault else None)
+
+
+class _Failure:
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+
+def _capture(fn: Callable[[], T]) -> Callable[[], T | _Failure]:
+    def run() -> T | _Failure:
+        try:
+            return fn()
+        except Exception as e:  # crosses the thread boundary, mapped on the loop
+            return _Failure(e)
+    return run
