@@ -31,6 +31,8 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     multisamples: MSAA samples (0 = off; also costly on CPU).
     timestep: physics step in seconds.
     control_hz: rate of the end-effector velocity interface (the paper's 10 Hz).
+    ft_noise_n: standard deviation of white noise on each force reading, N (torques get
+        1/100 of it, in N m); 0 = exact. A Robotiq FT 300 is about 0.1 N.
     """
 
     task: TaskName = "pick_place"
@@ -42,6 +44,7 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     multisamples: Annotated[int, msgspec.Meta(ge=0, le=16)] = 0
     timestep: Annotated[float, msgspec.Meta(ge=0.0002, le=0.01)] = 0.002
     control_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 10.0
+    ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
 
 
 class _SimFile(msgspec.Struct, forbid_unknown_fields=False):

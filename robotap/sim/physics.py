@@ -121,6 +121,8 @@ class Physics:
         self._grip_target = robot.MAX_WIDTH / 2
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
+        # Sensor noise; tasks reseed it on reset so episodes stay deterministic per seed.
+        self.noise_rng = np.random.default_rng(0)
 
     # --- time -------------------------------------------------------------------------------
     @property
@@ -213,7 +215,11 @@ class Physics:
         in the sensor frame (axes = EE axes, origin at the flange), minus the tare.
         Holding a mass m: fz ~ -m g (the arm holds it up, against +z = down).
         Pressing the tool onto the table with force F: fz ~ +F."""
-        return self._raw_wrench() - self._ft_bias
+        w = self._raw_wrench() - self._ft_bias
+        if self.config.ft_noise_n > 0:
+            sigma = self.config.ft_noise_n * np.array([1, 1, 1, 0.01, 0.01, 0.01])
+            w = w + self.noise_rng.normal(0.0, 1.0, 6) * sigma
+        return w
 
     def gripper_width(self) -> float:
         return float(self.data.qpos[self._finger_qadr[0]] + self.data.qpos[self._finger_qadr[1]])

@@ -160,3 +160,24 @@ async def test_camera_frame_and_6dof_rejection(world):
     assert frame.t_ns == world.clock.now_ns()
     with pytest.raises(ValueError, match="4-DoF"):
         await world.arm.command_velocity(np.array([0, 0, 0, 0.1, 0, 0]))
+
+
+async def test_clock_stays_monotonic_across_resets(world):
+    t0 = world.clock.now_ns()
+    world.reset(1)
+    t1 = world.clock.now_ns()
+    await world.clock.run(until_ns=t1 + 100_000_000)
+    assert t0 <= t1 < world.clock.now_ns()
+    assert world.clock.now_ns() - t1 == 100_000_000
+
+
+async def test_force_noise_option():
+    noisy = SimWorld.create(SimConfig(task="pick_place", seed=0, camera_width=32,
+                                      camera_height=24, ft_noise_n=0.2))
+    readings = []
+    for _ in range(200):
+        noisy.physics.step(5)
+        readings.append((await noisy.force_torque.read())[0])
+    r = np.array(readings)
+    assert np.std(r[:, 2]) == pytest.approx(0.2, rel=0.2)
+    assert abs(np.mean(r[:, 2])) < 0.05  # tared: noise around zero, not a bias

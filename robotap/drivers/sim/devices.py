@@ -37,7 +37,10 @@ class SimWorld:
         return cls(physics, task, SimClock(physics))
 
     def reset(self, seed: int) -> None:
+        """A new episode. Physics time restarts, but the clock keeps counting up (monotonic)."""
+        before = self.clock.now_ns()
         self.task.reset(self.physics, seed)
+        self.clock.offset_ns = before - self.physics.time_ns
 
     @property
     def camera(self) -> SimCamera:

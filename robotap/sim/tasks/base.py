@@ -100,6 +100,7 @@ class Task(ABC):
         """Same seed -> same initial state, bit for bit."""
         mujoco.mj_resetData(physics.model, physics.data)
         rng = np.random.default_rng(seed)
+        physics.noise_rng = np.random.default_rng([seed, 4242])
         physics.reset_robot(HOME_EE, yaw=0.0)
         self.place_objects(physics, rng)
         mujoco.mj_forward(physics.model, physics.data)
