@@ -75,8 +75,8 @@ def arm_fault(error: BaseException, device: str) -> ArmFault:
         details = "; ".join(f"{f}: {ERRORS[f][1]}" if f in ERRORS else f for f in flags)
         return ArmFault(device, f"{name}: {details}", kind, kind in _RECOVERABLE_KINDS)
     if name == "NetworkException":
-        return ArmFault(device, f"connection to the robot lost ({text}); check the FCI cable "
-                        f"and that FCI is enabled in Desk", "connection", False)
+        return ArmFault(device, f"no connection to the robot ({text}); check the FCI cable, "
+                        f"the address, and that FCI is enabled in Desk", "connection", False)
     if name in ("ProtocolException", "IncompatibleVersionException"):
         return ArmFault(device, f"{name}: {text} (libfranka and robot firmware disagree: "
                         f"check the franky/libfranka version for this system image)",

@@ -162,6 +162,15 @@ def test_error_mapping_with_frankys_own_exceptions() -> None:
         "connection"
 
 
+async def test_no_robot_at_the_address_is_a_connection_fault() -> None:
+    pytest.importorskip("franky")
+    arm = FrankaArm(FrankaConfig(host="127.0.0.254", realtime="ignore"), call_timeout_s=5.0)
+    with pytest.raises(ArmFault, match="no connection to the robot") as info:
+        await arm.connect()
+    assert info.value.kind == "connection" and not info.value.recoverable
+    assert "127.0.0.254" in str(info.value)
+
+
 # -- the driver on a fake backend ---------------------------------------------------------
 class FakeBackend:
     def __init__(self) -> None:

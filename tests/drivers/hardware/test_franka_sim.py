@@ -1,0 +1,68 @@
+"""`FrankaArm` end to end through franky and libfranka's network protocol, against the
+franky-sim MuJoCo server on loopback (runs only where `franky-sim` is installed: it is not in
+the `dev` extra, it pulls in pinocchio). The same driver code that talks to a real robot."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+franky = pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from franky_sim import SimulationServer  # noqa: E402
+from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: E402
+
+from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig  # noqa: E402
+from robotap.drivers.franka.frames import quat_to_matrix  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def sim_host() -> Iterator[str]:
+    with MujocoSimulator(enable_visualization=False) as sim:
+        robot = sim.add_robot()
+        with SimulationServer(sim) as server:
+            server.run_async()
+            yield robot.hostname
+
+
+async def drive(arm: FrankaArm, twist: list[float], seconds: float) -> None:
+    for _ in range(int(seconds * 10)):
+        await arm.command_velocity(np.array(twist))
+        await asyncio.sleep(0.1)
+    await arm.stop()
+    await asyncio.sleep(0.4)
+
+
+async def test_camera_frame_velocity_moves_the_camera_that_way(sim_host: str) -> None:
+    # A camera 8 cm beyond the flange, turned 90 degrees about the flange z: image-right is
+    # the flange's y, so the conversion really has to use the extrinsics.
+    s = np.sqrt(0.5)
+    cfg = FrankaConfig(host=sim_host, realtime="ignore", controller="cartesian_impedance",
+                       relative_dynamics_factor=0.3, max_linear_speed=0.1,
+                       camera=Extrinsics(translation=[0.0, 0.0, 0.08],
+                                         quaternion_wxyz=[s, 0.0, 0.0, s]))
+    async with FrankaArm(cfg) as arm:
+        start = await arm.read()
+        r_base_cam = quat_to_matrix(start.quaternion)
+        for axis, twist in ((2, [0, 0, 0.05, 0]), (0, [0.05, 0, 0, 0]), (1, [0, -0.05, 0, 0])):
+            before = await arm.read()
+            await drive(arm, twist, 0.8)
+            after = await arm.read()
+            moved = after.position - before.position
+            direction = r_base_cam[:, axis] * np.sign(sum(twist))
+            along = float(moved @ direction)
+            assert along > 0.006, f"camera axis {axis}: moved {moved} (wanted along {direction})"
+            assert np.linalg.norm(moved - along * direction) < 0.35 * along
+            assert np.linalg.norm(after.velocity[:3]) < 0.01  # stopped
+        # The camera orientation held (only translations were commanded).
+        final = quat_to_matrix((await arm.read()).quaternion)
+        assert np.abs(final - r_base_cam).max() < 0.05
+        assert arm.fault is None and arm.commands == 24
+        # (Teaching mode is not exercised here: franky-sim 1.0.4 does not implement
+        # libfranka's SetGuidingMode command and drops the connection.)
