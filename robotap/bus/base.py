@@ -5,7 +5,9 @@ Delivery rules, the same for every implementation:
   counted in `decode_errors` and logged with the topic; the subscriber never sees it;
 - `latest` subscriptions hold one sample (a slow reader gets the newest, older ones count as
   `dropped`); `queue` subscriptions hold up to `depth` and drop the oldest when full;
-- samples are handed to the asyncio loop in one hop and read from the loop only.
+- samples are handed to the asyncio loop in one hop and read from the loop only;
+- subscribers in the publishing process get the message object itself, at once (no encode,
+  no copy: it was type-checked at `publish`); other processes get it through the transport.
 """
 
 from __future__ import annotations
@@ -168,12 +170,16 @@ class Bus(ABC):
             sub._put(msg)
 
     def publish(self, topic: Topic[T], msg: T) -> None:
-        """Send `msg` (must be a `topic.type`). Never blocks the loop."""
+        """Send `msg` (must be a `topic.type`). Never blocks the loop. Call from the loop."""
         if type(msg) is not topic.type:
             raise TypeError(f"publish on {topic.key}: got {type(msg).__name__}, "
                             f"topic carries {topic.type.__name__}")
         self._counters.of(topic.key).published += 1
-        self._put(topic, self.encode(msg))
+        self._deliver_local(topic, msg)
+        self._put(topic, msg)
+
+    def _deliver_local(self, topic: Topic[T], msg: T) -> None:
+        self._dispatch(topic, msg)
 
     def stats(self) -> dict[str, TopicStats]:
         return dict(self._counters.by_key)
@@ -182,7 +188,8 @@ class Bus(ABC):
     def _declare_subscriber(self, topic: Topic[Any]) -> None: ...
 
     @abstractmethod
-    def _put(self, topic: Topic[Any], payload: bytes) -> None: ...
+    def _put(self, topic: Topic[Any], msg: Any) -> None:
+        """Send `msg` to the subscribers of other processes (encode only if there are any)."""
 
     @abstractmethod
     def serve(self, key: str, handler: QueryHandler) -> None:

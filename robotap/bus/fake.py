@@ -26,8 +26,13 @@ class FakeBus(Bus):
     def _declare_subscriber(self, topic: Topic[Any]) -> None:
         self._topics[topic.key] = topic
 
-    def _put(self, topic: Topic[Any], payload: bytes) -> None:
-        self._deliver(topic.key, payload)
+    def _deliver_local(self, topic: Topic[Any], msg: Any) -> None:
+        # The fake bus runs every message through encode -> decode, so actor unit tests also
+        # exercise decode-as-validation of what the actor publishes.
+        self._deliver(topic.key, self.encode(msg))
+
+    def _put(self, topic: Topic[Any], msg: Any) -> None:
+        pass  # no other processes
 
     def _deliver(self, key: str, payload: bytes) -> None:
         topic = self._topics.get(key)
@@ -38,8 +43,8 @@ class FakeBus(Bus):
             self._dispatch(topic, msg)
 
     def publish(self, topic: Topic[T], msg: T) -> None:
-        self._sent.setdefault(topic.key, []).append(msg)
         super().publish(topic, msg)
+        self._sent.setdefault(topic.key, []).append(msg)
 
     def inject_raw(self, topic: Topic[Any], payload: bytes) -> None:
         """Deliver raw bytes as if a remote peer had sent them (for malformed-payload tests)."""

@@ -81,7 +81,9 @@ class ZenohBus(Bus):
             except RuntimeError:  # loop already closed: the process is shutting down
                 pass
 
-        self._zsubs.append(self._session.declare_subscriber(self.full_key(topic.key), on_sample))
+        # Remote origin only: this process's own messages were delivered at publish time.
+        self._zsubs.append(self._session.declare_subscriber(
+            self.full_key(topic.key), on_sample, allowed_origin=zenoh.Locality.REMOTE))
 
     def _publisher(self, topic: Topic[Any]) -> zenoh.Publisher:
         pub = self._publishers.get(topic.key)
@@ -90,14 +92,18 @@ class ZenohBus(Bus):
             congestion = (zenoh.CongestionControl.DROP if topic.delivery == "latest"
                           else zenoh.CongestionControl.BLOCK)
             pub = self._session.declare_publisher(
-                self.full_key(topic.key), congestion_control=congestion, express=True)
+                self.full_key(topic.key), congestion_control=congestion, express=True,
+                allowed_destination=zenoh.Locality.REMOTE)
             self._publishers[topic.key] = pub
         return pub
 
-    def _put(self, topic: Topic[Any], payload: bytes) -> None:
+    def _put(self, topic: Topic[Any], msg: Any) -> None:
         if self._closed:
             raise RuntimeError(f"publish on {topic.key} after the bus was closed")
-        self._publisher(topic).put(payload)
+        pub = self._publisher(topic)
+        # Encoding a frame costs a copy; skip it when no other process listens (~1 us check).
+        if pub.matching_status.matching:
+            pub.put(self.encode(msg))
 
     def serve(self, key: str, handler: QueryHandler) -> None:
         loop = self._loop_or_running()

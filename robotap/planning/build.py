@@ -57,6 +57,8 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
     seed: int = 0
     cache_dir: str = "cache/tracks"
+    # ground_truth selection: keep body points visible in at least this fraction of frames.
+    gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
 
 
 class PlanBuildError(ValueError):

@@ -50,8 +50,10 @@ def ground_truth_selector(world, demos: list[Demo], dense: DenseTracks,
     bodies = query_bodies(world, demos, dense)
 
     def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:
+        # Points on the body, tracked for a good part of the segment (as the paper's second
+        # pass saliency keeps them): far-away views need points queried far away.
         body = world.physics.model.body(stage_body(world, s)).id
-        seen_at_end = (visible[:, -1] > 0.5).mean(axis=0) >= 0.5
-        return np.flatnonzero((bodies == body) & seen_at_end)
+        salient = (visible > 0.5).mean(axis=(0, 1)) >= params.gt_min_visibility
+        return np.flatnonzero((bodies == body) & salient)
 
     return select

@@ -140,3 +140,22 @@ def test_listen_endpoints_are_loopback_unless_allowed(ep, ok):
         with pytest.raises(ValueError):
             BusConfig(listen=[ep])
     BusConfig(listen=["tcp/0.0.0.0:7447"], allow_remote=True)
+
+
+async def test_local_subscribers_get_the_object_once_and_peers_get_a_copy_once(loopback_endpoint):
+    a = await ZenohBus.open(BusConfig(listen=[loopback_endpoint]))
+    b = await ZenohBus.open(BusConfig(connect=[loopback_endpoint]))
+    try:
+        local = a.subscribe(topics.GRIPPER_COMMAND)
+        remote = b.subscribe(topics.GRIPPER_COMMAND)
+        await wait_for_peer(a)
+        msg = m.GripperCommand(stamp_ns=42, action="close")
+        a.publish(topics.GRIPPER_COMMAND, msg)
+        assert local.poll() is msg                      # same object, delivered at publish
+        got = await asyncio.wait_for(remote.recv(), 5)
+        assert got == msg and got is not msg
+        await asyncio.sleep(0.3)
+        assert local.poll() is None and remote.poll() is None  # no echo, no duplicate
+    finally:
+        await a.close()
+        await b.close()
