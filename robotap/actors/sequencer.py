@@ -29,7 +29,12 @@ from robotap.motion_plan import ForceStage, MotionPlan
 
 
 class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """period_s: step this often when tracks stop coming.
+    tracks_timeout_s: during a servo or force stage, no tracks for this long ends the run as
+        failed ("tracker silent"); the arm has long been stopped by its watchdog by then."""
+
     period_s: Annotated[float, msgspec.Meta(gt=0)] = 0.1
+    tracks_timeout_s: Annotated[float, msgspec.Meta(gt=0)] = 3.0
 
 
 class SequencerActor(Actor):
@@ -57,9 +62,17 @@ class SequencerActor(Actor):
         period_ns = int(self.cfg.period_s * 1e9)
         self.publish(topics.TRACKER_QUERY, m.QuerySelection(
             stamp_ns=self.now_ns(), source=self.name, stage=self._query(self.machine.query_stage(0))))
+        last_tracks_ns = self.now_ns()
         try:
             while self.outcome == "running":
                 got = await sel.wait(self.now_ns() + period_ns)
+                if "tracks" in got:
+                    last_tracks_ns = self.now_ns()
+                elif self._needs_tracks() and (
+                        self.now_ns() - last_tracks_ns > self.cfg.tracks_timeout_s * 1e9):
+                    self._fail(f"tracker silent: no tracks for {self.cfg.tracks_timeout_s:g} s "
+                               f"in stage {self.state.stage_index}")
+                    break
                 # A tick without new tracks passes none: stepping on the same tracks twice
                 # would count as progress along the demo.
                 obs = self._observe(got.get("tracks"), gripper.latest(), wrench.latest())
@@ -67,6 +80,19 @@ class SequencerActor(Actor):
                 self._publish(out, got.get("tracks"))
         finally:
             sel.close()
+
+    def _needs_tracks(self) -> bool:
+        i = self.state.stage_index
+        return i < len(self.plan.stages) and hasattr(self.plan.stages[i], "segment")
+
+    def _fail(self, reason: str) -> None:
+        self.outcome, self.reason, self.failed = "failed", reason, True
+        self.log.error("plan failed: %s", reason)
+        i = self.state.stage_index
+        stage = self.plan.stages[i]
+        self.publish(topics.STAGE_STATUS, m.StageStatus(
+            stamp_ns=self.now_ns(), source=self.name, stage=i, name=stage.name,
+            kind=type(stage).__name__, outcome="failed", reason=reason))
 
     @staticmethod
     def _query(stage: int | None) -> int:

@@ -196,3 +196,18 @@ async def test_sequencer_times_out_without_tracks_and_reports_failure():
     last = bus.sent(topics.STAGE_STATUS)[-1]
     assert last.outcome == "failed" and "timed out" in last.reason
     assert actor.failed
+
+
+async def test_sequencer_fails_the_run_when_the_tracker_goes_silent():
+    bus, clock = FakeBus(), FakeClock()
+    actor = SequencerActor("sequencer", ActorContext(bus, clock), plan(), StageMachineParams(),
+                           SequencerConfig(tracks_timeout_s=1.0))
+    task = await start(actor)
+    for _ in range(3):
+        bus.publish(topics.TRACKS, tracks(grid() + 20.0, t=clock.now_ns()))
+        await clock.advance(100 * MS)
+    for _ in range(12):  # the tracker died
+        await clock.advance(100 * MS)
+    assert task.done() and actor.failed
+    last = bus.sent(topics.STAGE_STATUS)[-1]
+    assert last.outcome == "failed" and "tracker silent" in last.reason
