@@ -1,4 +1,4 @@
-"""`classical` tracker: SIFT context voting + patch matching + pyramidal Lucas-Kanade.
+"""`classical` tracker: SIFT context voting + patch correlation + pyramidal Lucas-Kanade.
 
 The weaker fallback for machines without a TAPIR checkpoint (and the default tracker of the
 simulated demo). No weights, OpenCV only. It implements `robotap.tracking.protocol.Tracker`,
@@ -7,26 +7,34 @@ found in another (the live stream).
 
 How it works
 - Query features (per point, from its query frame): the K nearest SIFT keypoints within
-  `context_radius_px` (descriptor, offset to the point, scale, orientation) and a grey patch
-  around the point.
-- Acquisition (global, when a point has no verified position): SIFT on the live frame; every
+  `context_radius_px` (descriptor as uint8, offset to the point, scale, orientation) and a
+  grey patch of radius 2 * `patch_radius_px` around the point.
+- Acquisition (a point not yet found in this video, or lost): SIFT on the live frame; every
   ratio-test match of a context keypoint votes for the point at
-  `kp_live + s * R(dtheta) * offset` (similarity from the keypoint pair); the largest cluster
+  `kp_live + s * R(dtheta) * offset` (the similarity of the keypoint pair); the largest cluster
   of agreeing votes (>= `min_votes`) gives a location, scale and rotation; the query patch,
-  warped by that similarity, is then matched (normalised cross-correlation, sub-pixel peak) in
-  a small window, and the point is accepted if the correlation is high enough.
-- Tracking (every frame): pyramidal Lucas-Kanade from the previous frame, forward and
-  backward; a point stays visible if the forward-backward error is small and its patch still
-  correlates with the patch it had when it was acquired (this is what catches occluders,
-  which LK alone happily follows).
-- Lost points: their position is carried along by the median motion of visible neighbours;
-  each frame the acquisition patch is searched near it (cheap); every
-  `global_redetect_interval` frames the global acquisition runs again (SIFT, ~60-80 ms at
-  640x480 on this CPU, so it is rationed).
+  warped by that similarity, is matched by normalised correlation in a small window (peak
+  inside the window and clear of the second best, else rejected), then refined by LK against
+  the warped patch (contrast-normalised, so lighting changes between videos do not bias it).
+  Before that, a point is also looked for where it was in the query frame (accepted only at
+  correlation >= `prior_min_ncc`): the query frame itself, or a static part of the scene.
+- Tracking (every frame): pyramidal LK from the previous frame, forward and backward; a point
+  stays visible if the forward-backward error is below `forward_backward_max_px` and its patch
+  still correlates (>= `track_min_ncc`) with its reference patch, seen through the similarity
+  (zoom, rotation) that its neighbours' motion has accumulated since the reference was taken.
+  That check is what catches occluders, which LK alone follows. The same warped reference
+  anchors an LK drift correction each frame. The reference is renewed only when the point
+  still matches but less well (< `reference_renew_below_ncc`).
+- Lost points: carried along by the median motion of visible neighbours; each frame their
+  reference is searched near that guess (cheap); every `window_search_interval` frames the
+  SIFT acquisition runs in one window of `roi_side_px` (bounded cost); points never found run
+  it on the whole frame every `full_search_interval` frames, backing off to 8x while nothing
+  turns up. Frames larger than `detect_max_side_px` are searched downscaled.
 
 Offline mode (`track_offline`, used by `robotap-track --mode offline` and `robotap-eval
 --mode offline`): each point starts at its exact query position in its query frame and is
-tracked forward to the end and backward to the start, with the same loss/re-detection rules.
+tracked forward to the end and backward to the start, with the same loss/re-detection rules
+(SIFT on the whole frame every frame, cached).
 
 Visibility and logits: `step` returns visibility in [0.55, 0.98] for verified points (rising
 with patch correlation) and in [0.02, 0.40] for lost ones, never near 0.5.
@@ -34,9 +42,33 @@ with patch correlation) and in [0.02, 0.40] for lost ones, never near 0.5.
 expected_dist = -12 (constant; this tracker has no separate uncertainty), so that TAPIR's rule
 `(1-sigmoid(occ))(1-sigmoid(expd)) > 0.5` gives exactly `v > 0.5`.
 
-Measured accuracy (TAP-Vid metrics at 256x256, `robotap.tracking.video_io.synthetic_plane_video`:
-a textured plane moved by smooth homographies with a sweeping occluder bar; see the end of
-this docstring for how to reproduce). Figures: see MEASURED below.
+Measured (2026-12-13, 2-core CPU shared with other jobs, so times are upper bounds), TAP-Vid
+metrics x100 at 256x256 scale, query mode first:
+
+| case                                                        |   AJ | <d_avg |   OA |
+| ----------------------------------------------------------- | ---- | ------ | ---- |
+| generated plane, same video, offline (5 videos, 32 frames)  | 91.1 |   96.5 | 97.4 |
+| generated plane, same video, online                         | 90.7 |   96.2 | 96.0 |
+| generated plane, queries from another video, online         | 93.4 |   97.4 | 96.7 |
+| the same three, twice the motion (6 px, 1 deg, 1 % per frame) | 91.6 / 88.5 / 85.5 | 97.5 / 94.6 / 93.0 | |
+| 640x480 plane, 128 cross-video queries, online              | 90.5 |        |      |
+| sim wrist camera (320x240, pick_place / stack, whole episode, |      |        |      |
+|   queries on frame 0), points on objects, same episode      | 40.4 / 28.7 | 63.8 / 50.3 | 75.5 / 64.5 |
+|   points on objects, queries from another episode           | 42.0 / 24.6 | 60.2 / 47.8 | 70.0 / 60.2 |
+|   all points (mostly low-texture table), same episode       | 26.4 / 15.6 | 37.1 / 28.1 | 75.1 / 69.6 |
+
+Generated plane: `robotap.tracking.video_io.synthetic_plane_video` (a textured plane under
+smooth homographies, a solid occluder bar sweeping across, exact tracks; the cross-video demo
+has other motion, gain 0.8 and noise 3). Reproduce the same-video rows with
+`write_tapvid_pickle` + `robotap-eval --backend classical [--mode offline]`. The sim rows
+(ground truth from `robotap.sim.ground_truth`) show where it breaks: scale changes of several
+times as the wrist camera descends, low-texture surfaces, the gripper occluding the object.
+For comparison, the RoboTAP paper reports online TAPIR at AJ 59.1 on its real robot dataset.
+
+Cost per online step, 640x480, 128 points (machine load 5-10 on 2 cores): median 15.5 ms of
+process CPU (38.6 ms wall), p90 25.7 ms CPU; the first step after `set_queries` (SIFT on the
+whole frame, matching all queries) about 0.5 s wall; a whole-frame search for never-found
+queries 60-80 ms, at most every 5 frames and backing off to every 40.
 """
 
 from __future__ import annotations
@@ -65,6 +97,7 @@ class ClassicalTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=
     track_min_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.6
     reacquire_min_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.8
     acquire_min_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.7
+    prior_min_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.95
     local_search_radius_px: Annotated[int, msgspec.Meta(ge=1, le=128)] = 16
     neighbour_radius_px: Annotated[float, msgspec.Meta(gt=0.0)] = 64.0
     context_radius_px: Annotated[float, msgspec.Meta(gt=0.0, le=256.0)] = 40.0
@@ -79,7 +112,7 @@ class ClassicalTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=
     drift_correction: bool = True
     reference_renew_below_ncc: Annotated[float, msgspec.Meta(ge=-1.0, le=1.0)] = 0.8
     drift_correction_max_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
-    window_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 1
+    window_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 2
     full_search_interval: Annotated[int, msgspec.Meta(ge=1)] = 5
 
 
@@ -395,6 +428,9 @@ class _PointSet:
         lost = np.flatnonzero(self.active & ~self.visible & self.acquired)
         if lost.size:
             self._local_search(gray, lost)
+        never = np.flatnonzero(self.active & ~self.acquired)
+        if never.size:
+            self._prior_search(gray, never)
         self._schedule_global_search(gray)
         self.prev_gray = gray
 
@@ -471,10 +507,12 @@ class _PointSet:
         if src.size == 0:
             return
         d = np.linalg.norm(self.xy[lost, None, :] - self.xy[None, src, :], axis=-1)
-        for row, i in enumerate(lost):
-            near = src[d[row] < self.cfg.neighbour_radius_px]
-            if near.size:
-                self.xy[i] += np.median(motion[near], axis=0)
+        near = d < self.cfg.neighbour_radius_px  # [L, S]
+        has = near.any(axis=1)
+        if not has.any():
+            return
+        candidates = np.where(near[has, :, None], motion[src][None], np.nan)  # [L', S, 2]
+        self.xy[lost[has]] += np.nanmedian(candidates, axis=1).astype(np.float32)
 
     def _local_search(self, gray: np.ndarray, lost: np.ndarray) -> None:
         """Find each lost point's acquisition patch near its current guess."""
@@ -494,6 +532,28 @@ class _PointSet:
                                       cfg.patch_radius_px, 2.0, self.warp[i][None])
                 self.xy[i] = xy + shift[0] if ok[0] else xy
                 self.visible[i] = True
+
+    def _prior_search(self, gray: np.ndarray, idx: np.ndarray) -> None:
+        """Points never found yet, looked for where they were in the query frame.
+
+        Same camera, same place (the query frame itself, or a static part of a demo scene):
+        found at once even where too few keypoints surround it for the context vote. Only a
+        near-perfect, unambiguous correlation counts, since another video's position is no
+        evidence by itself.
+        """
+        cfg = self.cfg
+        for i in idx:
+            found = _match_template(gray, self.reference[i], self.xy[i], cfg.local_search_radius_px)
+            if found is None or found[1] < cfg.prior_min_ncc:
+                continue
+            xy = found[0]
+            shift, ok = _lk_align(gray, self.reference_big[i][None], xy[None],
+                                  cfg.patch_radius_px, 2.0)
+            self.xy[i] = xy + shift[0] if ok[0] else xy
+            self.visible[i] = True
+            self.acquired[i] = True
+            self.ncc[i] = found[1]
+            self._renew_reference(gray, np.array([i]))
 
     def _global_search(self, gray: np.ndarray, lost: np.ndarray,
                        roi: tuple[int, int, int, int] | None) -> None:
