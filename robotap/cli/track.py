@@ -16,10 +16,13 @@ What a backend must offer beyond `robotap.tracking.protocol.Tracker` (duck-typed
 - `--mode offline`: `track_offline(frames, queries) -> (tracks [N, T, 2], occlusion_logits
   [N, T], expected_dist_logits [N, T])`.
 - `--mode online` uses `query_features` + `set_queries` + per frame `step_logits(frame) ->
-  (points [N, 2], occlusion_logits [N], expected_dist_logits [N])` if the backend has it, else
-  `step` (logits then derived from its visibility as for classical).
+  (points [N, 2], occlusion_logits [N], expected_dist_logits [N])`, or `step_with_logits(frame)
+  -> (points, visibility, occlusion_logits, expected_dist_logits)`, if the backend has one,
+  else `step` (logits then derived from its visibility as for classical).
 - `--backend tapir` builds its tracker with `robotap.tracking.tapir_backend.load_tracker(
-  checkpoint, variant=None)` (or `TapirTracker.from_checkpoint(checkpoint, variant=None)`).
+  checkpoint, variant=None)` or `TapirTracker.from_checkpoint(checkpoint, variant=None)`.
+  A relative --checkpoint that does not exist here is looked for in the default checkpoint
+  folder (`robotap.tracking.factory.DEFAULT_CHECKPOINT_DIR`, ~/.cache/robotap/checkpoints).
 """
 
 from __future__ import annotations
@@ -54,8 +57,7 @@ def build_tracker(backend: str, checkpoint: str | None, variant: str | None = No
         raise CliError(f"unknown backend {backend!r}; choose 'tapir' or 'classical'")
     if checkpoint is None:
         raise CliError("--backend tapir needs --checkpoint CKPT.npy (or use --backend classical)")
-    if not Path(checkpoint).is_file():
-        raise CliError(f"--checkpoint {checkpoint}: no such file")
+    path = resolve_checkpoint(checkpoint)
     try:
         module = importlib.import_module(TAPIR_MODULE)
     except ModuleNotFoundError as e:
@@ -70,7 +72,26 @@ def build_tracker(backend: str, checkpoint: str | None, variant: str | None = No
         factory = getattr(module.TapirTracker, "from_checkpoint", None)
     if factory is None:
         raise CliError(f"{TAPIR_MODULE} offers neither load_tracker() nor TapirTracker.from_checkpoint()")
-    return factory(Path(checkpoint), variant=variant)
+    return factory(path, variant=variant)
+
+
+def resolve_checkpoint(checkpoint: str) -> Path:
+    """`checkpoint` as given, or (relative and absent) under the default checkpoint folder."""
+    path = Path(checkpoint).expanduser()
+    if path.is_file():
+        return path
+    tried = [str(path)]
+    if not path.is_absolute():
+        try:
+            from robotap.tracking import factory
+        except ImportError:
+            factory = None
+        if factory is not None:
+            candidate = Path(factory.DEFAULT_CHECKPOINT_DIR) / path
+            if candidate.is_file():
+                return candidate
+            tried.append(str(candidate))
+    raise CliError(f"--checkpoint {checkpoint}: no such file (looked at {', '.join(tried)})")
 
 
 def track_video(
@@ -94,10 +115,13 @@ def track_video(
     elif mode == "online":
         tracker.set_queries(tracker.query_features(frames, queries))
         step_logits = getattr(tracker, "step_logits", None)
+        step_with_logits = getattr(tracker, "step_with_logits", None)
         points, occ_list, expd_list = [], [], []
         for frame in frames:
             if step_logits is not None:
                 p, o, e = step_logits(frame)
+            elif step_with_logits is not None:
+                p, _, o, e = step_with_logits(frame)
             else:
                 p, visibility = tracker.step(frame)
                 o, e = logits_from_visibility(visibility)

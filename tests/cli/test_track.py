@@ -113,3 +113,49 @@ def test_offline_needs_a_backend_that_has_it(clip):
 
     with pytest.raises(track_cli.CliError, match="no offline mode"):
         track_cli.track_video(OnlineOnly(), clip.frames, np.zeros((1, 3), np.float32), "offline")
+
+
+def test_tapir_backend_is_built_from_the_checkpoint(tmp_path, clip, inputs, monkeypatch):
+    # The CLI's seam to the TAPIR backend, without JAX: a stand-in module offering
+    # TapirTracker.from_checkpoint and step_with_logits, as robotap.tracking.tapir_backend does.
+    import sys
+    import types
+
+    video, qpath, queries = inputs
+    ckpt = tmp_path / "causal_tapir_checkpoint.npy"
+    ckpt.write_bytes(b"weights")
+    seen = {}
+
+    class FakeTapir:
+        name = "tapir"
+
+        @classmethod
+        def from_checkpoint(cls, path, variant=None):
+            seen["path"], seen["variant"] = path, variant
+            return cls()
+
+        def query_features(self, frames, q):
+            self.q = q
+            return None
+
+        def set_queries(self, features):
+            pass
+
+        def step_with_logits(self, frame):
+            n = len(self.q)
+            return (self.q[:, [2, 1]], np.ones(n), np.full(n, -3.0), np.full(n, 2.0))
+
+    module = types.ModuleType("fake_tapir_backend")
+    module.TapirTracker = FakeTapir
+    monkeypatch.setitem(sys.modules, "fake_tapir_backend", module)
+    monkeypatch.setattr(track_cli, "TAPIR_MODULE", "fake_tapir_backend")
+    out = tmp_path / "t.npz"
+    assert track_cli.main(["--checkpoint", str(ckpt), "--video", str(video), "--queries",
+                           str(qpath), "--out", str(out), "--variant", "causal_tapir"]) == 0
+    assert seen == {"path": ckpt, "variant": "causal_tapir"}
+    with np.load(out) as f:
+        np.testing.assert_allclose(f["occlusion_logits"], -3.0)
+        np.testing.assert_allclose(f["expected_dist_logits"], 2.0)
+        # (1 - sigmoid(-3)) (1 - sigmoid(2)) = 0.953 * 0.119 < 0.5: TAPIR's rule, not occ < 0.
+        assert not f["visible"].any()
+        np.testing.assert_allclose(f["tracks"][:, 3], queries[:, [2, 1]])
