@@ -132,9 +132,12 @@ def ungroup(a):
 def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32) -> dict:
     """The pytree the model functions take, from a validated checkpoint tree.
 
-    Mixer blocks are stacked on a leading axis of 12 for `lax.scan`; depthwise kernels
-    (3, 1, C) become (3, C) in group-major channel order (`group_major`). With `dtype=bfloat16`, only conv and linear kernels are cast
-    (matmul operands); norms, biases and depthwise kernels stay float32.
+    Mixer blocks are a list of 12 dicts (unrolled: slicing stacked weights inside a loop makes
+    XLA copy every matmul kernel on every call); depthwise kernels
+    (3, 1, C) become (3, C) in group-major channel order (`group_major`). `dtype` applies to
+    the mixer's four matmul kernels only (bfloat16: the reduced-precision mode, where CPUs with
+    AMX run those matmuls about 3x faster; XLA's bf16 convs are no faster on CPU, so the
+    backbone and heads stay float32). Norms, biases and depthwise kernels stay float32.
     """
 
     def get(module: str, name: str, cast: bool = False) -> jnp.ndarray:
@@ -145,9 +148,9 @@ def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32
     for module, entries in raw.items():
         if module.startswith(RESNET):
             suffix = module[len(RESNET):]
-            resnet[suffix] = {n: get(module, n, cast=(n == "w")) for n in entries}
+            resnet[suffix] = {n: get(module, n) for n in entries}
     heads = {
-        m: {"w": get(f"tapir/~/{m}", "w", cast=True), "b": get(f"tapir/~/{m}", "b")}
+        m: {"w": get(f"tapir/~/{m}", "w"), "b": get(f"tapir/~/{m}", "b")}
         for m in (
             "cost_volume_regression_1",
             "cost_volume_regression_2",
@@ -156,7 +159,7 @@ def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32
             "occlusion_out",
         )
     }
-    blocks: dict[str, list[jnp.ndarray]] = {}
+    blocks: list[dict[str, jnp.ndarray]] = []
     for i in range(NUM_MIXER_BLOCKS):
         p = f"{MIXER}/{mixer_block_name(i)}/"
         entries = {
@@ -171,12 +174,11 @@ def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32
             "down_w": get(p + "mlp2_down", "w", cast=True),
             "down_b": get(p + "mlp2_down", "b"),
         }
-        for k, v in entries.items():
-            blocks.setdefault(k, []).append(v)
+        blocks.append(entries)
     mixer = {
         "linear_w": get(f"{MIXER}/linear", "w", cast=True),
         "linear_b": get(f"{MIXER}/linear", "b"),
-        "blocks": {k: jnp.stack(v) for k, v in blocks.items()},
+        "blocks": blocks,
         "ln_scale": get(f"{MIXER}/layer_norm", "scale"),
         "out_w": get(f"{MIXER}/linear_1", "w", cast=True),
         "out_b": get(f"{MIXER}/linear_1", "b"),
@@ -191,9 +193,9 @@ def prepare_params(raw: RawParams, config: TapirConfig, dtype: Any = jnp.float32
                 {
                     "ln_scale": get(ln, "scale"),
                     "ln_offset": get(ln, "offset"),
-                    "up_w": get(up, "w", cast=True),
+                    "up_w": get(up, "w"),
                     "up_b": get(up, "b"),
-                    "down_w": get(down, "w", cast=True),
+                    "down_w": get(down, "w"),
                     "down_b": get(down, "b"),
                 }
             )

@@ -126,8 +126,11 @@ def pips_mixer(mixer: dict, inputs: jax.Array, causal: bool) -> jax.Array:
     def body(x, p):
         return _mixer_block(x, p, causal)[0], None
 
+    # A scan over stacked blocks keeps the offline graph (and its compile time) small; the
+    # stacking copy is negligible next to a whole clip's work.
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *mixer["blocks"])
     x = linear(inputs, mixer["linear_w"], mixer["linear_b"])
-    x, _ = lax.scan(body, x, mixer["blocks"])
+    x, _ = lax.scan(body, x, stacked)
     return linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"])
 
 
@@ -138,19 +141,21 @@ def pips_mixer_step(
 
     inputs: [N, 1, D_in]; past: this iteration's (conv1_t2, conv1_t1, conv2_t2, conv2_t1),
     each [12, N, C]. Returns the output [N, 1, 388] and this frame's conv inputs
-    h [12, N, 512] and z [12, N, 2048] (the next step's t-1 context).
+    h [12, N, 512] and z [12, N, 2048] (the next step's t-1 context). The 12 blocks are
+    unrolled so that XLA reads every kernel in place (a scan would slice, i.e. copy, them).
     """
 
-    def body(x, xs):
-        p, c1_t2, c1_t1, c2_t2, c2_t1 = xs
-        x, h, z = _mixer_block(
-            x, p, True, jnp.stack([c1_t2, c1_t1], axis=1), jnp.stack([c2_t2, c2_t1], axis=1)
-        )
-        return x, (h[:, 0].astype(c1_t1.dtype), z[:, 0].astype(c2_t1.dtype))
-
+    c1_t2, c1_t1, c2_t2, c2_t1 = past
     x = linear(inputs, mixer["linear_w"], mixer["linear_b"])
-    x, (h, z) = lax.scan(body, x, (mixer["blocks"], *past))
-    return linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"]), h, z
+    hs, zs = [], []
+    for b, p in enumerate(mixer["blocks"]):
+        x, h, z = _mixer_block(
+            x, p, True, jnp.stack([c1_t2[b], c1_t1[b]], axis=1), jnp.stack([c2_t2[b], c2_t1[b]], axis=1)
+        )
+        hs.append(h[:, 0].astype(c1_t1.dtype))
+        zs.append(z[:, 0].astype(c2_t1.dtype))
+    out = linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"])
+    return out, jnp.stack(hs), jnp.stack(zs)
 
 
 def pips_correlations(
