@@ -26,9 +26,8 @@ call that finds it, and stays latched: `command_velocity` refuses motion until `
 
 from __future__ import annotations
 
-import asyncio
-import concurrent.futures
 import logging
+import time
 from collections.abc import Callable
 from typing import Any, Protocol, TypeVar
 
@@ -45,6 +44,7 @@ from robotap.drivers.franka.frames import (
     limit_twist,
     matrix_to_quat,
 )
+from robotap.drivers.franka.worker import BindingFailure, BindingWorker
 from robotap.drivers.protocols import ArmState
 
 log = logging.getLogger(__name__)
@@ -136,14 +136,13 @@ class FrankaArm:
         self.dof = config.dof
         self.device = f"franka at {config.host}"
         self.backend = backend if backend is not None else FrankyBackend()
-        self.call_timeout_s = call_timeout_s
+        self._worker = BindingWorker(self.device, call_timeout_s, "franka")
         self.t_flange_cam = config.camera.matrix()
         self.t_tool_cam: np.ndarray | None = None
         self.fault: ArmFault | None = None
         self.teaching = False
         self.commands = 0
         self.clipped = 0
-        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
 
     async def __aenter__(self) -> FrankaArm:
         await self.connect()
@@ -153,23 +152,20 @@ class FrankaArm:
         await self.disconnect()
 
     async def connect(self) -> None:
-        self._executor = concurrent.futures.ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="franka")
+        self._worker.start()
         await self._call(lambda: self.backend.connect(self.config), "connect")
         f_t_tool = await self._call(self.backend.flange_to_tool, "read F_T_EE")
         # The camera in franky's tool frame (Desk's end-effector configuration sets F_T_EE).
         self.t_tool_cam = invert(f_t_tool) @ self.t_flange_cam
 
     async def disconnect(self) -> None:
-        if self._executor is None:
+        if not self._worker.running:
             return
         try:
             if self.fault is None and not self.teaching:
                 await self.stop()
         finally:
-            executor, self._executor = self._executor, None
-            await asyncio.get_running_loop().run_in_executor(executor, self.backend.close)
-            executor.shutdown(wait=False)
+            await self._worker.close(self.backend.close)
 
     # -- Arm protocol ---------------------------------------------------------------------
     async def command_velocity(self, velocity: np.ndarray) -> None:
@@ -187,7 +183,7 @@ class FrankaArm:
         self.commands += 1
 
     async def stop(self) -> None:
-        if self.fault is not None or self._executor is None:
+        if self.fault is not None or not self._worker.running:
             return  # a faulted robot has stopped itself; nothing to send
         await self._call(lambda: self._send(np.zeros(6)), "stop")
 
@@ -235,44 +231,23 @@ class FrankaArm:
         self.backend.send_velocity(twist_base, self.config.hold_s)
 
     def _read_state(self) -> tuple[int, np.ndarray, np.ndarray]:
-        import time
-
         self.backend.poll()
         return time.monotonic_ns(), self.backend.tool_pose(), self.backend.tool_twist()
 
     async def _call(self, fn: Callable[[], T], what: str, latch: bool = True) -> T:
-        if self._executor is None:
-            raise ArmFault(self.device, f"{what}: not connected (call connect() first)",
-                           "connection")
-        fut = asyncio.get_running_loop().run_in_executor(self._executor, _capture(fn))
         try:
-            result = await asyncio.wait_for(fut, self.call_timeout_s)
-        except TimeoutError:
-            error: BaseException = ArmFault(
-                self.device, f"{what}: the binding did not return within "
-                f"{self.call_timeout_s:g} s", "connection", False)
-        else:
-            if not isinstance(result, _Failure):
-                return result
-            error = result.error
-            if isinstance(error, ValueError | TypeError) and not isinstance(error, ArmFault):
-                raise error  # our own bad argument, not a robot fault
+            result = await self._worker.call(fn, what)
+        except ArmFault as fault:  # the binding hung
+            if latch:
+                self.fault = fault
+            raise
+        if not isinstance(result, BindingFailure):
+            return result
+        error = result.error
+        if isinstance(error, ValueError | TypeError):
+            raise error  # our own bad argument, not a robot fault
         fault = arm_fault(error, self.device)
         if latch:
             self.fault = fault
             log.error("%s", fault)
         raise fault from (error if error is not fault else None)
-
-
-class _Failure:
-    def __init__(self, error: BaseException) -> None:
-        self.error = error
-
-
-def _capture(fn: Callable[[], T]) -> Callable[[], T | _Failure]:
-    def run() -> T | _Failure:
-        try:
-            return fn()
-        except Exception as e:  # crosses the thread boundary, mapped on the loop
-            return _Failure(e)
-    return run
