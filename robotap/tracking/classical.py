@@ -47,11 +47,11 @@ metrics x100 at 256x256 scale, query mode first:
 
 | case                                                        |   AJ | <d_avg |   OA |
 | ----------------------------------------------------------- | ---- | ------ | ---- |
-| generated plane, same video, offline (5 videos, 32 frames)  | 91.1 |   96.5 | 97.4 |
-| generated plane, same video, online                         | 90.7 |   96.2 | 96.0 |
-| generated plane, queries from another video, online         | 93.4 |   97.4 | 96.7 |
-| the same three, twice the motion (6 px, 1 deg, 1 % per frame) | 91.6 / 88.5 / 85.5 | 97.5 / 94.6 / 93.0 | |
-| 640x480 plane, 128 cross-video queries, online              | 90.5 |        |      |
+| generated plane, same video, offline (5 videos, 32 frames)  | 92.4 |   97.2 | 97.3 |
+| generated plane, same video, online                         | 91.8 |   96.8 | 96.3 |
+| generated plane, queries from another video, online         | 93.8 |   97.8 | 96.3 |
+| the same three at twice the motion (6 px, 1 deg, 1 %/frame) | 91.5 / 89.9 / 88.2 | 97.4 / 95.6 / 94.3 | 96.8 / 95.9 / 95.7 |
+| 640x480 plane, 128 queries from another video, online       | 90.6 |        |      |
 | sim wrist camera (320x240, pick_place / stack, whole episode, |      |        |      |
 |   queries on frame 0), points on objects, same episode      | 40.4 / 28.7 | 63.8 / 50.3 | 75.5 / 64.5 |
 |   points on objects, queries from another episode           | 42.0 / 24.6 | 60.2 / 47.8 | 70.0 / 60.2 |
@@ -59,16 +59,18 @@ metrics x100 at 256x256 scale, query mode first:
 
 Generated plane: `robotap.tracking.video_io.synthetic_plane_video` (a textured plane under
 smooth homographies, a solid occluder bar sweeping across, exact tracks; the cross-video demo
-has other motion, gain 0.8 and noise 3). Reproduce the same-video rows with
+has other motion, gain 0.8 and noise 3). Same-video figures of this kind come from
 `write_tapvid_pickle` + `robotap-eval --backend classical [--mode offline]`. The sim rows
-(ground truth from `robotap.sim.ground_truth`) show where it breaks: scale changes of several
-times as the wrist camera descends, low-texture surfaces, the gripper occluding the object.
-For comparison, the RoboTAP paper reports online TAPIR at AJ 59.1 on its real robot dataset.
+(scripted episodes of the sim as of this date, 64 random query pixels, ground truth from
+`robotap.sim.ground_truth`) show where it breaks: scale changes of several times as the wrist
+camera descends, low-texture surfaces, the gripper covering the object. (For scale only, not
+a comparison on the same data: the RoboTAP paper reports online TAPIR at AJ 59.1 on its real
+robot dataset.)
 
-Cost per online step, 640x480, 128 points (machine load 5-10 on 2 cores): median 15.5 ms of
-process CPU (38.6 ms wall), p90 25.7 ms CPU; the first step after `set_queries` (SIFT on the
-whole frame, matching all queries) about 0.5 s wall; a whole-frame search for never-found
-queries 60-80 ms, at most every 5 frames and backing off to every 40.
+Cost per online step, 640x480, 128 points (machine load about 9 on 2 cores): median 12.8 ms
+of process CPU (25.8 ms wall), p90 19.7 ms CPU (41.5 ms wall); the first step after
+`set_queries` (SIFT on the whole frame, matching all queries) about 0.37 s wall; a whole-frame
+search for never-found queries 60-80 ms, at most every 5 frames, backing off to every 40.
 """
 
 from __future__ import annotations
