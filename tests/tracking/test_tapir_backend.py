@@ -139,3 +139,14 @@ def test_bad_inputs_are_refused(tracker, fixture) -> None:
         tracker.query_features(fixture["video"], np.array([[6.0, 1.0, 1.0]], np.float32))
     with pytest.raises(ValueError, match="uint8"):
         tracker.step(np.zeros((256, 256, 3), np.float32))
+
+
+def test_bfloat16_mode_stays_close_to_float32(checkpoint_path, fixture) -> None:
+    from robotap.tracking.tapir_backend import TapirTracker, TapirTrackerConfig
+
+    bf = TapirTracker.from_checkpoint(checkpoint_path, config=TapirTrackerConfig(buckets=(8,), precision="bfloat16"))
+    bf.set_queries(bf.query_features(fixture["video"], fixture["query_points"]))
+    tracks, _ = _run(bf, fixture["video"])
+    dev = np.abs(tracks - fixture["online_tracks"][0])
+    assert dev.max() < 0.5  # px; bf16 operands in the mixer's matmuls only
+    assert dev.max() > 1e-5  # and it really ran in reduced precision

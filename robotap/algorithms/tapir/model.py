@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from robotap.algorithms.tapir.backbone import FeatureGrid, feature_grid
 from robotap.algorithms.tapir.config import INITIAL_RESOLUTION, TapirConfig
@@ -91,23 +92,32 @@ def _to_pixels(positions: jax.Array, height: int, width: int) -> jax.Array:
     return positions * jnp.array([width / 256.0, height / 256.0], positions.dtype)
 
 
-def track_offline(
+def offline_feature_grids(params: dict, video: jax.Array) -> list[FeatureGrid]:
+    """Grids of a whole clip for the offline pass: [256] + refinement resolutions (SPEC §11).
+
+    video: [T, H, W, 3] uint8 (H, W multiples of 8).
+    """
+    _, height, width, _ = video.shape
+    check_size(height, width)
+    sizes = refinement_resolutions(height, width)
+    return video_feature_grids(params, preprocess_frames(video), [INITIAL_RESOLUTION, *sizes])
+
+
+def track_from_grids(
     params: dict,
     config: TapirConfig,
-    video: jax.Array,
+    grids: list[FeatureGrid],
     query_points: jax.Array,
+    image_size: tuple[int, int],
     query_constraint: bool = True,
 ) -> TrackOutputs:
-    """The offline `__call__` (SPEC §15) on a whole clip.
+    """The offline pass after the backbone: query features, initial estimate, refinement.
 
-    video: [T, H, W, 3] uint8 (H, W multiples of 8). query_points: [N, 3] float32 (t, y, x)
-    pixels of `video`. query_constraint: force the initial estimate through each query.
-    For causal models this is the causal model run on the clip with a zero state.
+    grids: `offline_feature_grids` of a video of image_size (H, W); query_points: [N, 3]
+    float32 (t, y, x) pixels of that video.
     """
-    t_len, height, width, _ = video.shape
-    frames = preprocess_frames(video)
+    height, width = image_size
     sizes = refinement_resolutions(height, width)
-    grids = video_feature_grids(params, frames, [INITIAL_RESOLUTION, *sizes])
     qf = query_features_from_grids(grids, query_points, (height, width))
     init = initial_estimate(params["heads"], qf[0].lowres, grids[0].lowres, config.softmax_temperature)
     positions = init.positions
@@ -115,6 +125,7 @@ def track_offline(
         positions = constrain_to_queries(positions, query_points, (height, width))
     first = Iterate(positions, init.occlusion, init.expected_dist)
     result = refine_tracks(params, config, grids, qf, first, sizes)
+    # The answer is the mean over resolutions of each resolution's last iterate.
     last = [result.iterates[(r + 1) * config.num_pips_iter] for r in range(len(sizes))]
     mean = [jnp.mean(jnp.stack(x), axis=0) for x in zip(*last, strict=True)]
     iterates = [
@@ -132,6 +143,76 @@ def track_offline(
         qf,
         result.state,
     )
+
+
+def track_offline(
+    params: dict,
+    config: TapirConfig,
+    video: jax.Array,
+    query_points: jax.Array,
+    query_constraint: bool = True,
+) -> TrackOutputs:
+    """The offline `__call__` (SPEC §15) on a whole clip, all queries at once.
+
+    video: [T, H, W, 3] uint8 (H, W multiples of 8). query_points: [N, 3] float32 (t, y, x)
+    pixels of `video`. query_constraint: force the initial estimate through each query.
+    For causal models this is the causal model run on the clip with a zero state.
+    Long clips with many queries: use `track_video`, which chunks the queries.
+    """
+    grids = offline_feature_grids(params, video)
+    return track_from_grids(params, config, grids, query_points, video.shape[1:3], query_constraint)
+
+
+class VideoTracks(NamedTuple):
+    """Host arrays: tracks [N, T, 2] (x, y) input pixels; occlusion, expected_dist [N, T] logits."""
+
+    tracks: np.ndarray
+    occlusion: np.ndarray
+    expected_dist: np.ndarray
+
+
+_jit_grids = jax.jit(offline_feature_grids)
+
+
+def _chunk_outputs(params, config, grids, query_points, image_size, query_constraint):
+    out = track_from_grids(params, config, grids, query_points, image_size, query_constraint)
+    return out.tracks, out.occlusion, out.expected_dist
+
+
+_jit_chunk = jax.jit(_chunk_outputs, static_argnames=("config", "image_size", "query_constraint"))
+
+
+def track_video(
+    params: dict,
+    config: TapirConfig,
+    video: np.ndarray,
+    query_points: np.ndarray,
+    query_chunk_size: int = 64,
+    query_constraint: bool = True,
+) -> VideoTracks:
+    """The offline pass with the backbone run once and the queries in fixed-size chunks
+    (the last one padded), so memory stays bounded and one compile serves every chunk.
+    Chunking does not change the results (points are independent).
+
+    video: [T, H, W, 3] uint8; query_points: [N, 3] (t, y, x) pixels of `video`.
+    """
+    if query_chunk_size < 1:
+        raise ValueError(f"query_chunk_size must be >= 1, got {query_chunk_size}")
+    query_points = np.asarray(query_points, np.float32)
+    n = len(query_points)
+    grids = _jit_grids(params, jnp.asarray(video))
+    size = tuple(int(s) for s in video.shape[1:3])
+    parts = []
+    for start in range(0, n, query_chunk_size):
+        chunk = query_points[start : start + query_chunk_size]
+        padded = np.zeros((query_chunk_size, 3), np.float32)
+        padded[: len(chunk)] = chunk
+        out = _jit_chunk(params, config, grids, jnp.asarray(padded), size, query_constraint)
+        parts.append([np.asarray(a)[: len(chunk)] for a in out])
+    if not parts:
+        t_len = video.shape[0]
+        return VideoTracks(np.zeros((0, t_len, 2), np.float32), np.zeros((0, t_len), np.float32), np.zeros((0, t_len), np.float32))
+    return VideoTracks(*(np.concatenate(p) for p in zip(*parts, strict=True)))
 
 
 # ---- online (causal) API at the internal 256x256 resolution (SPEC §14) ----------------------

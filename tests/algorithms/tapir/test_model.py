@@ -156,3 +156,47 @@ def test_online_loop_and_causal_state(model_case, name: str) -> None:
     # Online from a zero state equals the offline causal pass without the query constraint.
     offline = case.offline(query_constraint=False)
     close(tracks, offline.tracks, 1e-3, "online vs offline unconstrained")
+
+
+@pytest.mark.slow
+def test_track_video_chunks_queries_without_changing_results(model_case) -> None:
+    from robotap.algorithms.tapir import model
+
+    case = model_case("causal_tapir")
+    f = case.fixture
+    out = model.track_video(case.params, case.config, f["video"], f["query_points"], query_chunk_size=3)
+    close(out.tracks, f["offline_tracks"][0], TRACK_ATOL, "chunked tracks")
+    close(out.occlusion, f["offline_occlusion"][0], LOGIT_ATOL, "chunked occlusion")
+    close(out.expected_dist, f["offline_expected_dist"][0], LOGIT_ATOL, "chunked expected_dist")
+    with pytest.raises(ValueError, match="query_chunk_size"):
+        model.track_video(case.params, case.config, f["video"], f["query_points"], query_chunk_size=0)
+
+
+@pytest.mark.slow
+def test_larger_input_runs_two_resolutions(model_case) -> None:
+    """264x264 -> resolutions [256, 264]: 8 refinement iterations, tracks in input pixels.
+
+    No reference exists for this path (SPEC §11 was read, not run); this pins the schedule:
+    9 list entries, the answer is the mean of entries 4 and 8, and scaling up the input (by
+    nearest-neighbour padding of 4 px each side) keeps tracks near the 256 answer + 4 px.
+    """
+    import jax.numpy as jnp
+
+    from robotap.algorithms.tapir import model
+
+    case = model_case("causal_tapir")
+    f = case.fixture
+    video = np.pad(f["video"], ((0, 0), (4, 4), (4, 4), (0, 0)), mode="edge")
+    queries = f["query_points"] + np.array([0.0, 4.0, 4.0], np.float32)
+    out = model.jit_track_offline(case.params, case.config, jnp.asarray(video), jnp.asarray(queries))
+    assert len(out.iterates) == 9
+    mean = (np.asarray(out.iterates[4].positions) + np.asarray(out.iterates[8].positions)) / 2
+    close(out.tracks, mean, 1e-4, "mean of resolutions")
+    tracks = np.asarray(out.tracks)
+    assert np.all(np.isfinite(tracks))
+    # The query constraint holds in input pixels.
+    t = f["query_points"][:, 0].astype(int)
+    close(np.asarray(out.iterates[0].positions)[np.arange(8), t], queries[:, [2, 1]], 1e-3, "constraint")
+    # Query 4 sits on the moving square, which the 256 pass follows well: still found.
+    ref = f["offline_tracks"][0][4] + 4.0
+    assert np.abs(tracks[4] - ref).max() < 8.0
