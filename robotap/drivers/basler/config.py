@@ -10,7 +10,8 @@ Positive = Annotated[float, msgspec.Meta(gt=0)]
 Pixels = Annotated[int, msgspec.Meta(gt=0, le=16384)]
 
 
-class BaslerCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class BaslerCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                         tag_field="driver", tag="basler"):
     """A Basler USB3/GigE camera (the paper: a dart daA1280-54ucm at 640 x 480)."""
 
     # Serial number printed on the camera (robotap-find-cameras lists them); None: the

@@ -18,7 +18,8 @@ PANDA_MAX_LINEAR_SPEED = 1.7  # m/s
 PANDA_MAX_ANGULAR_SPEED = 2.5  # rad/s
 
 
-class FrankaConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class FrankaConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                   tag_field="driver", tag="franka"):
     """A Franka Panda/FR3 through franky (FCI must be enabled in Desk, brakes open)."""
 
     # The control box's FCI address (the shop-floor network port, not the arm's base).

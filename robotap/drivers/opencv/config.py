@@ -10,7 +10,8 @@ Positive = Annotated[float, msgspec.Meta(gt=0)]
 Pixels = Annotated[int, msgspec.Meta(gt=0, le=16384)]
 
 
-class OpenCVCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class OpenCVCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                         tag_field="driver", tag="opencv"):
     """One camera. `source`: a V4L2 index (0), a device path ("/dev/video0", a udev symlink
     such as "/dev/v4l/by-id/usb-...-video-index0"), or a video file path."""
 

@@ -13,7 +13,8 @@ Count = Annotated[int, msgspec.Meta(ge=0, le=255)]
 DeviceId = Annotated[int, msgspec.Meta(ge=1, le=247)]
 
 
-class RobotiqGripperConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class RobotiqGripperConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                           tag_field="driver", tag="robotiq_2f85"):
     """A Robotiq 2F-85 (or 2F-140: change `max_width` and the counts) on Modbus RTU."""
 
     # The USB-RS485 adapter; a udev symlink (docs/hardware.md) keeps the name stable.
@@ -46,7 +47,8 @@ class RobotiqGripperConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=Tr
                              f"{self.open_count} (position counts grow as the gripper closes)")
 
 
-class FT300Config(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class FT300Config(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                  tag_field="driver", tag="robotiq_ft300"):
     """A Robotiq FT 300 force-torque sensor on Modbus RTU."""
 
     port: str = "/dev/robotiq_ft"

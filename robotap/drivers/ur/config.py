@@ -11,7 +11,8 @@ from robotap.drivers.franka.frames import Extrinsics
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 
 
-class URConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+class URConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+               tag_field="driver", tag="ur"):
     """A UR (CB3 or e-Series) through ur-rtde; the robot in Remote Control mode."""
 
     host: str = "192.168.1.10"
