@@ -22,6 +22,7 @@ import optax
 from robotap.algorithms.clustering import model
 
 _BIG = 1e10  # stands for "not a candidate": finite, so no inf - inf in masked sums
+_SPLIT, _DELETE, _FIT = 0, 1, 2  # objectives of a phase
 
 
 class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -35,6 +36,11 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     fork_noise: std of the perturbation that re-makes the forks after a split.
     loss_frames: frames drawn at random (among real ones) for each step's loss; the
         reference uses up to 1024. The networks always run on all frames.
+    refine_steps: steps of plain fitting of the final clusters after the last deletion
+        (0 = none, as in the reference; with max_clusters 1 a phase is always fitted).
+    fit_first: fit one cluster for a phase before the first split, then fork it like every
+        later split (not in the reference, whose first forks start far apart: one of them
+        then explains every point and the other never gets a gradient, a dead cluster).
     train_centroids: also optimise the centroid bank and its time weights (the reference
         does); False freezes the bank at its data initialisation, so the encoder output is
         computed once (about 2x faster per step on CPU).
@@ -50,6 +56,8 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     loss_ema: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)] = 0.9
     train_centroids: bool = True
     loss_frames: Annotated[int, msgspec.Meta(ge=1)] = 1024
+    refine_steps: Annotated[int, msgspec.Meta(ge=0)] = 0
+    fit_first: bool = True
 
 
 class ClusterResult(msgspec.Struct, frozen=True):
@@ -116,7 +124,7 @@ def _run_phase(
     state: tuple,
     data: tuple,
     active: jax.Array,
-    delete_mode: jax.Array,
+    mode: jax.Array,
     keep_best: jax.Array,
     total_steps: jax.Array,
     *,
@@ -129,7 +137,7 @@ def _run_phase(
     train_centroids: bool,
     loss_frames: int,
 ) -> tuple[tuple, jax.Array, jax.Array]:
-    """`steps` optimiser steps of the split (delete_mode False) or delete objective.
+    """`steps` optimiser steps of the split (mode 0), delete (1) or plain fit (2) objective.
 
     state: (params, opt_state, bn, key, global_step, steps_since_event).
     data: (points [N,T,2], vis [N,T], encoding [N,384] or None, layout [E,L], point_mask [N],
@@ -158,8 +166,9 @@ def _run_phase(
         rank = jnp.arange(num_slots)
         best = jnp.sort(delete)
         delete_loss = jnp.sum(jnp.where(rank < keep_best, best, 0.0)) / keep_best
-        loss = jnp.where(delete_mode, delete_loss, jnp.min(split))
-        return loss, (jnp.where(delete_mode, delete, split), new_bn)
+        fit_loss = jnp.min(jnp.where(active[None], errors[0], _BIG), axis=1).sum() / denom
+        loss = jnp.select([mode == 0, mode == 1], [jnp.min(split), delete_loss], fit_loss)
+        return loss, (jnp.where(mode == 0, split, delete), new_bn)
 
     def step(carry, _):
         (params, opt_state, bn, key, gstep, since), ema = carry
@@ -280,7 +289,8 @@ def cluster_tracks(
     state = (net, opt.init(net), bn, key, jnp.int32(0), jnp.float32(1000.0))
     active = np.zeros(slots, bool)
     active[0] = True
-    total = params.steps_per_phase * (2 * k_max - k_fin - 1)
+    phases = (2 * k_max - k_fin - 1) + int(params.fit_first)
+    total = params.steps_per_phase * phases
     static = dict(
         steps=params.steps_per_phase, learning_rate=params.learning_rate,
         clip_norm=params.clip_norm, warmup=params.warmup_steps, ema_decay=params.loss_ema,
@@ -292,9 +302,24 @@ def cluster_tracks(
     def heads_to_numpy(p):
         return np.array(p["point_head"]), np.array(p["transform_head"])
 
+    def remake_forks(net, point_head, transform_head):
+        for head in (point_head, transform_head):
+            for fork in (1, 2):
+                head[fork] = head[0] + params.fork_noise * rng.standard_normal(head[0].shape)
+        return net | {"point_head": jnp.asarray(point_head),
+                      "transform_head": jnp.asarray(transform_head)}
+
+    if params.fit_first:
+        state, _, losses = _run_phase(
+            state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
+            jnp.float32(max(total, 1)), **static,
+        )
+        net = remake_forks(dict(state[0]), *heads_to_numpy(state[0]))
+        state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+
     for _ in range(k_max - 1):  # split phases: K -> K + 1 at the end of each
         state, ema, losses = _run_phase(
-            state, data, jnp.asarray(active), jnp.bool_(False), jnp.float32(1.0),
+            state, data, jnp.asarray(active), jnp.int32(_SPLIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **static,
         )
         last_loss = float(losses[-1])
@@ -307,11 +332,7 @@ def cluster_tracks(
         point_head[0][:, new] = point_head[2][:, j]
         transform_head[0][:, j] = transform_head[1][:, j]
         transform_head[0][:, new] = transform_head[2][:, j]
-        for head in (point_head, transform_head):
-            for fork in (1, 2):
-                head[fork] = head[0] + params.fork_noise * rng.standard_normal(head[0].shape)
-        net["point_head"] = jnp.asarray(point_head)
-        net["transform_head"] = jnp.asarray(transform_head)
+        net = remake_forks(net, point_head, transform_head)
         active[new] = True
         # Adam restarts after a split; the BN statistics and the step count carry on.
         state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
@@ -320,7 +341,7 @@ def cluster_tracks(
         k = int(active.sum())
         keep_best = min(k, k - k_fin + 3)
         state, ema, losses = _run_phase(
-            state, data, jnp.asarray(active), jnp.bool_(True), jnp.float32(keep_best),
+            state, data, jnp.asarray(active), jnp.int32(_DELETE), jnp.float32(keep_best),
             jnp.float32(max(total, 1)), **static,
         )
         last_loss = float(losses[-1])
@@ -328,6 +349,16 @@ def cluster_tracks(
         active[int(np.argmin(ema))] = False
         # Adam keeps its moments after a deletion (the deleted slot's are simply unused).
         state = (state[0], state[1], state[2], state[3], state[4], jnp.float32(0.0))
+
+    if params.refine_steps or k_max == 1:
+        # Plain fit of the final clusters (not in the reference, whose last deletion lands on
+        # its last step): lets the survivors absorb the deleted clusters' points.
+        state = (state[0], opt.init(state[0]), *state[2:5], jnp.float32(0.0))
+        state, _, losses = _run_phase(
+            state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
+            jnp.float32(max(total, 1)), **(static | {"steps": params.refine_steps or params.steps_per_phase}),
+        )
+        last_loss = float(losses[-1])
 
     errors_all = np.asarray(
         _evaluate(

@@ -108,9 +108,9 @@ def init_params(
     forks = [base + 1e-4 * _trunc_normal(next(keys), base.shape, 1.0) for _ in range(2)]
     params["point_head"] = jnp.stack([base, *forks])  # [3, N, K, 64, 3]
     # Transform head: the three heads are drawn independently (SPEC 4).
-    params["transform_head"] = _trunc_normal(
-        next(keys), (HEADS, FRAME_HIDDEN, num_slots, 12), 1.0
-    )  # [3, 128, K, 12]
+    base = _trunc_normal(next(keys), (FRAME_HIDDEN, num_slots, 12), 1.0)
+    forks = [_trunc_normal(next(keys), base.shape, 1.0) for _ in range(2)]
+    params["transform_head"] = jnp.stack([base, *forks])  # [3, 128, K, 12]
     return params
 
 
