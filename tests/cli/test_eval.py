@@ -85,7 +85,7 @@ def test_classical_backend_table_and_json(dataset, capsys):
 
 def test_strided_queries_and_jpeg_list_format(tmp_path, capsys):
     v = synthetic_plane_video(11, 96, 96, 6, seed=4, occluder=False)
-    jpegs = [cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in v.frames]
+    jpegs = [cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in v.frames]
     entry = {"video": jpegs, "points": v.tracks / 96.0, "occluded": v.occluded}
     path = tmp_path / "list.pkl"
     path.write_bytes(pickle.dumps([entry]))
