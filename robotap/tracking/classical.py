@@ -90,7 +90,19 @@ EXPECTED_DIST_LOGIT = -12.0  # sigmoid(-12) = 6e-6: visibility is carried by occ
 
 
 class ClassicalTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Settings of the classical tracker. Pixel sizes are pixels of the frames given."""
+    """Settings of the classical tracker. Pixel sizes are pixels of the frames given.
+
+    LK: window, pyramid levels, forward-backward tolerance. Patches: radius of the correlation
+    patch (the stored query patch has twice that). Correlation thresholds: keep tracking
+    (`track_min_ncc`), re-find a lost point near its guess (`reacquire_min_ncc`), accept a
+    context-vote acquisition (`acquire_min_ncc`), accept a never-found point at its query-frame
+    position (`prior_min_ncc`), renew the reference below `reference_renew_below_ncc`.
+    Context: SIFT keypoints within `context_radius_px` (at most `context_keypoints`), matched
+    with Lowe's `ratio_test`; >= `min_votes` votes within `vote_tolerance_px` make a location.
+    Search cost: `detect_max_side_px` (downscaling for SIFT), `roi_side_px` (window of the
+    periodic search for lost points), `window_search_interval`, `full_search_interval`.
+    Changing any field changes `fingerprint()`, so stored query features must be recomputed.
+    """
 
     lk_window_px: Annotated[int, msgspec.Meta(ge=5, le=63)] = 21
     lk_levels: Annotated[int, msgspec.Meta(ge=0, le=6)] = 3
