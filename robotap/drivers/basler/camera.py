@@ -14,6 +14,7 @@ older "...Abs" names as fallback (GigE models).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 import time
@@ -74,11 +75,11 @@ class BaslerCamera:
         self.failed_grabs = 0
 
     async def __aenter__(self) -> BaslerCamera:
-        self.open()
+        await asyncio.to_thread(self.open)  # opening a device can take a second
         return self
 
     async def __aexit__(self, *exc: object) -> None:
-        self.close()
+        await asyncio.to_thread(self.close)
 
     def open(self) -> None:
         pylon = _pylon()

@@ -11,6 +11,7 @@ A video file that ends (and does not loop) raises `CameraStalled` at once.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 import time
@@ -60,11 +61,11 @@ class OpenCVCamera:
         self.dropped = 0  # captured frames no read() returned (superseded by newer ones)
 
     async def __aenter__(self) -> OpenCVCamera:
-        self.open()
+        await asyncio.to_thread(self.open)  # opening a device can take a second
         return self
 
     async def __aexit__(self, *exc: object) -> None:
-        self.close()
+        await asyncio.to_thread(self.close)
 
     @property
     def captured(self) -> int:
@@ -73,7 +74,8 @@ class OpenCVCamera:
     # -- life cycle -----------------------------------------------------------------------
     def open(self) -> None:
         """Open the source, apply the settings, check the delivered size, start capturing.
-        Quick (no frame is awaited), so it may be called from the event loop."""
+        Blocking (a V4L2 device may take a second to open): `async with` runs it in a
+        thread."""
         cfg = self.config
         if self.is_file and not Path(str(cfg.source)).is_file():
             raise DeviceDisconnected(self.device, "video file does not exist")
