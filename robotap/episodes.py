@@ -104,13 +104,23 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
     return sorted(written)
 
 
-def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path]):
-    from robotap.motion_plan import load_plan, save_plan
+def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
+    """The plan at `plan_path(cfg)`, built anew if missing, asked for, or made with another
+    tracker than the one configured now (a plan's query features are the tracker's own)."""
+    from robotap.motion_plan import PlanFileError, load_plan, save_plan
     from robotap.planning.build import build_plan_from_files
 
     path = plan_path(cfg)
     if path.exists() and not cfg.episodes.rebuild_plan:
-        return load_plan(path), path, False
+        try:
+            plan = load_plan(path)
+        except PlanFileError as exc:
+            print(f"rebuilding the plan: {exc}", flush=True)
+        else:
+            if (plan.tracker_backend, plan.tracker_fingerprint) == (tracker.name, tracker.fingerprint()):
+                return plan, path, False
+            print(f"rebuilding {path}: it was made with tracker {plan.tracker_backend} "
+                  f"({plan.tracker_fingerprint}), the config runs {tracker.name}", flush=True)
     plan = build_plan_from_files(demo_paths, cfg)
     save_plan(path, plan)
     return plan, path, True
@@ -123,12 +133,12 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     from robotap.tracking.factory import make_tracker
 
     demo_paths = ensure_demos(cfg)
-    plan, path, built = ensure_plan(cfg, demo_paths)
+    world = SimWorld.create(cfg.sim)
+    tracker = make_tracker(cfg.tracker, world)
+    plan, path, built = ensure_plan(cfg, demo_paths, tracker)
     print(f"plan {path} ({'built now' if built else 'cached'}): {len(plan.stages)} stages, "
           f"tracker {plan.tracker_backend}", flush=True)
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
-    world = SimWorld.create(cfg.sim)
-    tracker = make_tracker(cfg.tracker, world)
     outcomes: list[EpisodeOutcome] = []
     latencies: list[int] = []
     ep_cfg = msgspec.structs.replace(

@@ -3,7 +3,8 @@
 A reference for the paper's selection: it uses what no real robot has, the body each query
 point lies on (recovered from the demo's recorded simulator state). Servo stage s of a
 pick-and-place moves the task's object into the gripper (s = 0) and then onto the target
-(s = 1): the points that matter are on `object_body`, then on `target_body`.
+(s = 1): the points that matter are on the object, then on the target (the first two of the
+task's `tracked_bodies`).
 """
 
 from __future__ import annotations
@@ -40,8 +41,9 @@ def query_bodies(world, demos: list[Demo], dense: DenseTracks) -> np.ndarray:
 
 
 def stage_body(world, s: int) -> str:
-    task = world.task
-    bodies = getattr(task, "stage_bodies", None) or (task.object_body, task.target_body)
+    """The body servo stage s moves: the task's object, then its target (every task lists
+    them first in `tracked_bodies`), the target again for any later stage."""
+    bodies = world.task.tracked_bodies[:2]
     return bodies[min(s, len(bodies) - 1)]
 
 
