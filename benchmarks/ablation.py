@@ -53,6 +53,24 @@ def success_rate(results: list[runner.TrajectoryResult], variant: str) -> tuple[
     return p, math.sqrt(p * (1 - p) / n)
 
 
+def paired_gap(results: list[runner.TrajectoryResult], variant: str,
+               reference: str = "full") -> tuple[float, float, int, int]:
+    """Success of `reference` minus `variant` on the same trajectories: (mean gap, its standard
+    error, trajectories only the reference won, trajectories only the variant won). Paired,
+    so the error is that of the difference, not of each rate."""
+    gaps = []
+    for t in results:
+        by = {r.variant: r.success for r in t.runs}
+        if variant in by and reference in by:
+            gaps.append(int(by[reference]) - int(by[variant]))
+    if not gaps:
+        return math.nan, math.nan, 0, 0
+    g = [float(x) for x in gaps]
+    mean = sum(g) / len(g)
+    var = sum((x - mean) ** 2 for x in g) / max(len(g) - 1, 1)
+    return mean, math.sqrt(var / len(g)), gaps.count(1), gaps.count(-1)
+
+
 def _outcomes(results: list[runner.TrajectoryResult], variant: str) -> str:
     counts: dict[str, int] = {}
     for t in results:
@@ -86,15 +104,22 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
           f"tracker {tracker}, {w}x{h} frames")
     print(f"success: {config.tolerance.describe()}")
     print()
-    print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s}   outcomes")
-    print("-" * 100)
+    print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s} "
+          f"{'full minus row (paired)':>26s}   outcomes")
+    print("-" * 120)
     for name in config.variants:
         p, se = success_rate(results, name)
         paper = PAPER.get(name)
         paper_s = f"{paper[0]:.1f} +- {paper[1]:.1f}" if paper else ""
+        gap_s = ""
+        if name != "full" and "full" in config.variants:
+            gap, gse, only_full, only_row = paired_gap(results, name)
+            gap_s = f"{100 * gap:+.1f} +- {100 * gse:.1f} ({only_full}/{only_row})"
         print(f"{runner.VARIANT_LABELS.get(name, name):30s} {100 * p:>16.1f} +- {100 * se:<4.1f}"
-              f" {paper_s:>15s}   {_outcomes(results, name)}")
-    print("-" * 100)
+              f" {paper_s:>15s} {gap_s:>26s}   {_outcomes(results, name)}")
+    print("-" * 120)
+    print("(paired: the mean of full's minus the row's success per trajectory, +- its standard "
+          "error; in brackets the trajectories only full won / only the row won)")
     # The paper notes the ablated variants suffer most under large changes of scale.
     big = [t for t in results if t.scale_change >= 2.0]
     small = [t for t in results if t.scale_change < 2.0]
@@ -197,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
         "tolerance": config.tolerance.describe(),
         "wall_s": wall,
         "summary": {name: {"success": p, "se": se} for name, (p, se) in rates.items()},
+        "paired_gap_vs_full": {name: dict(zip(("gap", "se", "only_full", "only_variant"),
+                                              paired_gap(results, name), strict=True))
+                               for name in variants if name != "full" and "full" in variants},
         "paper": {name: {"success": v[0] / 100, "se": v[1] / 100} for name, v in PAPER.items()},
         "trajectories": msgspec.to_builtins(results),
     }

@@ -216,7 +216,9 @@ def _sample_queries(scene: ServoScene, trajectory: Trajectory, poses: list[Camer
     rng = np.random.default_rng([trajectory.seed, 1])
     h, w = config.image_size
     body = scene.object_body_ids[trajectory.object_index]
-    times = np.sort(rng.integers(0, len(poses), config.num_points))
+    # Unsorted: point order must not follow query time, or the point selection, which breaks
+    # ties of confidence by index, would always prefer the points queried early.
+    times = rng.integers(0, len(poses), config.num_points)
     out = np.zeros((config.num_points, 3))
     for t in np.unique(times):
         sel = np.flatnonzero(times == t)
