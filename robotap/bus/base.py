@@ -30,9 +30,14 @@ log = logging.getLogger("robotap.bus")
 
 @dataclass
 class TopicStats:
+    """published / received: samples sent / delivered into inboxes; dropped: samples lost to a
+    full `queue` inbox (a real loss); superseded: `latest` samples replaced by a newer one
+    before the reader got to them (by design); decode_errors: payloads rejected."""
+
     published: int = 0
     received: int = 0
     dropped: int = 0
+    superseded: int = 0
     decode_errors: int = 0
 
 
@@ -71,7 +76,10 @@ class Subscription(Generic[T]):
         self._stats.received += 1
         if len(self._buf) >= self._depth:
             self._buf.popleft()
-            self._stats.dropped += 1
+            if self.topic.delivery == "latest":
+                self._stats.superseded += 1
+            else:
+                self._stats.dropped += 1
         self._buf.append(msg)
         self._newest = msg
         if self._waiter is not None and not self._waiter.done():

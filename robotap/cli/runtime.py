@@ -103,7 +103,7 @@ def status_line(bus: Bus, sup: Supervisor, t0: float) -> str:
     stats = bus.stats()
     parts = [f"{k} {s.published}/{s.received}" for k, s in sorted(stats.items())
              if k != "health/heartbeat"]
-    drops = sum(s.dropped for s in stats.values())
+    drops = sum(s.dropped for s in stats.values())  # queue overflows; superseded is by design
     errors = sum(s.decode_errors for s in stats.values())
     restarts = sum(sup.restarts().values())
     return (f"[{time.monotonic() - t0:7.1f} s] pub/rx: {' | '.join(parts) or '-'} | "
@@ -162,10 +162,11 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
 
 def print_summary(report: RunReport, out=sys.stdout) -> None:
     print(f"run ended after {report.seconds:.1f} s: {report.stop_reason}", file=out)
-    print(f"{'topic':<22} {'published':>10} {'received':>10} {'dropped':>8} {'decode err':>10}", file=out)
+    print(f"{'topic':<24} {'published':>10} {'received':>10} {'superseded':>10} {'dropped':>8} "
+          f"{'decode err':>10}", file=out)
     for key, s in sorted(report.topics.items()):
-        print(f"{key:<22} {s['published']:>10} {s['received']:>10} {s['dropped']:>8} "
-              f"{s['decode_errors']:>10}", file=out)
+        print(f"{key:<24} {s['published']:>10} {s['received']:>10} {s['superseded']:>10} "
+              f"{s['dropped']:>8} {s['decode_errors']:>10}", file=out)
     print("restarts: " + (", ".join(f"{k} {v}" for k, v in report.restarts.items()) or "none"),
           file=out)
     for reason in report.protective_stops:

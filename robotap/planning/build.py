@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import msgspec
 import numpy as np
 
+from robotap.algorithms.active_points import PlanThresholds
+from robotap.algorithms.clustering.fit import ClusterParams
 from robotap.demo_format import Demo, read_demo
 from robotap.motion_plan import (
     ConstantMotionStage,
@@ -30,7 +32,12 @@ from robotap.motion_plan import (
     Stage,
     make_servo_segment,
 )
-from robotap.planning.dense_tracking import DenseTrackingParams, DenseTracks, track_demos
+from robotap.planning.dense_tracking import (
+    DenseTrackingParams,
+    DenseTracks,
+    merge_dense,
+    track_demos,
+)
 from robotap.tracking.protocol import Tracker, subset_features
 
 if TYPE_CHECKING:
@@ -57,6 +64,15 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
     seed: int = 0
     cache_dir: str = "cache/tracks"
+    # paper selection: the clustering and the thresholds (None: picked automatically from
+    # the distribution of each thresholded quantity; or a preset of the paper's table).
+    max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
+    cluster: ClusterParams = ClusterParams()
+    thresholds: PlanThresholds | None = None
+    # Extra queries inside the active object's region where its points are scarce
+    # (`densify_queries`); 0 disables.
+    densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384
+    densify_below: Annotated[int, msgspec.Meta(ge=1)] = 24
     # ground_truth selection: keep body points visible in at least this fraction of frames.
     gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
 
@@ -141,26 +157,100 @@ def interpolate_tracks(tracks: np.ndarray, visible: np.ndarray, at: np.ndarray
 Selector = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
 
+@dataclass
+class PlanSegments:
+    """The temporal decomposition, independent of the tracked points: the gripper events, the
+    frames of each servo segment per demo (after any lift primitive), its resampling, and
+    the lift primitives that follow each gripper event."""
+
+    segmentation: Segmentation
+    frames: list[list[Segment]]       # [segment][demo]
+    resampled: list[list[np.ndarray]]  # [segment][demo] -> [L] fractional frame indices
+    lifts: list[ConstantMotionStage | None]  # [segment]: the primitive starting it
+
+
+def plan_segments(demos: list[Demo], names: list[str], params: PlanningSection) -> PlanSegments:
+    seg = gripper_segmentation(demos, names, params.gripper_open)
+    n = len(seg.events)
+    frames: list[list[Segment]] = []
+    resampled: list[list[np.ndarray]] = []
+    lifts: list[ConstantMotionStage | None] = [None] * n
+    for s in range(n):
+        skip = 0
+        if s > 0:
+            lift = _lift_primitive(demos, seg, s, f"lift {s}")
+            if lift is not None:
+                lifts[s], skip = lift
+        parts = []
+        for d in range(len(demos)):
+            part = seg.segments[d][s]
+            parts.append(Segment(min(part.start + skip, part.end - 1), part.end))
+        frames.append(parts)
+        resampled.append([resample_indices(motion_metric(demo), part.start, part.end,
+                                           params.resample_frames)
+                          for demo, part in zip(demos, parts, strict=True)])
+    return PlanSegments(seg, frames, resampled, lifts)
+
+
+def segment_blocks(segments: PlanSegments, dense: DenseTracks, s: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Servo segment s of every demo, resampled: tracks [D, L, N, 2], visibility [D, L, N]."""
+    blocks = [interpolate_tracks(dense.tracks[d], dense.visible[d], at)
+              for d, at in enumerate(segments.resampled[s])]
+    return np.stack([b[0] for b in blocks]), np.stack([b[1] for b in blocks])
+
+
+def densify_queries(demos: list[Demo], segments: PlanSegments, dense: DenseTracks,
+                    select: Selector, params: PlanningSection) -> np.ndarray:
+    """Extra query points [M, 4] (demo, t, y, x) where a stage's active points are scarce.
+
+    Uniform sampling puts few points on an object seen from far away (at the start of a
+    reach it covers a small part of the image), and a tracker that does not match across
+    large scale changes then finds too few of the close-up points there. This samples
+    `densify_points` new queries inside the region the first-pass active points occupy, on
+    the frames where fewer than `densify_below` of them are visible.
+    """
+    rng = np.random.default_rng(params.seed + 7)
+    wanted: list[tuple[int, int, np.ndarray]] = []  # (demo, frame, box x0 y0 x1 y1)
+    for s in range(len(segments.frames)):
+        tracks, visible = segment_blocks(segments, dense, s)
+        chosen = np.asarray(select(tracks, visible, s), dtype=np.int64)
+        if chosen.size < 3:
+            continue
+        for d, part in enumerate(segments.frames[s]):
+            for t in range(part.start, part.end, 2):
+                vis = dense.visible[d][chosen, t] > 0.5
+                if 3 <= vis.sum() < params.densify_below:
+                    xy = dense.tracks[d][chosen[vis], t]
+                    lo, hi = xy.min(axis=0), xy.max(axis=0)
+                    pad = 0.25 * (hi - lo) + 4.0
+                    wanted.append((d, t, np.concatenate([lo - pad, hi + pad])))
+    if not wanted or params.densify_points == 0:
+        return np.zeros((0, 4))
+    pick = rng.choice(len(wanted), size=params.densify_points, replace=True)
+    h, w = demos[0].frames.shape[1:3]
+    rows = []
+    for i in pick:
+        d, t, (x0, y0, x1, y1) = wanted[i]
+        x = float(np.clip(rng.uniform(x0, x1), 0, w - 1))
+        y = float(np.clip(rng.uniform(y0, y1), 0, h - 1))
+        rows.append((d, t, y, x))
+    return np.asarray(rows, dtype=np.float64)
+
+
 def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker: Tracker,
                params: PlanningSection, select: Selector, task_name: str,
-               task_config: dict | None = None) -> MotionPlan:
-    seg = gripper_segmentation(demos, names, params.gripper_open)
+               task_config: dict | None = None,
+               segments: PlanSegments | None = None) -> MotionPlan:
+    segments = segments or plan_segments(demos, names, params)
+    seg = segments.segmentation
     h, w = demos[0].frames.shape[1:3]
     stages: list[Stage] = []
     n_segments = len(seg.events)
-    # Frames at the start of each segment that a constant-motion primitive covers instead.
-    skip = np.zeros((len(demos), n_segments), dtype=int)
     for s in range(n_segments):
-        blocks, vis_blocks = [], []
-        for d, demo in enumerate(demos):
-            part = seg.segments[d][s]
-            part = Segment(min(part.start + skip[d, s], part.end - 1), part.end)
-            at = resample_indices(motion_metric(demo), part.start, part.end, params.resample_frames)
-            pts, vis = interpolate_tracks(dense.tracks[d], dense.visible[d], at)
-            blocks.append(pts)
-            vis_blocks.append(vis)
-        tracks = np.stack(blocks)       # [D, L, N, 2]
-        visible = np.stack(vis_blocks)  # [D, L, N]
+        if segments.lifts[s] is not None:
+            stages.append(segments.lifts[s])
+        tracks, visible = segment_blocks(segments, dense, s)
         chosen = np.asarray(select(tracks, visible, s), dtype=np.int64)
         event = seg.events[s]
         stage_name = _stage_name(s, event, n_segments)
@@ -172,8 +262,7 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
             raise PlanBuildError(f"servo stage {s} ({stage_name}): only {chosen.size} active "
                                  f"points (need {params.min_points})")
         if chosen.size > params.max_points:
-            rng = np.random.default_rng(params.seed + s)
-            chosen = np.sort(rng.choice(chosen, params.max_points, replace=False))
+            chosen = _spread_sample(chosen, dense.queries, params.max_points, params.seed + s)
         stages.append(ServoStage(name=stage_name, segment=make_servo_segment(
             subset_features(dense.features, chosen), tracks[:, :, chosen], visible[:, :, chosen],
             (h, w), point_ids=chosen.astype(np.int32), demo_names=names)))
@@ -183,15 +272,20 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
                 float(demo.array("gripper_width").max()) for demo in demos)
             stages.append(GripperStage(name=f"{event} gripper", action=event,
                                        target_width_m=target))
-            lift = _lift_primitive(demos, seg, s + 1, f"lift {s + 1}")
-            if lift is not None:
-                stages.append(lift[0])
-                skip[:, s + 1] = lift[1]
     return MotionPlan(task_name=task_name, task_config=task_config or {},
                       tracker_backend=tracker.name, tracker_fingerprint=tracker.fingerprint(),
                       stages=stages, demo_names=names,
                       notes={"selection": params.selection,
                              "points_tracked": str(dense.features.count)})
+
+
+def _spread_sample(chosen: np.ndarray, queries: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """k of `chosen`, reproducibly, spread over the query frames: a plain random draw keeps
+    few of the rare far-away points, and those are what the start of a reach servoes on."""
+    rng = np.random.default_rng(seed)
+    order = chosen[np.lexsort((rng.random(chosen.size), queries[chosen, 1], queries[chosen, 0]))]
+    take = np.linspace(0, order.size - 1, k).round().astype(int)
+    return np.sort(order[np.unique(take)])
 
 
 def _stage_name(s: int, event: str | None, n: int) -> str:
@@ -267,15 +361,27 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
         bar.set_postfix_str(label)
         bar.refresh()
 
-    dense = track_demos(demos, tracker, cfg.planning.dense, Path(cfg.planning.cache_dir), report)
-    bar.close()
-    if cfg.planning.selection == "ground_truth":
-        from robotap.sim.reference_selection import ground_truth_selector
+    cache = Path(cfg.planning.cache_dir)
+    dense = track_demos(demos, tracker, cfg.planning.dense, cache, report)
+    segments = plan_segments(demos, names, cfg.planning)
 
-        select = ground_truth_selector(world, demos, dense, cfg.planning)
-    else:
+    def selector(tracks: DenseTracks) -> Selector:
+        if cfg.planning.selection == "ground_truth":
+            from robotap.sim.reference_selection import ground_truth_selector
+
+            return ground_truth_selector(world, demos, tracks, cfg.planning)
         from robotap.planning.selection import paper_selector
 
-        select = paper_selector(dense, demos, cfg.planning)
+        return paper_selector(tracks, demos, cfg.planning)
+
+    select = selector(dense)
+    extra = densify_queries(demos, segments, dense, select, cfg.planning)
+    if len(extra):
+        bar.reset(total=sum(len(d) for d in demos))
+        bar.set_description("tracking extra points")
+        dense = merge_dense(dense, track_demos(demos, tracker, cfg.planning.dense, cache,
+                                               report, queries=extra))
+        select = selector(dense)
+    bar.close()
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
-                      {"gripper_open": cfg.planning.gripper_open})
+                      {"gripper_open": cfg.planning.gripper_open}, segments)

@@ -83,16 +83,22 @@ def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
 
 def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams,
                 cache_dir: Path | None = None,
-                progress: Callable[[int, int, str], None] | None = None) -> DenseTracks:
-    """Track `params.points` queries, sampled over all demos, through every demo.
+                progress: Callable[[int, int, str], None] | None = None,
+                queries: np.ndarray | None = None) -> DenseTracks:
+    """Track `params.points` queries, sampled over all demos (or the given `queries` [N, 4]
+    (demo, t, y, x)), through every demo.
 
     progress(done_frames, total_frames, label) is called as tracking goes.
     """
-    queries = sample_queries(demos, params)
-    parts = []
+    queries = sample_queries(demos, params) if queries is None else np.asarray(queries, float)
+    parts, order = [], []
     for d, demo in enumerate(demos):
-        sel = queries[:, 0] == d
-        parts.append(tracker.query_features(demo.frames, queries[sel][:, 1:4]))
+        sel = np.flatnonzero(queries[:, 0] == d)
+        if sel.size:
+            parts.append(tracker.query_features(demo.frames, queries[sel][:, 1:4]))
+            order.append(sel)
+    # Features are made demo by demo; keep them in the order of `queries`.
+    queries = queries[np.concatenate(order)]
     features = concat_features(parts)
     total = sum(len(demo.frames) for demo in demos)
     done = 0
@@ -122,3 +128,11 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         tracks.append(pts)
         visible.append(vis)
     return DenseTracks(queries, features, tracks, visible)
+
+
+def merge_dense(a: DenseTracks, b: DenseTracks) -> DenseTracks:
+    """The points of `a` followed by those of `b` (same demos, same tracker)."""
+    return DenseTracks(np.concatenate([a.queries, b.queries]),
+                       concat_features([a.features, b.features]),
+                       [np.concatenate([x, y]) for x, y in zip(a.tracks, b.tracks, strict=True)],
+                       [np.concatenate([x, y]) for x, y in zip(a.visible, b.visible, strict=True)])

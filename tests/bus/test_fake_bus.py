@@ -22,7 +22,8 @@ async def test_latest_subscription_keeps_only_newest_and_counts_drops():
     got = await sub.recv()
     assert got.frame_seq == 4
     assert sub.poll() is None
-    assert bus.stats()["tracker/tracks"].dropped == 4
+    assert bus.stats()["tracker/tracks"].superseded == 4
+    assert bus.stats()["tracker/tracks"].dropped == 0  # by design, not a loss
     assert bus.stats()["tracker/tracks"].received == 5
 
 

@@ -1,0 +1,56 @@
+"""The paper's active-point selection for the plan builder: motion clustering of all tracked
+points over all demos (`algorithms.clustering`), then per servo segment the first-pass
+heuristics and cluster votes of `algorithms.active_points`."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from robotap.demo_format import Demo
+from robotap.planning.build import PlanningSection, Selector
+from robotap.planning.dense_tracking import DenseTracks
+
+
+def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: PlanningSection,
+                  cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """labels [N] int (-1 = unassigned) and errors [N] of every tracked point, clustering the
+    demos as one long sequence (the paper: "t indexes both time and demos"). Cached."""
+    from robotap.algorithms.clustering.fit import cluster_tracks
+
+    tracks = np.concatenate(dense.tracks, axis=1)
+    visible = np.concatenate(dense.visible, axis=1) > 0.5
+    starts = np.cumsum([0] + [t.shape[1] for t in dense.tracks[:-1]])
+    key = hashlib.sha256(tracks.tobytes() + visible.tobytes() + repr(
+        (params.max_clusters, params.cluster, params.seed)).encode()).hexdigest()[:24]
+    cached = cache_dir / f"clusters_{key}.npz" if cache_dir is not None else None
+    if cached is not None and cached.exists():
+        with np.load(cached) as z:
+            return z["labels"], z["errors"]
+    result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
+                            params.seed, episode_starts=starts)
+    labels, errors = np.asarray(result.labels), np.asarray(result.errors)
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cached.with_suffix(".tmp.npz")
+        np.savez(tmp, labels=labels, errors=errors)
+        tmp.replace(cached)
+    return labels, errors
+
+
+def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection) -> Selector:
+    from robotap.algorithms.active_points import select_active_points
+
+    h, w = demos[0].frames.shape[1:3]
+    labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir))
+    thresholds = params.thresholds if params.thresholds is not None else "auto"
+
+    def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:
+        # [D, L, N, ...] blocks -> the [D, N, L, ...] layout of select_active_points.
+        result = select_active_points(tracks.transpose(0, 2, 1, 3), visible.transpose(0, 2, 1) > 0.5,
+                                      labels, errors, thresholds, seed=params.seed + s)
+        return np.asarray(result.indices, dtype=np.int64)
+
+    return select
