@@ -50,7 +50,8 @@ def blueprint() -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin="camera", name="wrist camera"),
-                rrb.TextLogView(origin="stage", name="stage"),
+                rrb.Horizontal(rrb.TextLogView(origin="stage", name="stage"),
+                               rrb.TextLogView(origin="commands", name="why the arm moves")),
                 row_shares=[4, 1],
             ),
             rrb.Vertical(
@@ -116,7 +117,10 @@ class RerunLog:
                recording=self.rec)
 
     def stage(self, text: str, level: str = "INFO") -> None:
-        rr.log("stage", rr.TextLog(text, level=level), recording=self.rec)
+        self.text("stage", text, level)
+
+    def text(self, path: str, text: str, level: str = "INFO") -> None:
+        rr.log(path, rr.TextLog(text, level=level), recording=self.rec)
 
     def scalar(self, path: str, value: float) -> None:
         if np.isfinite(value):

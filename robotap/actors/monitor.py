@@ -23,7 +23,7 @@ from robotap.rerun_view import RerunConfig, RerunLog
 
 class MonitorActor(Actor):
     inputs = (topics.CAMERA_FRAME, topics.TRACKS, topics.SERVO_TARGET, topics.STAGE_STATUS,
-              topics.ARM_COMMAND, topics.WRENCH, topics.FORCE_COMMAND)
+              topics.ARM_COMMAND, topics.WRENCH, topics.FORCE_COMMAND, topics.SERVO_COMMAND)
 
     def __init__(self, name: str, ctx: ActorContext, cfg: RerunConfig, run_dir: Path) -> None:
         super().__init__(name, ctx)
@@ -35,6 +35,7 @@ class MonitorActor(Actor):
         self._queue: queue.Queue = queue.Queue(maxsize=32)
         self._thread: threading.Thread | None = None
         self._log: RerunLog | None = None
+        self._last_reasons = ("", "")
 
     def _offer(self, item: tuple) -> None:
         try:
@@ -54,6 +55,7 @@ class MonitorActor(Actor):
         targets = self.subscribe(topics.SERVO_TARGET)
         wrench = self.subscribe(topics.WRENCH)
         force = self.subscribe(topics.FORCE_COMMAND)
+        servo_cmd = self.subscribe(topics.SERVO_COMMAND)
         min_image_ns = int(1e9 / self.cfg.max_image_hz)
         last_image_ns = -(1 << 62)
         try:
@@ -70,7 +72,8 @@ class MonitorActor(Actor):
                 if (status := got.get("status")) is not None:
                     self._offer(("status", status))
                 if (arm := got.get("arm")) is not None:
-                    self._offer(("arm", arm, wrench.latest(), force.latest()))
+                    self._offer(("arm", arm, wrench.latest(), force.latest(),
+                                 servo_cmd.latest()))
         finally:
             sel.close()
 
@@ -86,8 +89,7 @@ class MonitorActor(Actor):
             except Exception:  # a viewer problem must never take the robot down
                 self.log.exception("rerun logging failed")
 
-    @staticmethod
-    def _log_item(log: RerunLog, item: tuple) -> None:
+    def _log_item(self, log: RerunLog, item: tuple) -> None:
         kind = item[0]
         if kind == "image":
             _, t, seq, image = item
@@ -125,8 +127,12 @@ class MonitorActor(Actor):
             if not math.isnan(st.threshold_px):
                 log.scalar("plots/error_px/threshold", st.threshold_px)
         elif kind == "arm":
-            _, cmd, wrench, force = item
+            _, cmd, wrench, force, servo = item
             log.at(cmd.stamp_ns)
+            reasons = (cmd.reason, servo.reason if servo is not None else "")
+            if reasons != self._last_reasons:  # why the arm does what it does, on change
+                self._last_reasons = reasons
+                log.text("commands", f"arm: {reasons[0]} | servo: {reasons[1]}")
             for axis, value in zip(("vx", "vy", "vz", "wz", "w5", "w6"), cmd.twist, strict=False):
                 log.scalar(f"plots/velocity/{axis}", value)
             if wrench is not None:

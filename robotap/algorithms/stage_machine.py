@@ -45,6 +45,7 @@ from robotap.algorithms.targets import (
     choose_nearest_demo,
     final_phase_target,
     final_threshold_px,
+    follow_threshold_px,
     percentile_error_px,
 )
 from robotap.motion_plan import (
@@ -150,6 +151,7 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
         constant_motion: "move"; "done" when the run is over.
     demo_index, frame_index: the demo followed and its frame k (follow phase).
     final_steps: evaluated steps spent in the final phase (the threshold's exponent).
+    frame_steps: evaluated steps spent on the current follow frame (its threshold's exponent).
     still_since_s: since when the gripper has reported not moving (gripper stages).
     last_velocity, last_frame, last_time_s: the last command sent (for the rate limiter).
     outcome, reason: running / succeeded / failed, and why.
@@ -161,6 +163,7 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     demo_index: int = -1
     frame_index: int = 0
     final_steps: int = 0
+    frame_steps: int = 0
     still_since_s: float | None = None
     last_velocity: tuple[float, ...] = ()
     last_frame: VelocityFrame = "camera"
@@ -364,7 +367,8 @@ class StageMachine:
         if index >= len(self.plan.stages):
             return msgspec.structs.replace(
                 state, stage_index=index, stage_started_s=None, phase="done", demo_index=-1,
-                frame_index=0, final_steps=0, still_since_s=None, outcome="succeeded",
+                frame_index=0, final_steps=0, frame_steps=0, still_since_s=None,
+                outcome="succeeded",
                 reason=f"all {len(self.plan.stages)} stages done",
             )
         kind = stage_kind(self.plan.stages[index])
@@ -372,7 +376,7 @@ class StageMachine:
                  "constant_motion": "move"}[kind]
         return msgspec.structs.replace(
             state, stage_index=index, stage_started_s=None, phase=phase, demo_index=-1,
-            frame_index=0, final_steps=0, still_since_s=None,
+            frame_index=0, final_steps=0, frame_steps=0, still_since_s=None,
         )
 
     # -------------------------------------------------------------------------------- step
@@ -452,7 +456,7 @@ class StageMachine:
                     "current detections", self._status(state, now))
             phase = "follow" if seg.num_frames > 1 else "final"
             state = msgspec.structs.replace(state, phase=phase, demo_index=choice.index,
-                                            frame_index=0, final_steps=0)
+                                            frame_index=0, final_steps=0, frame_steps=0)
 
         if state.phase == "follow":
             goal = seg.tracks[state.demo_index, state.frame_index]
@@ -485,7 +489,7 @@ class StageMachine:
             force_ok = fc.within_tolerance
 
         # -- progress (appendix "Target selection"; force gate from "Extracting motion").
-        threshold = (p.targets.follow_threshold_px if state.phase == "follow"
+        threshold = (follow_threshold_px(state.frame_steps, p.targets) if state.phase == "follow"
                      else final_threshold_px(state.final_steps, p.targets))
         status = self._status(state, now, error_px=error, threshold_px=threshold,
                               points_used=result.selection.count)
@@ -496,9 +500,11 @@ class StageMachine:
                 k = state.frame_index + 1
                 if k >= seg.num_frames - 1:
                     state = msgspec.structs.replace(state, phase="final", frame_index=k,
-                                                    final_steps=0)
+                                                    final_steps=0, frame_steps=0)
                 else:
-                    state = msgspec.structs.replace(state, frame_index=k)
+                    state = msgspec.structs.replace(state, frame_index=k, frame_steps=0)
+            else:
+                state = msgspec.structs.replace(state, frame_steps=state.frame_steps + 1)
         elif met:
             done = True
         else:

@@ -36,6 +36,10 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     visibility_threshold: visible means visibility >= this, for demo choice.
     min_common_points: a demo needs this many points visible in both its first frame and the
         current detections to be chosen.
+    follow_threshold_growth: factor per step spent on the same demo frame in the follow phase
+        (paper: 1.0, a fixed 12 px). Above 1 it does for the follow phase what the paper's
+        growth does for the final one: a frame whose error a noisy tracker cannot bring
+        under 12 px is passed after a while instead of stalling the stage until its timeout.
     """
 
     follow_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 12.0
@@ -44,6 +48,7 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     error_percentile: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 30.0
     visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
     min_common_points: Annotated[int, msgspec.Meta(ge=1)] = 8
+    follow_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.0
 
 
 _DEFAULT_TARGETS = TargetParams()  # frozen: safe to share as a default
@@ -123,6 +128,12 @@ def percentile_error_px(
 def final_threshold_px(steps_in_final: int, params: TargetParams = _DEFAULT_TARGETS) -> float:
     """2 px x 1.01^steps: the final-phase termination threshold after `steps_in_final` steps."""
     return params.final_threshold_px * params.final_threshold_growth ** int(steps_in_final)
+
+
+def follow_threshold_px(steps_on_frame: int, params: TargetParams = _DEFAULT_TARGETS) -> float:
+    """12 px x growth^steps: the follow-phase threshold after `steps_on_frame` steps on the
+    same demo frame (growth 1 in the paper)."""
+    return params.follow_threshold_px * params.follow_threshold_growth ** int(steps_on_frame)
 
 
 def follow_should_advance(error_px: float, params: TargetParams = _DEFAULT_TARGETS) -> bool:

@@ -76,3 +76,12 @@ def test_final_threshold_grows_1_01_per_step():
     assert steps == 23
     custom = TargetParams(final_threshold_px=1.0, final_threshold_growth=1.1)
     assert final_threshold_px(2, custom) == pytest.approx(1.21)
+
+
+def test_follow_threshold_is_fixed_by_default_and_grows_per_step_when_asked():
+    from robotap.algorithms.targets import TargetParams, follow_threshold_px
+
+    assert follow_threshold_px(50) == 12.0  # the paper's fixed 12 px
+    grown = TargetParams(follow_threshold_growth=1.01)
+    assert follow_threshold_px(0, grown) == 12.0
+    assert abs(follow_threshold_px(22, grown) - 12.0 * 1.01 ** 22) < 1e-9  # 14.96 px
