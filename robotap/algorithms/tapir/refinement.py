@@ -32,32 +32,38 @@ CAUSAL_CONTEXT = 2  # past frames each causal temporal conv (kernel 3) sees
 class CausalState(NamedTuple):
     """The causal context of every temporal conv for N points (SPEC §12).
 
-    conv1_t2, conv1_t1: [I, 12, N, 512], each block's LayerNorm'd input at frames t-2, t-1.
-    conv2_t2, conv2_t1: [I, 12, N, 2048], each block's GELU output at frames t-2, t-1, channels
-        in group-major order (`parameters.group_major`).
-    I = num_pips_iter refinement iterations (one resolution, 256x256). Keeping the two frames
-    in separate buffers makes a step's shift free: the new t-2 buffer is the old t-1 buffer,
-    and only the new frame (half the state) is written. `causal_state_to_reference` gives the
-    reference's layout.
+    conv1_t2, conv1_t1: 12 arrays (one per mixer block) [I, N, 512], the block's LayerNorm'd
+        input at frames t-2 and t-1.
+    conv2_t2, conv2_t1: 12 arrays [I, N, 2048], the block's GELU output at frames t-2, t-1,
+        channels in group-major order (`parameters.group_major`).
+    I = num_pips_iter refinement iterations (one resolution, 256x256).
+
+    Why this layout: a step's shift is free (the new t-2 buffers are the old t-1 buffers, so
+    with donation nothing is copied), each block's new frame is written once, straight into
+    its own buffer, and reads slice only along the leading axis. Only the new frame, half the
+    state, is written per step. `causal_state_to_reference` gives the reference's layout.
     """
 
-    conv1_t2: jax.Array
-    conv1_t1: jax.Array
-    conv2_t2: jax.Array
-    conv2_t1: jax.Array
+    conv1_t2: tuple[jax.Array, ...]
+    conv1_t1: tuple[jax.Array, ...]
+    conv2_t2: tuple[jax.Array, ...]
+    conv2_t1: tuple[jax.Array, ...]
 
 
 def zero_causal_state(num_iterations: int, num_points: int, dtype=jnp.float32) -> CausalState:
     """The initial state: zeros, as the reference helper builds it."""
-    narrow = (num_iterations, NUM_MIXER_BLOCKS, num_points, MIXER_HIDDEN_DIM)
-    wide = (num_iterations, NUM_MIXER_BLOCKS, num_points, MIXER_HIDDEN_DIM * MIXER_EXPANSION)
-    return CausalState(jnp.zeros(narrow, dtype), jnp.zeros(narrow, dtype), jnp.zeros(wide, dtype), jnp.zeros(wide, dtype))
+
+    def zeros(width: int) -> tuple[jax.Array, ...]:
+        return tuple(jnp.zeros((num_iterations, num_points, width), dtype) for _ in range(NUM_MIXER_BLOCKS))
+
+    wide = MIXER_HIDDEN_DIM * MIXER_EXPANSION
+    return CausalState(zeros(MIXER_HIDDEN_DIM), zeros(MIXER_HIDDEN_DIM), zeros(wide), zeros(wide))
 
 
 def reset_points(state: CausalState, reset: jax.Array) -> CausalState:
     """Zero the context of the points where reset [N] bool is True; other points keep theirs."""
     keep = jnp.where(reset, 0.0, 1.0)[:, None]
-    return CausalState(*(a * keep.astype(a.dtype) for a in state))
+    return jax.tree.map(lambda a: a * keep.astype(a.dtype), state)
 
 
 class QueryFeatureLevel(NamedTuple):
@@ -140,8 +146,8 @@ def pips_mixer_step(
     """The causal mixer on one new frame.
 
     inputs: [N, 1, D_in]; past: this iteration's (conv1_t2, conv1_t1, conv2_t2, conv2_t1),
-    each [12, N, C]. Returns the output [N, 1, 388] and this frame's conv inputs
-    h [12, N, 512] and z [12, N, 2048] (the next step's t-1 context). The 12 blocks are
+    each 12 arrays [N, C]. Returns the output [N, 1, 388] and this frame's conv inputs,
+    12 arrays h [N, 512] and 12 arrays z [N, 2048] (the next step's t-1 context). The 12 blocks are
     unrolled so that XLA reads every kernel in place (a scan would slice, i.e. copy, them).
     """
 
@@ -152,10 +158,10 @@ def pips_mixer_step(
         x, h, z = _mixer_block(
             x, p, True, jnp.stack([c1_t2[b], c1_t1[b]], axis=1), jnp.stack([c2_t2[b], c2_t1[b]], axis=1)
         )
-        hs.append(h[:, 0].astype(c1_t1.dtype))
-        zs.append(z[:, 0].astype(c2_t1.dtype))
+        hs.append(h[:, 0].astype(c1_t1[b].dtype))
+        zs.append(z[:, 0].astype(c2_t1[b].dtype))
     out = linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"])
-    return out, jnp.stack(hs), jnp.stack(zs)
+    return out, tuple(hs), tuple(zs)
 
 
 def pips_correlations(
@@ -287,8 +293,11 @@ def causal_state_to_reference(state: CausalState, batch_index: bool = True) -> l
     Each value is (1, N, 2, C) (B = 1), time oldest first, conv2 channels in the checkpoint's
     order.
     """
-    conv1 = np.stack([np.asarray(state.conv1_t2), np.asarray(state.conv1_t1)], axis=3)
-    conv2 = ungroup(np.stack([np.asarray(state.conv2_t2), np.asarray(state.conv2_t1)], axis=3))
+    def blocks(t2, t1):  # -> [I, 12, N, 2, C]
+        return np.stack([np.stack([np.asarray(a), np.asarray(b)], axis=2) for a, b in zip(t2, t1, strict=True)], axis=1)
+
+    conv1 = blocks(state.conv1_t2, state.conv1_t1)
+    conv2 = ungroup(blocks(state.conv2_t2, state.conv2_t1))
     out = []
     for i in range(conv1.shape[0]):
         d = {}
