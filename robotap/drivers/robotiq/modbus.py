@@ -159,8 +159,7 @@ def _map_error(error: BaseException, device: str, what: str, timeout_s: float) -
     text = str(error)
     if isinstance(error, DriverError):
         return error
-    if isinstance(error, ConnectionException) or isinstance(error, OSError) or \
-            type(error).__name__ == "SerialException":
+    if isinstance(error, ConnectionException | OSError):  # serial.SerialException is an OSError
         return DeviceDisconnected(device, f"{what}: link lost ({text})")
     if isinstance(error, ModbusIOException):
         return DeviceTimeout(device, f"{what}: no response", timeout_s)

@@ -70,9 +70,12 @@ source = "{video}"
 [devices.gripper]
 driver = "robotiq_2f85"
 port = "{grip.port}"
+timeout_s = 0.5
 [devices.ft]
 driver = "robotiq_ft300"
 port = "{ft.port}"
+timeout_s = 0.5
+stale_after_s = 0.3
 """
         (tmp_path / "hw.toml").write_text(text)
         cfg = load_hardware_config(tmp_path / "hw.toml")

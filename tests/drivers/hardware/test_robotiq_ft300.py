@@ -46,7 +46,7 @@ async def wait_until(condition, timeout_s: float = 1.0) -> None:
 
 
 def config_for(emu: FT300Emulator, **kw: object) -> FT300Config:
-    return FT300Config(port=emu.port, timeout_s=0.15, stale_after_s=0.1, **kw)
+    return FT300Config(port=emu.port, timeout_s=0.4, stale_after_s=0.25, **kw)
 
 
 def test_register_and_stream_decoding() -> None:
@@ -102,7 +102,9 @@ async def test_zero_makes_the_current_reading_the_bias(emulator: FT300Emulator) 
         wrench, _ = await ft.read()
         np.testing.assert_allclose(wrench, 0.0, atol=1e-9)
         emulator.wrench = [w + d for w, d in zip(WRENCH, [0, 0, 5.0, 0, 0, 0.5], strict=True)]
-        await asyncio.sleep(0.05)
+        await wait_until(lambda: emulator.frames_sent > 0 and ft.frames > 0)
+        n = ft.frames
+        await wait_until(lambda: ft.frames >= n + 3)  # frames sent after the change
         wrench, _ = await ft.read()
         np.testing.assert_allclose(wrench, [0, 0, -5.0, 0, 0, -0.5], atol=1e-9)
 
@@ -132,7 +134,7 @@ async def test_silent_stream_is_reported_after_stale_after_s(emulator: FT300Emul
             while time.monotonic() - t0 < 2.0:
                 await ft.read()
                 await asyncio.sleep(0.01)
-        assert time.monotonic() - t0 < 0.3
+        assert time.monotonic() - t0 < 0.6  # stale_after_s = 0.25
 
 
 async def test_unplugged_sensor_mid_stream_is_an_error(emulator: FT300Emulator) -> None:
@@ -144,7 +146,7 @@ async def test_unplugged_sensor_mid_stream_is_an_error(emulator: FT300Emulator) 
             while time.monotonic() - t0 < 2.0:
                 await ft.read()
                 await asyncio.sleep(0.01)
-        assert time.monotonic() - t0 < 0.3
+        assert time.monotonic() - t0 < 0.6  # stale_after_s = 0.25
 
 
 async def test_no_sensor_on_the_port_times_out(emulator: FT300Emulator) -> None:

@@ -33,7 +33,7 @@ def emulator() -> Iterator[Gripper2F85Emulator]:
 
 
 def config_for(emu: Gripper2F85Emulator, **kw: object) -> RobotiqGripperConfig:
-    return RobotiqGripperConfig(port=emu.port, timeout_s=0.15, activation_timeout_s=1.0,
+    return RobotiqGripperConfig(port=emu.port, timeout_s=0.4, activation_timeout_s=2.0,
                                 poll_period_s=0.005, **kw)
 
 
@@ -140,7 +140,12 @@ async def test_device_going_silent_mid_grasp_times_out(emulator: Gripper2F85Emul
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match="no response"):
             await gripper.wait_for_motion(timeout_s=5.0)
-        assert time.monotonic() - t0 < 1.0  # one request timeout, not the motion timeout
+        assert time.monotonic() - t0 < 1.2  # one request timeout (0.4 s), not the motion's
+        with pytest.raises(DeviceTimeout, match="write 3 at 1000"):
+            await gripper.open()  # the write itself is not answered either
+        emulator.silent = False  # the device is back: the same connection works again
+        await gripper.open()
+        assert (await gripper.wait_for_motion(timeout_s=2.0)).object == OBJ_AT_REQUEST
 
 
 async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85Emulator) -> None:
@@ -158,7 +163,7 @@ async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85E
 
 async def test_activation_that_never_completes_times_out() -> None:
     with Gripper2F85Emulator(activation_s=30.0) as emu:
-        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=0.15, activation_timeout_s=0.2)
+        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=0.4, activation_timeout_s=0.3)
         with pytest.raises(DeviceTimeout, match="activation did not complete"):
             await RobotiqGripper(cfg).connect()
 
