@@ -23,6 +23,8 @@ from robotap.drivers.errors import CameraStalled, DeviceDisconnected  # noqa: E4
 from robotap.drivers.protocols import Camera  # noqa: E402
 
 EMULATED = "0815-0000"
+# pypylon's SWIG types warn on import under Python 3.11+; not ours to fix.
+pytestmark = pytest.mark.filterwarnings("ignore:builtin type .* has no __module__")
 
 
 @pytest.fixture(autouse=True)

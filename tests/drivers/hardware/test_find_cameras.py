@@ -55,6 +55,7 @@ def test_main_prints_what_it_found_and_the_exit_status(
     assert "no cameras found" in capsys.readouterr().out
 
 
+@pytest.mark.filterwarnings("ignore:builtin type .* has no __module__")
 def test_lists_the_emulated_basler_camera(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PYLON_CAMEMU", "1")
     pytest.importorskip("pypylon")
