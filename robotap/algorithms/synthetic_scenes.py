@@ -164,3 +164,89 @@ def adjusted_rand_index(truth: np.ndarray, predicted: np.ndarray) -> float:
     if top == expected:
         return 1.0
     return (index - expected) / (top - expected)
+
+
+@dataclass(frozen=True)
+class ServoDemos:
+    """Aligned tracks of one servo segment over several demos (wrist camera, 2D).
+
+    tracks: [D, N, L, 2] float32, pixels (x, y); visible: [D, N, L] bool.
+    labels: [N] int body per point: 0 gripper (static in the image), 1 the target (ends at
+        the same image place in every demo), 2 the table (ends elsewhere in each demo),
+        3 a distractor (moves at random).
+    image_size: (H, W).
+    """
+
+    tracks: np.ndarray
+    visible: np.ndarray
+    labels: np.ndarray
+    image_size: tuple[int, int]
+
+
+TARGET_BODY = 1
+
+
+def make_servo_demos(
+    num_demos: int, num_points: int, length: int, seed: int, *,
+    image_size: tuple[int, int] = (256, 256), pixel_noise: float = 0.7,
+) -> ServoDemos:
+    """A servo segment seen from a wrist camera in `num_demos` demos.
+
+    The camera approaches the target from a different start in each demo and ends at the
+    same pose relative to it (the funnel the paper's selection exploits): the target's
+    points start displaced, turned and small, and end at one place; the table ends offset
+    by the target's placement on it (different per demo); the gripper does not move in the
+    image; a distractor moves at random. Points are tracked in every demo (same N).
+    """
+    rng = np.random.default_rng(seed)
+    height, width = image_size
+    share = np.array([0.15, 0.3, 0.4, 0.15])
+    labels = np.sort(rng.choice(4, size=num_points, p=share))
+    local = np.zeros((num_points, 2))
+    for body, spread in enumerate((20.0, 30.0, 70.0, 18.0)):
+        idx = labels == body
+        local[idx] = rng.uniform(-spread, spread, (idx.sum(), 2))
+    s = np.linspace(0, 1, length)
+    ease = 3 * s**2 - 2 * s**3  # smooth start and stop
+    tracks = np.zeros((num_demos, num_points, length, 2))
+    target_end = np.array([width * 0.5, height * 0.45])
+    for d in range(num_demos):
+        heading = rng.uniform(0, 2 * np.pi)
+        start_offset = rng.uniform(50, 90) * np.array([np.cos(heading), np.sin(heading)])
+        start_angle = rng.uniform(-0.6, 0.6)
+        # Where the target stands on the table: a different place in every demo.
+        side = rng.uniform(0, 2 * np.pi)
+        table_shift = rng.uniform(50, 90) * np.array([np.cos(side), np.sin(side)])
+        centre = target_end + (1 - ease)[:, None] * start_offset
+        angle = (1 - ease) * start_angle
+        scale = 0.6 + 0.4 * ease
+        rot = np.stack([np.stack([np.cos(angle), -np.sin(angle)], -1),
+                        np.stack([np.sin(angle), np.cos(angle)], -1)], -2)  # [L,2,2]
+        for body in range(4):
+            idx = labels == body
+            if body == 0:
+                pos = np.array([width * 0.5, height * 0.9]) + local[idx][:, None, :] + 0 * s[:, None]
+            elif body == 1:
+                pos = centre + scale[:, None] * np.einsum("lij,nj->nli", rot, local[idx])
+            elif body == 2:
+                pos = centre + table_shift + scale[:, None] * np.einsum(
+                    "lij,nj->nli", rot, local[idx] + 0.0
+                )
+            else:
+                way = rng.uniform(0, 2 * np.pi)
+                travel = rng.uniform(50, 90) * np.array([np.cos(way), np.sin(way)])
+                wander = ease[:, None] * travel + _smooth_path(rng, length, 2, 10.0)
+                pos = np.array([width * 0.3, height * 0.3]) + local[idx][:, None] + wander
+            tracks[d, idx] = pos
+    tracks += rng.normal(0, pixel_noise, tracks.shape)
+    visible = (
+        (tracks[..., 0] >= 0) & (tracks[..., 0] < width)
+        & (tracks[..., 1] >= 0) & (tracks[..., 1] < height)
+    )
+    for d in range(num_demos):
+        for i in np.flatnonzero(rng.random(num_points) < 0.1):
+            span = int(rng.uniform(0.1, 0.3) * length)
+            begin = int(rng.integers(0, length - span + 1))
+            visible[d, i, begin : begin + span] = False
+    return ServoDemos(tracks.astype(np.float32), visible, labels.astype(np.int64),
+                      (int(height), int(width)))

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +23,8 @@ from robotap.algorithms.clustering import model
 
 _BIG = 1e10  # stands for "not a candidate": finite, so no inf - inf in masked sums
 _SPLIT, _DELETE, _FIT = 0, 1, 2  # objectives of a phase
+# Z range outside which the depth penalty acts: the reference's, or the depth clamp's own.
+_PENALTY_RANGES = {"reference": (0.5, 2.0), "clamp": (-0.5, 1.0)}
 
 
 class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -41,6 +43,9 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     fit_first: fit one cluster for a phase before the first split, then fork it like every
         later split (not in the reference, whose first forks start far apart: one of them
         then explains every point and the other never gets a gradient, a dead cluster).
+    depth_penalty: where the depth penalty acts: "reference" (Z outside [0.5, 2], which
+        leaves most depths at the clamp, SPEC 12) or "clamp" (Z outside the clamp's own
+        [-0.5, 1], so depth keeps its gradient and clusters can change scale).
     train_centroids: also optimise the centroid bank and its time weights (the reference
         does); False freezes the bank at its data initialisation, so the encoder output is
         computed once (about 2x faster per step on CPU).
@@ -58,6 +63,7 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     loss_frames: Annotated[int, msgspec.Meta(ge=1)] = 1024
     refine_steps: Annotated[int, msgspec.Meta(ge=0)] = 0
     fit_first: bool = True
+    depth_penalty: Literal["reference", "clamp"] = "clamp"
 
 
 class ClusterResult(msgspec.Struct, frozen=True):
@@ -118,7 +124,7 @@ def _optimizer(learning_rate: float, clip_norm: float) -> optax.GradientTransfor
 @functools.partial(
     jax.jit,
     static_argnames=("steps", "learning_rate", "clip_norm", "warmup", "ema_decay", "focal",
-                     "train_centroids", "loss_frames"),
+                     "train_centroids", "loss_frames", "penalty_range"),
 )
 def _run_phase(
     state: tuple,
@@ -136,6 +142,7 @@ def _run_phase(
     focal: float,
     train_centroids: bool,
     loss_frames: int,
+    penalty_range: tuple[float, float],
 ) -> tuple[tuple, jax.Array, jax.Array]:
     """`steps` optimiser steps of the split (mode 0), delete (1) or plain fit (2) objective.
 
@@ -159,7 +166,7 @@ def _run_phase(
             frames = jnp.argsort(score)[:loss_frames]
         errors, new_bn = model.reprojection_errors(
             params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, True,
-            frames=frames,
+            frames=frames, penalty_range=penalty_range,
         )
         denom = jnp.maximum((vis if frames is None else vis[:, frames]).sum(), 1.0)
         split, delete = _candidate_losses(errors, active, denom)
@@ -190,13 +197,17 @@ def _run_phase(
     return state, ema, losses
 
 
-@functools.partial(jax.jit, static_argnames=("focal", "train_centroids"))
-def _evaluate(params, bn, data, *, focal: float, train_centroids: bool) -> jax.Array:
+@functools.partial(jax.jit, static_argnames=("focal", "train_centroids", "penalty_range"))
+def _evaluate(
+    params, bn, data, *, focal: float, train_centroids: bool,
+    penalty_range: tuple[float, float],
+) -> jax.Array:
     """Summed errors [N, K] under the base head with moving-average BN (SPEC 11)."""
     points, vis, encoding, layout, point_mask, frame_mask = data
     enc = model.encode_points(params, points, vis) if train_centroids else encoding
     errors, _ = model.reprojection_errors(
-        params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, False, heads=1
+        params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, False, heads=1,
+        penalty_range=penalty_range,
     )
     return errors[0]
 
@@ -289,13 +300,14 @@ def cluster_tracks(
     state = (net, opt.init(net), bn, key, jnp.int32(0), jnp.float32(1000.0))
     active = np.zeros(slots, bool)
     active[0] = True
+    penalty = _PENALTY_RANGES[params.depth_penalty]
     phases = (2 * k_max - k_fin - 1) + int(params.fit_first)
     total = params.steps_per_phase * phases
     static = dict(
         steps=params.steps_per_phase, learning_rate=params.learning_rate,
         clip_norm=params.clip_norm, warmup=params.warmup_steps, ema_decay=params.loss_ema,
         focal=params.focal_length, train_centroids=params.train_centroids,
-        loss_frames=params.loss_frames,
+        loss_frames=params.loss_frames, penalty_range=penalty,
     )
     last_loss = float("nan")
 
@@ -363,7 +375,7 @@ def cluster_tracks(
     errors_all = np.asarray(
         _evaluate(
             state[0], state[2], data, focal=params.focal_length,
-            train_centroids=params.train_centroids,
+            train_centroids=params.train_centroids, penalty_range=penalty,
         )
     )[: kept.size][:, active]
     labels_kept = np.argmin(errors_all, axis=1)

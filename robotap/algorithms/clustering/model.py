@@ -272,21 +272,27 @@ def in_plane_transforms(raw: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array
 
 
 def project(
-    points3d: jax.Array, cos: jax.Array, sin: jax.Array, trans: jax.Array, focal: float
+    points3d: jax.Array,
+    cos: jax.Array,
+    sin: jax.Array,
+    trans: jax.Array,
+    focal: float,
+    penalty_range: tuple[float, float] = (0.5, 2.0),
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Reprojection R(A_{t,k} P_{i,k}) (SPEC 5) for every point, frame and cluster.
 
     points3d: [N, K, 3]; cos, sin: [T, K]; trans: [T, K, 3].
     Returns predicted x, y and the out-of-range amount of Z, each [N, T, K], [0, 1] units.
-    depth = clip(Z + 1, 0.5, 2); oob = distance of Z outside [0.5, 2] (the reference's
-    interval, kept as it is).
+    depth = clip(Z + 1, 0.5, 2); oob = distance of Z outside `penalty_range`. The reference's
+    range, (0.5, 2), is not the clamp's (Z in [-0.5, 1]): Z then settles at the upper clamp,
+    where depth has no gradient and a cluster cannot express a change of scale (SPEC 12).
     """
     px, py, pz = points3d[:, None, :, 0], points3d[:, None, :, 1], points3d[:, None, :, 2]
     x = cos * px - sin * py + trans[..., 0]
     y = sin * px + cos * py + trans[..., 1]
     z = pz + trans[..., 2]
     depth = jnp.clip(z + 1.0, 0.5, 2.0)
-    oob = jax.nn.relu(z - 2.0) + jax.nn.relu(0.5 - z)
+    oob = jax.nn.relu(z - penalty_range[1]) + jax.nn.relu(penalty_range[0] - z)
     return focal * x / depth, focal * y / depth, oob
 
 
@@ -310,12 +316,14 @@ def reprojection_errors(
     training: bool,
     heads: int = HEADS,
     frames: jax.Array | None = None,
+    penalty_range: tuple[float, float] = (0.5, 2.0),
 ) -> tuple[jax.Array, BNStats]:
     """E[h, i, k] = sum_t v[i,t] ||p[i,t] - R(A_{t,k} P_{i,k})||^2 for the first `heads` heads.
 
     points: [N, T, 2]; vis: [N, T]; encoding: [N, 384]; layout: [E, L] episode layout.
     frames: [F] int, the frames the sum runs over (default all); the networks and the BN
         statistics always see all points and frames (SPEC 7, minibatch).
+    penalty_range: the range of Z outside which the depth penalty acts (see `project`).
     Returns ([heads, N, K], new BN stats).
     """
     s, bn = point_features(params, encoding, point_mask, bn, training)
@@ -331,7 +339,7 @@ def reprojection_errors(
         p3 = 0.01 * (s[:, None, :, None] * params["point_head"][h]).sum(2)
         raw = jnp.einsum("tf,fkj->tkj", u, params["transform_head"][h])
         cos, sin, trans = in_plane_transforms(raw)
-        x, y, oob = project(p3, cos, sin, trans, focal)
+        x, y, oob = project(p3, cos, sin, trans, focal, penalty_range)
         sq = (points[:, :, None, 0] - x) ** 2 + (points[:, :, None, 1] - y) ** 2
         sq = sq + OOB_PENALTY * oob * oob
         errors.append((sq * vis[..., None]).sum(1))

@@ -1,0 +1,358 @@
+"""Active point selection for one servo segment (paper Sec. "Active Point Selection",
+Appendix "Extracting motion from demonstrations", hyper-parameter table).
+
+First pass: points visible at the segment's end in enough demos (`saliency`), that move
+(`is_gripper` x the 90th percentile of motion), and that end in the same image place across
+demos (`cross_demo_var`). They vote for motion clusters (after dropping points whose cluster
+error is not below `avg_err_removal`); clusters scoring over `multi_cluster` of the top vote
+give the bank of points. Clean-up: `second_pass_saliency` on mean visibility, then the
+closest-K distance filter (`closest_k`, `dist`), then at most `max_points` sampled with a seed.
+
+`PlanThresholds` holds every threshold under the paper's name; `PRESETS` are the paper's
+per-task rows; `auto_thresholds` picks each from the distribution it thresholds.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import msgspec
+import numpy as np
+
+MOTION_SAMPLES = 10
+
+
+class PlanThresholds(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The paper's per-task thresholds (its table's columns, in order).
+
+    gripper_open: gripper opening that separates open from closed (task units).
+    max_force: f_threshold of the force normalisation, N.
+    saliency: fraction of demos in which a point must be visible at the segment's end.
+    is_gripper: a point must move at least this fraction of the 90th-percentile motion.
+    cross_demo_var: largest std of the final location across demos, pixels.
+    avg_err_removal: largest mean squared reprojection error (x/W, y/H units) under the
+        point's cluster for it to vote / be kept.
+    multi_cluster: clusters whose vote share (of the top cluster's) exceeds this are merged.
+    second_pass_saliency: least mean visibility over the segment (all demos, all samples).
+    closest_k: K of the K-th nearest neighbour distance.
+    dist: largest mean K-th nearest neighbour distance, pixels.
+    max_points: at most this many points are kept (sampled at random with a seed).
+    Defaults: the paper's "Lego stack" row.
+    """
+
+    gripper_open: Annotated[float, msgspec.Meta(ge=0.0)] = 0.15
+    max_force: Annotated[float, msgspec.Meta(gt=0.0)] = 40.0
+    saliency: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
+    is_gripper: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5
+    cross_demo_var: Annotated[float, msgspec.Meta(gt=0.0)] = 30.0
+    avg_err_removal: Annotated[float, msgspec.Meta(gt=0.0)] = 0.01
+    multi_cluster: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
+    second_pass_saliency: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.9
+    closest_k: Annotated[int, msgspec.Meta(ge=1, le=1000)] = 3
+    dist: Annotated[float, msgspec.Meta(gt=0.0)] = 30.0
+    max_points: Annotated[int, msgspec.Meta(ge=1, le=100_000)] = 128
+
+
+def _row(g, f, s, ig, cdv, aer, mc, sps, k, d) -> PlanThresholds:
+    return PlanThresholds(g, f, s, ig, cdv, aer, mc, sps, k, d)
+
+
+# The paper's table, "Summary of all of the parameters tuned while processing the demos".
+PRESETS: dict[str, PlanThresholds] = {
+    "apple_on_jello": _row(0.04, 8, 0.5, 0.5, 30, 0.01, 0.5, 0.2, 4, 20),
+    "juggling_stack": _row(0.13, 10, 0.4, 0.3, 20, 0.0005, 0.8, 0.5, 5, 30),
+    "four_object_puzzle": _row(0.41, 40, 0.5, 0.5, 30, 0.01, 0.5, 0.7, 10, 20),
+    "lego_stack": _row(0.15, 40, 0.5, 0.5, 30, 0.01, 0.5, 0.9, 3, 30),
+    "tapir_to_robot_v2": _row(0.15, 40, 0.5, 0.5, 30, 0.01, 0.5, 0.9, 3, 30),
+    "gluing": _row(0.13, 10, 0.4, 0.3, 20, 0.0005, 0.8, 0.5, 5, 30),
+    "gear_on_grid": _row(0.41, 40, 0.5, 0.5, 30, 0.01, 0.5, 0.7, 10, 20),
+    "pass_butter": _row(0.15, 10, 0.8, 0.1, 60, 0.01, 0.5, 0.5, 5, 30),
+}
+
+
+class PickedThreshold(msgspec.Struct, frozen=True):
+    """What `auto` picked for one threshold, and from what.
+
+    name: the threshold's field name; value: the value picked; method: how;
+    quantity: what was thresholded; samples: how many values it saw; q10/q50/q90: their
+    10th/50th/90th percentiles.
+    """
+
+    name: str
+    value: float
+    method: str
+    quantity: str
+    samples: int
+    q10: float
+    q50: float
+    q90: float
+
+
+def otsu_threshold(values: np.ndarray, log: bool = False) -> float:
+    """The split of a 1-D sample that maximises the between-class variance (Otsu).
+
+    values: [M] float; log: split log10(values) instead (for scale-like quantities, > 0).
+    With fewer than 2 distinct values, returns the value itself.
+    """
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x)]
+    if log:
+        x = np.log10(x[x > 0])
+    x = np.sort(x)
+    if x.size < 2 or x[0] == x[-1]:
+        return float(10 ** x[0] if log and x.size else (x[0] if x.size else np.nan))
+    n = np.arange(1, x.size)
+    csum = np.cumsum(x)[:-1]
+    mean_lo = csum / n
+    mean_hi = (x.sum() - csum) / (x.size - n)
+    between = n * (x.size - n) * (mean_lo - mean_hi) ** 2
+    distinct = x[1:] > x[:-1]  # only split between different values
+    between = np.where(distinct, between, -1.0)
+    i = int(np.argmax(between))
+    split = 0.5 * (x[i] + x[i + 1])
+    return float(10**split if log else split)
+
+
+def _picked(name: str, value: float, method: str, quantity: str, sample: np.ndarray) -> PickedThreshold:
+    s = np.asarray(sample, dtype=np.float64).ravel()
+    s = s[np.isfinite(s)]
+    q = np.percentile(s, [10, 50, 90]) if s.size else np.full(3, np.nan)
+    return PickedThreshold(name, float(value), method, quantity, int(s.size), *map(float, q))
+
+
+def auto_gripper_open(openings: np.ndarray) -> PickedThreshold:
+    """`gripper_open` from the openings of all demos' frames [M]: the Otsu split (open vs closed)."""
+    value = otsu_threshold(openings)
+    return _picked("gripper_open", value, "otsu", "gripper opening per frame", openings)
+
+
+def auto_max_force(smoothed_force: np.ndarray) -> PickedThreshold:
+    """`max_force` from |f_z| smoothed [M] over all frames: the Otsu split of contact vs free.
+
+    Forces below it are normalised by it (so free motion stays small in f_norm); contacts
+    peak above it and are normalised by their local maximum.
+    """
+    value = otsu_threshold(np.abs(smoothed_force))
+    return _picked("max_force", max(value, 1e-6), "otsu", "smoothed |f_z| per frame, N",
+                   smoothed_force)
+
+
+class SegmentQuantities(msgspec.Struct, frozen=True):
+    """The per-point quantities the selection thresholds, for one segment ([N] each).
+
+    end_visible_fraction: fraction of demos with the point visible at the last sample.
+    motion: mean over demos of the path length over the segment (through at most 11 evenly
+        spaced samples), pixels.
+    motion_p90: the 90th percentile of `motion` over points.
+    final_spread: std of the final location across the demos where it is visible at the end
+        (sqrt of the summed x and y variances), pixels; inf with fewer than 2 such demos.
+    mean_visibility: mean visibility over all demos and samples.
+    """
+
+    end_visible_fraction: np.ndarray
+    motion: np.ndarray
+    motion_p90: float
+    final_spread: np.ndarray
+    mean_visibility: np.ndarray
+
+
+def segment_quantities(tracks: np.ndarray, visible: np.ndarray) -> SegmentQuantities:
+    """Quantities of a segment from aligned tracks.
+
+    tracks: [D, N, L, 2] float, pixels (x, y): each demo's tracks at the segment's L aligned
+    samples; visible: [D, N, L] bool.
+    """
+    tracks = np.asarray(tracks, dtype=np.float64)
+    visible = np.asarray(visible, dtype=bool)
+    if tracks.ndim != 4 or tracks.shape[-1] != 2 or visible.shape != tracks.shape[:3]:
+        raise ValueError(
+            f"tracks must be [D, N, L, 2] and visible [D, N, L]; got {tracks.shape} and "
+            f"{visible.shape}"
+        )
+    num_demos = tracks.shape[0]
+    end_vis = visible[:, :, -1]
+    # Path length over at most MOTION_SAMPLES + 1 evenly spaced samples: summed over every
+    # sample, pixel noise alone would add ~1 px per sample and static points would "move".
+    coarse = np.unique(np.linspace(0, tracks.shape[2] - 1, MOTION_SAMPLES + 1).astype(int))
+    step = np.linalg.norm(np.diff(tracks[:, :, coarse], axis=2), axis=-1)
+    both = visible[:, :, coarse][:, :, 1:] & visible[:, :, coarse][:, :, :-1]
+    motion = (step * both).sum(2).mean(0)
+    final = tracks[:, :, -1]  # [D, N, 2]
+    count = end_vis.sum(0)
+    w = end_vis[..., None].astype(np.float64)
+    mean = (final * w).sum(0) / np.maximum(count, 1)[:, None]
+    var = (((final - mean) ** 2) * w).sum(0) / np.maximum(count, 1)[:, None]
+    spread = np.sqrt(var.sum(1))
+    if num_demos > 1:
+        spread = np.where(count >= 2, spread, np.inf)
+    return SegmentQuantities(
+        end_visible_fraction=end_vis.mean(0),
+        motion=motion,
+        motion_p90=float(np.percentile(motion, 90)),
+        final_spread=spread,
+        mean_visibility=visible.mean((0, 2)),
+    )
+
+
+class ActivePointSelection(msgspec.Struct, frozen=True):
+    """Result of `select_active_points`.
+
+    indices: [M] int, the selected points (sorted), M <= max_points.
+    candidates: [N] bool, the first-pass active candidates (a & b & c).
+    clusters: the cluster ids the candidates voted in.
+    counts: how many points survived each step, in order.
+    thresholds: the thresholds used; picked: what `auto` chose (empty for presets).
+    """
+
+    indices: np.ndarray
+    candidates: np.ndarray
+    clusters: list[int]
+    counts: dict[str, int]
+    thresholds: PlanThresholds
+    picked: list[PickedThreshold]
+
+
+def auto_thresholds(
+    quantities: SegmentQuantities,
+    labels: np.ndarray,
+    errors: np.ndarray,
+    base: PlanThresholds | None = None,
+) -> tuple[PlanThresholds, list[PickedThreshold]]:
+    """Pick the segment's thresholds from the distributions of what they threshold.
+
+    Each picked value is the Otsu split of its quantity over the points (on a log scale for
+    the scale-like ones: motion ratio, final spread, errors); `closest_k`, `dist`, `multi_cluster`,
+    `gripper_open`, `max_force` and `max_points` come from `base`. The report says what
+    each pick saw.
+    """
+    base = base or PlanThresholds()
+    q = quantities
+    picked: list[PickedThreshold] = []
+
+    def pick(name: str, value: float, method: str, what: str, sample: np.ndarray) -> float:
+        picked.append(_picked(name, value, method, what, sample))
+        return value
+
+    saliency = pick("saliency", float(np.clip(otsu_threshold(q.end_visible_fraction), 0.05, 1.0)),
+                    "otsu", "fraction of demos visible at the end", q.end_visible_fraction)
+    ratio = q.motion / max(q.motion_p90, 1e-9)
+    is_gripper = pick("is_gripper", float(np.clip(otsu_threshold(ratio + 1e-3, log=True), 0.02,
+                                                   1.0)),
+                      "otsu on log10", "motion / p90 motion", ratio)
+    salient = (q.end_visible_fraction >= saliency) & (ratio >= is_gripper)
+    spread = q.final_spread[salient & np.isfinite(q.final_spread)]
+    cross = pick("cross_demo_var", otsu_threshold(spread + 1e-3, log=True) if spread.size else
+                 base.cross_demo_var, "otsu on log10", "final-location std across demos, px",
+                 spread)
+    err = np.asarray(errors, dtype=np.float64)[np.asarray(labels) >= 0]
+    avg_err = pick("avg_err_removal", otsu_threshold(err + 1e-12, log=True) if err.size else
+                   base.avg_err_removal, "otsu on log10", "mean squared reprojection error",
+                   err)
+    second = pick("second_pass_saliency", float(np.clip(otsu_threshold(q.mean_visibility), 0.0,
+                                                         1.0)),
+                  "otsu", "mean visibility over the segment", q.mean_visibility)
+    thresholds = msgspec.structs.replace(
+        base, saliency=saliency, is_gripper=is_gripper, cross_demo_var=max(cross, 1e-3),
+        avg_err_removal=max(avg_err, 1e-12), second_pass_saliency=second,
+    )
+    return thresholds, picked
+
+
+def closest_k_distance(
+    tracks: np.ndarray, visible: np.ndarray, k: int, max_samples: int = 50
+) -> np.ndarray:
+    """Mean over visible (demo, sample) of each point's distance to its K-th nearest point.
+
+    tracks: [D, M, L, 2] px; visible: [D, M, L] bool. Only points visible at the same sample
+    count as neighbours; samples with fewer than K other visible points are skipped. At most
+    `max_samples` samples per demo (evenly spaced) are used. Returns [M] (inf if never
+    measurable).
+    """
+    d, m, length, _ = tracks.shape
+    total = np.zeros(m)
+    count = np.zeros(m)
+    for s in np.unique(np.linspace(0, length - 1, min(max_samples, length)).astype(int)):
+        for demo in range(d):
+            on = np.flatnonzero(visible[demo, :, s])
+            if on.size <= k:
+                continue
+            p = tracks[demo, on, s]
+            dist = np.linalg.norm(p[:, None] - p[None], axis=-1)
+            kth = np.partition(dist, k, axis=1)[:, k]  # index 0 is the point itself
+            total[on] += kth
+            count[on] += 1
+    return np.where(count > 0, total / np.maximum(count, 1), np.inf)
+
+
+def select_active_points(
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    labels: np.ndarray,
+    errors: np.ndarray,
+    thresholds: PlanThresholds | str = "auto",
+    seed: int = 0,
+) -> ActivePointSelection:
+    """The active points of one servo segment.
+
+    tracks: [D, N, L, 2] float, pixels (x, y), each demo's tracks of the N points at the
+        segment's L aligned samples; visible: [D, N, L] bool.
+    labels: [N] int, motion cluster per point (-1 = unassigned); errors: [N] float, mean
+        squared reprojection error under its cluster (`ClusterResult.errors`).
+    thresholds: a `PlanThresholds` (e.g. a `PRESETS` row) or "auto".
+    seed: for the final random subsampling (the same seed gives the same points).
+    """
+    labels = np.asarray(labels)
+    errors = np.asarray(errors, dtype=np.float64)
+    q = segment_quantities(tracks, visible)
+    n = labels.shape[0]
+    if q.motion.shape[0] != n or errors.shape != (n,):
+        raise ValueError(
+            f"labels [{n}] and errors {errors.shape} must match the tracks' N = {q.motion.shape[0]}"
+        )
+    picked: list[PickedThreshold] = []
+    if isinstance(thresholds, str):
+        if thresholds != "auto":
+            raise ValueError(f"thresholds must be a PlanThresholds or 'auto'; got {thresholds!r}")
+        thresholds, picked = auto_thresholds(q, labels, errors)
+    t = thresholds
+    counts: dict[str, int] = {"points": n}
+    salient = q.end_visible_fraction >= t.saliency
+    counts["saliency"] = int(salient.sum())
+    moving = q.motion >= t.is_gripper * q.motion_p90
+    counts["is_gripper"] = int((salient & moving).sum())
+    converging = q.final_spread < t.cross_demo_var
+    candidates = salient & moving & converging
+    counts["cross_demo_var"] = int(candidates.sum())
+
+    clean = (labels >= 0) & np.isfinite(errors) & (errors < t.avg_err_removal)
+    counts["avg_err_removal"] = int(clean.sum())
+    voters = candidates & clean
+    clusters: list[int] = []
+    if voters.any():
+        ids, votes = np.unique(labels[voters], return_counts=True)
+        score = votes / votes.max()
+        # Clusters that do not move on average are the gripper / grasped objects (main text).
+        for cid, sc in zip(ids, score, strict=True):
+            members = clean & (labels == cid)
+            if (sc > t.multi_cluster or sc == 1.0) and members.any():
+                if q.motion[members].mean() >= t.is_gripper * q.motion_p90:
+                    clusters.append(int(cid))
+    bank = clean & np.isin(labels, clusters)
+    counts["multi_cluster"] = int(bank.sum())
+    bank &= q.mean_visibility >= t.second_pass_saliency
+    counts["second_pass_saliency"] = int(bank.sum())
+    members = np.flatnonzero(bank)
+    if members.size:
+        near = closest_k_distance(
+            np.asarray(tracks)[:, members], np.asarray(visible)[:, members], t.closest_k
+        )
+        members = members[near <= t.dist]
+    counts["dist"] = int(members.size)
+    if members.size > t.max_points:
+        rng = np.random.default_rng(seed)
+        members = np.sort(rng.choice(members, t.max_points, replace=False))
+    counts["selected"] = int(members.size)
+    return ActivePointSelection(
+        indices=members.astype(np.int64), candidates=candidates, clusters=clusters,
+        counts=counts, thresholds=t, picked=picked,
+    )

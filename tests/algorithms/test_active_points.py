@@ -1,0 +1,108 @@
+"""Active point selection on generated multi-demo servo segments."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from robotap.algorithms.active_points import (
+    PRESETS,
+    PlanThresholds,
+    closest_k_distance,
+    otsu_threshold,
+    segment_quantities,
+    select_active_points,
+)
+from robotap.algorithms.synthetic_scenes import TARGET_BODY, make_servo_demos
+
+
+def _cluster_output(labels: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Clustering-like labels and errors: the truth, with 5 % badly fitting points."""
+    rng = np.random.default_rng(seed)
+    errors = rng.uniform(5e-5, 2e-4, labels.size)
+    errors[rng.random(labels.size) < 0.05] = 0.05
+    return labels.copy(), errors
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("thresholds", ["lego_stack", "gear_on_grid", "auto"])
+def test_selection_picks_the_target(seed, thresholds):
+    demos = make_servo_demos(4, 600, 60, seed)
+    labels, errors = _cluster_output(demos.labels, seed)
+    chosen = PRESETS[thresholds] if thresholds != "auto" else "auto"
+    result = select_active_points(demos.tracks, demos.visible, labels, errors, chosen, seed=0)
+    on_target = np.mean(demos.labels[result.indices] == TARGET_BODY)
+    assert 100 <= result.indices.size <= 128  # ~170 target points survive, <= 128 sampled
+    assert on_target >= 0.9
+    assert result.clusters == [TARGET_BODY]
+    assert np.all(errors[result.indices] < result.thresholds.avg_err_removal)
+    if thresholds == "auto":
+        names = {p.name for p in result.picked}
+        assert {"saliency", "is_gripper", "cross_demo_var", "avg_err_removal",
+                "second_pass_saliency"} <= names
+        # The error split falls between the good fits (~1e-4) and the bad ones (0.05).
+        assert 2e-4 < result.thresholds.avg_err_removal < 0.05
+    else:
+        assert result.picked == []
+
+
+def test_each_filter_bites():
+    demos = make_servo_demos(4, 600, 60, 0)
+    labels, errors = _cluster_output(demos.labels, 0)
+    base = PRESETS["lego_stack"]
+    q = segment_quantities(demos.tracks, demos.visible)
+    # The gripper (static in the image) is never a candidate; the table ends elsewhere.
+    result = select_active_points(demos.tracks, demos.visible, labels, errors, base)
+    assert not result.candidates[demos.labels == 0].any()
+    assert result.candidates[demos.labels == 2].mean() < 0.05
+    assert np.median(q.final_spread[demos.labels == TARGET_BODY]) < 3.0
+    # No point converges below 0.1 px: nothing survives the cross-demo filter.
+    tight = msgspec.structs.replace(base, cross_demo_var=0.1)
+    assert select_active_points(demos.tracks, demos.visible, labels, errors, tight).indices.size == 0
+    # All errors above the removal threshold: no votes, no points.
+    none = select_active_points(demos.tracks, demos.visible, labels, np.full(600, 1.0), base)
+    assert none.indices.size == 0 and none.clusters == []
+    # A tiny distance limit removes everyone in the closest-K filter.
+    near = msgspec.structs.replace(base, dist=0.01)
+    out = select_active_points(demos.tracks, demos.visible, labels, errors, near)
+    assert out.counts["second_pass_saliency"] > 100 and out.counts["dist"] == 0
+
+
+def test_sampling_is_reproducible_and_capped():
+    demos = make_servo_demos(4, 600, 60, 3)
+    labels, errors = _cluster_output(demos.labels, 3)
+    few = msgspec.structs.replace(PRESETS["lego_stack"], max_points=40)
+    a = select_active_points(demos.tracks, demos.visible, labels, errors, few, seed=5)
+    b = select_active_points(demos.tracks, demos.visible, labels, errors, few, seed=5)
+    c = select_active_points(demos.tracks, demos.visible, labels, errors, few, seed=6)
+    assert a.indices.size == 40
+    np.testing.assert_array_equal(a.indices, b.indices)
+    assert not np.array_equal(a.indices, c.indices)
+
+
+def test_closest_k_distance_on_a_grid():
+    grid = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0)), -1).reshape(-1, 2) * 10
+    tracks = np.repeat(grid[None, :, None], 3, axis=2)  # [1, 25, 3, 2], static
+    visible = np.ones((1, 25, 3), bool)
+    centre = 12  # (20, 20): 4 neighbours at 10 px, 4 at 14.1 px
+    d = closest_k_distance(tracks, visible, k=4)
+    assert d[centre] == pytest.approx(10.0)
+    assert closest_k_distance(tracks, visible, k=5)[centre] == pytest.approx(np.sqrt(200))
+
+
+def test_otsu_and_validation():
+    values = np.r_[np.full(50, 0.02), np.full(30, 0.08)]
+    assert 0.02 < otsu_threshold(values) < 0.08
+    assert otsu_threshold(np.r_[np.full(10, 1e-4), np.full(10, 1e-1)], log=True) == pytest.approx(
+        10**-2.5
+    )
+    with pytest.raises(ValueError, match="labels"):
+        select_active_points(np.zeros((2, 5, 4, 2)), np.ones((2, 5, 4), bool), np.zeros(3),
+                             np.zeros(3), PlanThresholds())
+    with pytest.raises(msgspec.ValidationError, match="saliency"):
+        msgspec.convert({"saliency": 1.5}, PlanThresholds)
+    with pytest.raises(msgspec.ValidationError, match="unknown"):
+        msgspec.convert({"saliencyy": 0.5}, PlanThresholds)
+    assert PRESETS["juggling_stack"].avg_err_removal == 0.0005
+    assert PRESETS["pass_butter"].cross_demo_var == 60
