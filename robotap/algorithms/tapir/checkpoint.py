@@ -231,8 +231,11 @@ def load_checkpoint(path: str | os.PathLike, variant: str | None = None, causal:
             f"({'with' if config.extra_convs else 'without'} extra convs), not {variant!r}"
         )
     unused = validate_params(params, config, str(p))
-    clean = {m: {n: np.asarray(v, dtype=np.float32) for n, v in e.items()} for m, e in params.items()
-             if isinstance(e, Mapping)}
+    # Keep exactly the expected arrays (as float32); unused entries may be anything.
+    clean: dict[str, dict[str, np.ndarray]] = {}
+    for key in parameter_shapes(config):
+        module, name = split_key(key)
+        clean.setdefault(module, {})[name] = np.asarray(params[module][name], dtype=np.float32)
     return Checkpoint(str(p), file_sha256(p), config, clean, unused)
 
 

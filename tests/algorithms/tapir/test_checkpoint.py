@@ -75,12 +75,13 @@ def test_pyramid_level_is_inferred_from_the_mixer_width(tmp_path: Path) -> None:
 
 def test_unused_entries_and_training_keys_are_ignored(tmp_path: Path, small_tree: dict) -> None:
     tree = {m: dict(e) for m, e in small_tree.items()}
-    tree["tapir/~/regression_hid"] = {"w": np.zeros((3, 3), np.float32)}
+    tree["tapir/~/regression_hid"] = {"w": np.zeros((3, 3), np.float32), "note": "anything"}
     # Foreign classes (optimiser state in training checkpoints) load as inert placeholders.
     opt_state = {"m": np.zeros(2), "lr": fractions.Fraction(1, 3)}
     path = _save(tmp_path / "causal_x.npy", tree, opt_state=opt_state, global_step=np.int64(7))
     ck = checkpoint.load_checkpoint(path)
-    assert ck.unused == ["tapir/~/regression_hid/w"]
+    assert ck.unused == ["tapir/~/regression_hid/note", "tapir/~/regression_hid/w"]
+    assert "tapir/~/regression_hid" not in ck.params
 
 
 @pytest.mark.parametrize(
