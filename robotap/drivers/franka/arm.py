@@ -35,7 +35,7 @@ import numpy as np
 
 from robotap.drivers.errors import ArmFault
 from robotap.drivers.franka.config import FrankaConfig
-from robotap.drivers.franka.faults import arm_fault
+from robotap.drivers.franka.faults import FrozenStateWatch, arm_fault
 from robotap.drivers.franka.frames import (
     base_twist_to_camera,
     camera_twist_to_base,
@@ -71,6 +71,8 @@ class FrankyBackend:
     def __init__(self) -> None:
         self.robot: Any = None
         self.franky: Any = None
+        self.host = ""
+        self.watch: FrozenStateWatch | None = None
 
     def connect(self, config: FrankaConfig) -> None:
         try:
@@ -79,6 +81,8 @@ class FrankyBackend:
             raise ImportError("the Franka driver needs franky: pip install 'robotap[franka]'"
                               ) from e
         self.franky = franky
+        self.host = config.host
+        self.watch = FrozenStateWatch(config.state_timeout_s)
         mode = (franky.ControllerMode.CartesianImpedance
                 if config.controller == "cartesian_impedance"
                 else franky.ControllerMode.JointImpedance)
@@ -114,10 +118,17 @@ class FrankyBackend:
 
     def poll(self) -> None:
         self.robot.poll_motion()
+        assert self.watch is not None
+        robot_ms = int(self.robot.state.time.to_msec())
+        stuck = self.watch.frozen_for(robot_ms, time.monotonic())
+        if stuck is not None:
+            raise ArmFault(self.host, f"robot state frozen for {stuck:.2f} s (robot clock at "
+                           f"{robot_ms} ms): no data from the robot, link down?",
+                           "communication", False)
 
     def recover(self) -> None:
         if not self.robot.recover_from_errors():
-            raise ArmFault(self.robot.fci_hostname, "automatic error recovery failed",
+            raise ArmFault(self.host, "automatic error recovery failed",
                            "robot_mode", False)
 
     def set_guiding(self, axes: list[bool], elbow: bool) -> None:

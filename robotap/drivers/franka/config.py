@@ -48,6 +48,8 @@ class FrankaConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
     collision_force_n: Positive = 30.0
     # "enforce" needs a PREEMPT_RT kernel (docs/hardware.md); "ignore" only for simulators.
     realtime: Literal["enforce", "ignore"] = "enforce"
+    # The robot's state clock must advance: frozen this long (wall time) is a lost link.
+    state_timeout_s: Annotated[float, msgspec.Meta(gt=0.01, le=5.0)] = 0.3
     # Run libfranka's automatic error recovery at connect (clears a reflex left over from a
     # previous run; never done automatically after a fault during a run).
     recover_on_connect: bool = True

@@ -66,7 +66,8 @@ def error_flags(text: str) -> list[str]:
 def arm_fault(error: BaseException, device: str) -> ArmFault:
     """The `ArmFault` for anything franky/libfranka raised (already an ArmFault: unchanged)."""
     if isinstance(error, ArmFault):
-        return error
+        return error if error.device == device else ArmFault(device, error.reason, error.kind,
+                                                             error.recoverable)
     name = type(error).__name__
     text = str(error).strip() or name
     flags = error_flags(text)
@@ -75,7 +76,7 @@ def arm_fault(error: BaseException, device: str) -> ArmFault:
         details = "; ".join(f"{f}: {ERRORS[f][1]}" if f in ERRORS else f for f in flags)
         return ArmFault(device, f"{name}: {details}", kind, kind in _RECOVERABLE_KINDS)
     if name == "NetworkException":
-        return ArmFault(device, f"no connection to the robot ({text}); check the FCI cable, "
+        return ArmFault(device, f"connection to the robot failed ({text}); check the FCI cable, "
                         f"the address, and that FCI is enabled in Desk", "connection", False)
     if name in ("ProtocolException", "IncompatibleVersionException"):
         return ArmFault(device, f"{name}: {text} (libfranka and robot firmware disagree: "
@@ -93,3 +94,25 @@ def arm_fault(error: BaseException, device: str) -> ArmFault:
     if name == "ControlException":
         return ArmFault(device, f"{name}: {text}", "reflex", True)
     return ArmFault(device, f"{name}: {text}", "unknown", False)
+
+
+class FrozenStateWatch:
+    """Detects a robot state that stopped advancing: libfranka's state carries the robot's
+    own clock (ms); if it does not move for `timeout_s` of wall time, the link is down even
+    when no call fails (seen with franky: a link lost just as a motion starts leaves every
+    later call returning normally, on the last state, for as long as one keeps calling)."""
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = timeout_s
+        self._robot_ms: int | None = None
+        self._changed_at = 0.0
+
+    def frozen_for(self, robot_ms: int, now_s: float) -> float | None:
+        """Seconds the robot clock has been stuck, if beyond `timeout_s`; else None."""
+        if robot_ms != self._robot_ms:
+            self._robot_ms = robot_ms
+            self._changed_at = now_s
+            return None
+        stuck = now_s - self._changed_at
+        return stuck if stuck > self.timeout_s else None
+

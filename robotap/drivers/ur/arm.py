@@ -229,8 +229,6 @@ class URArm:
         if isinstance(error, ValueError | TypeError):
             raise error
         fault = ur_fault(error, self.device)
-        if fault.device != self.device:
-            fault = ArmFault(self.device, fault.reason, fault.kind, fault.recoverable)
         self.fault = fault
         log.error("%s", fault)
         raise fault from (error if error is not fault else None)

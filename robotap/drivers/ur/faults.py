@@ -38,7 +38,8 @@ def safety_fault(mode: int, device: str) -> ArmFault | None:
 def ur_fault(error: BaseException, device: str) -> ArmFault:
     """ur-rtde raises RuntimeError for a lost/refused connection and a dead control script."""
     if isinstance(error, ArmFault):
-        return error
+        return error if error.device == device else ArmFault(device, error.reason, error.kind,
+                                                             error.recoverable)
     text = str(error) or type(error).__name__
     if isinstance(error, RuntimeError | ConnectionError | OSError):
         return ArmFault(device, f"RTDE link: {text} (robot on? Remote Control mode? network?)",

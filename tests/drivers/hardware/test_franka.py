@@ -13,7 +13,7 @@ import pytest
 from robotap import messages as m
 from robotap.drivers.errors import ArmFault, protective_stop
 from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig
-from robotap.drivers.franka.faults import arm_fault, error_flags
+from robotap.drivers.franka.faults import FrozenStateWatch, arm_fault, error_flags
 from robotap.drivers.franka.frames import (
     base_twist_to_camera,
     camera_twist_to_base,
@@ -153,6 +153,18 @@ def test_error_mapping_gives_kind_and_reason() -> None:
     assert isinstance(stop, m.ProtectiveStop) and stop.engaged and "cartesian_reflex" in stop.reason
 
 
+def test_frozen_state_watch() -> None:
+    watch = FrozenStateWatch(timeout_s=0.3)
+    assert watch.frozen_for(100, 10.0) is None
+    assert watch.frozen_for(100, 10.2) is None  # same robot time, not long enough
+    assert watch.frozen_for(200, 10.25) is None  # advanced: healthy
+    assert watch.frozen_for(200, 10.5) is None
+    assert watch.frozen_for(200, 10.6) == pytest.approx(0.35)
+    assert watch.frozen_for(201, 10.7) is None
+    relabelled = arm_fault(ArmFault("172.16.0.2", "x", "communication"), "franka at 172.16.0.2")
+    assert relabelled.device == "franka at 172.16.0.2" and relabelled.kind == "communication"
+
+
 def test_error_mapping_with_frankys_own_exceptions() -> None:
     franky = pytest.importorskip("franky")
     fault = arm_fault(franky.ControlException(
@@ -165,7 +177,7 @@ def test_error_mapping_with_frankys_own_exceptions() -> None:
 async def test_no_robot_at_the_address_is_a_connection_fault() -> None:
     pytest.importorskip("franky")
     arm = FrankaArm(FrankaConfig(host="127.0.0.254", realtime="ignore"), call_timeout_s=5.0)
-    with pytest.raises(ArmFault, match="no connection to the robot") as info:
+    with pytest.raises(ArmFault, match="connection to the robot failed") as info:
         await arm.connect()
     assert info.value.kind == "connection" and not info.value.recoverable
     assert "127.0.0.254" in str(info.value)

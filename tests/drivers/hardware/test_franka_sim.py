@@ -16,6 +16,7 @@ pytest.importorskip("franky_sim")
 from franky_sim import SimulationServer  # noqa: E402
 from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: E402
 
+from robotap.drivers.errors import ArmFault, protective_stop  # noqa: E402
 from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig  # noqa: E402
 from robotap.drivers.franka.frames import quat_to_matrix  # noqa: E402
 
@@ -44,7 +45,7 @@ async def test_camera_frame_velocity_moves_the_camera_that_way(sim_host: str) ->
     # the flange's y, so the conversion really has to use the extrinsics.
     s = np.sqrt(0.5)
     cfg = FrankaConfig(host=sim_host, realtime="ignore", controller="cartesian_impedance",
-                       relative_dynamics_factor=0.3, max_linear_speed=0.1,
+                       relative_dynamics_factor=0.3, max_linear_speed=0.1, state_timeout_s=1.0,
                        camera=Extrinsics(translation=[0.0, 0.0, 0.08],
                                          quaternion_wxyz=[s, 0.0, 0.0, s]))
     async with FrankaArm(cfg) as arm:
@@ -66,3 +67,33 @@ async def test_camera_frame_velocity_moves_the_camera_that_way(sim_host: str) ->
         assert arm.fault is None and arm.commands == 24
         # (Teaching mode is not exercised here: franky-sim 1.0.4 does not implement
         # libfranka's SetGuidingMode command and drops the connection.)
+
+
+@pytest.mark.parametrize("commands_before", [1, 3])
+async def test_losing_the_robot_mid_run_is_a_fault(commands_before: int) -> None:
+    # 1: the link dies as the first motion starts (franky then keeps returning normally on a
+    # frozen state: the driver's state watch reports it); 3: mid-motion (libfranka raises).
+    with MujocoSimulator(enable_visualization=False) as sim:
+        robot = sim.add_robot()
+        server = SimulationServer(sim)
+        server.__enter__()
+        try:
+            server.run_async()
+            arm = FrankaArm(FrankaConfig(host=robot.hostname, realtime="ignore"))
+            await arm.connect()
+            for i in range(commands_before):
+                await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+                if i + 1 < commands_before:
+                    await asyncio.sleep(0.1)
+        finally:
+            server.__exit__(None, None, None)  # the robot goes away
+        t0 = asyncio.get_running_loop().time()
+        with pytest.raises(ArmFault, match="state frozen|UDP receive: Timeout") as info:
+            for _ in range(50):
+                await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+                await asyncio.sleep(0.1)
+        assert info.value.kind in ("connection", "communication")
+        assert not info.value.recoverable
+        assert asyncio.get_running_loop().time() - t0 < 3.0
+        assert protective_stop(info.value, "arm", 0).reason.startswith("franka at")
+        await arm.disconnect()
