@@ -46,6 +46,9 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     depth_penalty: where the depth penalty acts: "reference" (Z outside [0.5, 2], which
         leaves most depths at the clamp, SPEC 12) or "clamp" (Z outside the clamp's own
         [-0.5, 1], so depth keeps its gradient and clusters can change scale).
+    point_fit: weight of fitting each point's 3D hypotheses under every active cluster, with
+        the transforms held (0 = the reference: only the assigned cluster's hypothesis
+        learns, so points cannot migrate between clusters).
     train_centroids: also optimise the centroid bank and its time weights (the reference
         does); False freezes the bank at its data initialisation, so the encoder output is
         computed once (about 2x faster per step on CPU).
@@ -64,6 +67,7 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     refine_steps: Annotated[int, msgspec.Meta(ge=0)] = 0
     fit_first: bool = True
     depth_penalty: Literal["reference", "clamp"] = "clamp"
+    point_fit: Annotated[float, msgspec.Meta(ge=0.0)] = 1.0
 
 
 class ClusterResult(msgspec.Struct, frozen=True):
@@ -124,7 +128,7 @@ def _optimizer(learning_rate: float, clip_norm: float) -> optax.GradientTransfor
 @functools.partial(
     jax.jit,
     static_argnames=("steps", "learning_rate", "clip_norm", "warmup", "ema_decay", "focal",
-                     "train_centroids", "loss_frames", "penalty_range"),
+                     "train_centroids", "loss_frames", "penalty_range", "point_fit"),
 )
 def _run_phase(
     state: tuple,
@@ -143,6 +147,7 @@ def _run_phase(
     train_centroids: bool,
     loss_frames: int,
     penalty_range: tuple[float, float],
+    point_fit: float,
 ) -> tuple[tuple, jax.Array, jax.Array]:
     """`steps` optimiser steps of the split (mode 0), delete (1) or plain fit (2) objective.
 
@@ -166,7 +171,7 @@ def _run_phase(
             frames = jnp.argsort(score)[:loss_frames]
         errors, new_bn = model.reprojection_errors(
             params, points, vis, enc, layout, point_mask, frame_mask, bn, focal, True,
-            frames=frames, penalty_range=penalty_range,
+            frames=frames, penalty_range=penalty_range, detached_base=point_fit > 0,
         )
         denom = jnp.maximum((vis if frames is None else vis[:, frames]).sum(), 1.0)
         split, delete = _candidate_losses(errors, active, denom)
@@ -175,6 +180,14 @@ def _run_phase(
         delete_loss = jnp.sum(jnp.where(rank < keep_best, best, 0.0)) / keep_best
         fit_loss = jnp.min(jnp.where(active[None], errors[0], _BIG), axis=1).sum() / denom
         loss = jnp.select([mode == 0, mode == 1], [jnp.min(split), delete_loss], fit_loss)
+        if point_fit > 0:
+            # Every point's 3D hypothesis under every active cluster is fitted to that
+            # cluster's motion (transforms detached), not only under the cluster it is
+            # assigned to: otherwise a point's hypotheses for other clusters go stale and
+            # it can never move to a better cluster after a split.
+            loss = loss + point_fit * jnp.where(active[None], errors[3], 0.0).sum() / (
+                denom * jnp.maximum(active.sum(), 1)
+            )
         return loss, (jnp.where(mode == 0, split, delete), new_bn)
 
     def step(carry, _):
@@ -307,7 +320,7 @@ def cluster_tracks(
         steps=params.steps_per_phase, learning_rate=params.learning_rate,
         clip_norm=params.clip_norm, warmup=params.warmup_steps, ema_decay=params.loss_ema,
         focal=params.focal_length, train_centroids=params.train_centroids,
-        loss_frames=params.loss_frames, penalty_range=penalty,
+        loss_frames=params.loss_frames, penalty_range=penalty, point_fit=params.point_fit,
     )
     last_loss = float("nan")
 

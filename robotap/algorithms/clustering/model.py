@@ -317,6 +317,7 @@ def reprojection_errors(
     heads: int = HEADS,
     frames: jax.Array | None = None,
     penalty_range: tuple[float, float] = (0.5, 2.0),
+    detached_base: bool = False,
 ) -> tuple[jax.Array, BNStats]:
     """E[h, i, k] = sum_t v[i,t] ||p[i,t] - R(A_{t,k} P_{i,k})||^2 for the first `heads` heads.
 
@@ -324,7 +325,9 @@ def reprojection_errors(
     frames: [F] int, the frames the sum runs over (default all); the networks and the BN
         statistics always see all points and frames (SPEC 7, minibatch).
     penalty_range: the range of Z outside which the depth penalty acts (see `project`).
-    Returns ([heads, N, K], new BN stats).
+    detached_base: also return the base head's errors with the transforms' gradient
+        stopped, as a last entry (so a loss on it fits only the 3D points).
+    Returns ([heads (+1), N, K], new BN stats).
     """
     s, bn = point_features(params, encoding, point_mask, bn, training)
     u, bn = frame_features(params, layout, frame_mask, bn, training)
@@ -333,11 +336,13 @@ def reprojection_errors(
     if frames is not None:
         u, points, vis = u[frames], points[:, frames], vis[:, frames]
     errors = []
-    for h in range(heads):
+    for h in [*range(heads), *([0] if detached_base else [])]:
         # Broadcast-and-sum rather than einsum: XLA CPU runs these per-point products (and
         # their gradients) as thousands of tiny matmuls otherwise.
         p3 = 0.01 * (s[:, None, :, None] * params["point_head"][h]).sum(2)
         raw = jnp.einsum("tf,fkj->tkj", u, params["transform_head"][h])
+        if len(errors) == heads:  # the detached copy of the base head
+            raw = jax.lax.stop_gradient(raw)
         cos, sin, trans = in_plane_transforms(raw)
         x, y, oob = project(p3, cos, sin, trans, focal, penalty_range)
         sq = (points[:, :, None, 0] - x) ** 2 + (points[:, :, None, 1] - y) ** 2
