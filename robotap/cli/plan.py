@@ -1,0 +1,134 @@
+"""`robotap-plan`: build motion plans from demos, and run their steps alone.
+
+Subcommands (more slot in beside them):
+  cluster  --tracks TRACKS.npz --max-clusters K --out OUT.npz
+           rigid-motion clustering of any point tracks (as the official colab does).
+           Input keys: `tracks` [N, T, 2] float (x, y pixels), `visible` [N, T] bool,
+           `image_size` (H, W); optional `episode_starts` [E] int.
+           Output keys: `labels` [N] int (-1 = not clustered: visible in too few frames),
+           `errors` [N] float (mean squared reprojection error per visible frame under the
+           point's cluster, x/W, y/H units; NaN for -1), `sum_errors` [N, K_fin].
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from robotap.algorithms.clustering import ClusterParams, cluster_tracks
+
+
+class InputError(ValueError):
+    """A bad input file or argument; the message names the file and the key."""
+
+
+def _load_tracks(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int], np.ndarray | None]:
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise InputError(f"{path}: not a readable .npz file ({err})") from err
+    with data:
+        missing = [k for k in ("tracks", "visible", "image_size") if k not in data.files]
+        if missing:
+            raise InputError(f"{path}: missing key(s) {missing}; has {sorted(data.files)}")
+        tracks = np.asarray(data["tracks"])
+        visible = np.asarray(data["visible"])
+        size = np.asarray(data["image_size"]).ravel()
+        starts = np.asarray(data["episode_starts"]) if "episode_starts" in data.files else None
+    if tracks.ndim != 3 or tracks.shape[-1] != 2 or not np.issubdtype(tracks.dtype, np.number):
+        raise InputError(f"{path}: 'tracks' must be numeric [N, T, 2]; got {tracks.dtype} {tracks.shape}")
+    if visible.shape != tracks.shape[:2]:
+        raise InputError(
+            f"{path}: 'visible' must be [N, T] = {list(tracks.shape[:2])}; got {list(visible.shape)}"
+        )
+    if visible.dtype != bool:
+        if not np.isin(visible, (0, 1)).all():
+            raise InputError(f"{path}: 'visible' must be bool (or 0/1); got values of {visible.dtype}")
+        visible = visible.astype(bool)
+    if size.size != 2 or np.any(size <= 0):
+        raise InputError(f"{path}: 'image_size' must be (H, W) > 0; got {size.tolist()}")
+    return tracks.astype(np.float32), visible, (int(size[0]), int(size[1])), starts
+
+
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Write atomically: a temporary file in the same folder, then rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def cmd_cluster(args: argparse.Namespace) -> int:
+    tracks, visible, image_size, starts = _load_tracks(Path(args.tracks))
+    params = ClusterParams(steps_per_phase=args.steps_per_phase)
+    started = time.perf_counter()
+    try:
+        result = cluster_tracks(
+            tracks, visible, image_size, args.max_clusters, params, seed=args.seed,
+            final_clusters=args.final_clusters, episode_starts=starts,
+        )
+    except ValueError as err:
+        raise InputError(f"{args.tracks}: {err}") from err
+    elapsed = time.perf_counter() - started
+    _save_npz(Path(args.out), labels=result.labels, errors=result.errors,
+              sum_errors=result.sum_errors)
+    counts = np.bincount(result.labels[result.labels >= 0], minlength=result.num_clusters)
+    print(f"clustered {tracks.shape[0]} tracks x {tracks.shape[1]} frames into "
+          f"{result.num_clusters} clusters in {elapsed:.1f} s -> {args.out}")
+    print("points per cluster:", " ".join(f"{k}:{c}" for k, c in enumerate(counts)),
+          f"unassigned:{int((result.labels < 0).sum())}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="robotap-plan", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    cluster = sub.add_parser("cluster", help="cluster point tracks by rigid motion")
+    cluster.add_argument("--tracks", required=True, help="input .npz (tracks, visible, image_size)")
+    cluster.add_argument("--max-clusters", required=True, type=_positive_int,
+                         help="clusters reached by recursive splitting (K_max)")
+    cluster.add_argument("--final-clusters", type=_positive_int, default=None,
+                         help="clusters left after deleting over-segmented ones (default K_max)")
+    cluster.add_argument("--out", required=True, help="output .npz (labels, errors, sum_errors)")
+    cluster.add_argument("--steps-per-phase", type=_positive_int,
+                         default=ClusterParams().steps_per_phase,
+                         help="optimiser steps between split/delete events")
+    cluster.add_argument("--seed", type=int, default=0)
+    cluster.set_defaults(run=cmd_cluster)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "final_clusters", None) and args.final_clusters > args.max_clusters:
+        parser.error(f"--final-clusters {args.final_clusters} exceeds --max-clusters {args.max_clusters}")
+    try:
+        return args.run(args)
+    except InputError as err:
+        print(f"robotap-plan {args.command}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
