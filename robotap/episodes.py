@@ -146,13 +146,15 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     for k in range(cfg.episodes.count):
         seed = cfg.episodes.first_seed + k
         world.reset(seed)
+        if cfg.sim.realtime:
+            world.clock.pace_realtime()
         run_dir = run_root / f"episode_{seed:05d}"
         monitor = msgspec.structs.replace(cfg.monitor, path=f"episode_{seed:05d}.rrd")
         this_cfg = msgspec.structs.replace(ep_cfg, monitor=monitor)
         res = open_resources(this_cfg, actor_names, run_dir, world=world, plan=plan)
         res.tracker = tracker if "tracker" in actor_names else None
         t0 = world.clock.now_ns()
-        report = await run(this_cfg, actor_names, res)
+        report = await run(this_cfg, actor_names, res, stop_on_protective_stop=True)
         sim_s = (world.clock.now_ns() - t0) / 1e9
         # Let the scene come to rest with the arm stopped before scoring.
         world.clock.advance_to(world.clock.now_ns() + int(cfg.episodes.settle_s * 1e9))
@@ -161,10 +163,12 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
         monitor_actor = report.actors.get("monitor")
         if arm is not None:
             latencies += list(arm.latencies_ns)
+        plan_outcome = report.plan_outcome or getattr(seq, "outcome", "") or "running"
         outcome = EpisodeOutcome(
             seed=seed, success=bool(world.task.success(world.physics)),
-            plan_outcome=getattr(seq, "outcome", "?"),
-            reason=getattr(seq, "reason", "") or report.stop_reason, sim_seconds=sim_s,
+            plan_outcome=plan_outcome,
+            reason=report.plan_reason or getattr(seq, "reason", "") or report.stop_reason,
+            sim_seconds=sim_s,
             score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
             recording=str(getattr(monitor_actor, "recording_path", "") or ""))
         outcomes.append(outcome)

@@ -31,7 +31,7 @@ from robotap.drivers.protocols import Arm
 
 class ArmActor(Actor):
     inputs = (topics.SERVO_COMMAND, topics.FORCE_COMMAND, topics.HEARTBEAT, topics.PROTECTIVE_STOP)
-    outputs = (topics.ARM_COMMAND,)
+    outputs = (topics.ARM_COMMAND, topics.PROTECTIVE_STOP)
 
     def __init__(self, name: str, ctx: ActorContext, arm: Arm, watchdog: WatchdogConfig,
                  limits: ControlLimits, dof: int = 4) -> None:
@@ -92,6 +92,12 @@ class ArmActor(Actor):
 
     async def _send(self, decision: WatchdogDecision, servo: Twist | None, now: int) -> None:
         was_moving = self.last_decision is not None and self.last_decision.moving
+        if decision.escalate and not self.stop_reason:
+            # A dead required actor is not a glitch: latch a protective stop for everyone.
+            self.stop_reason = decision.reason
+            self.log.error("protective stop: %s", decision.reason)
+            self.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(
+                stamp_ns=now, source=self.name, engaged=True, reason=decision.reason))
         if decision.moving:
             await self.arm.command_velocity(decision.velocity)
         else:

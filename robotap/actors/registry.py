@@ -105,9 +105,12 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
         res.gripper, res.force_torque = world.gripper, world.force_torque
     if names & NEEDS_PLAN:
         if plan is None:
-            if not cfg.plan.path:
+            from robotap.episodes import plan_path
+
+            path = cfg.plan.path or (str(plan_path(cfg)) if cfg.devices.backend == "sim" else "")
+            if not path:
                 raise ValueError(f"actors {sorted(names & NEEDS_PLAN)} need plan.path")
-            plan = load_plan(cfg.plan.path)
+            plan = load_plan(path)
         res.plan = plan
         if not any(isinstance(s, ServoStage) for s in plan.stages):
             pass  # a plan of gripper/motion stages only is valid; the tracker just idles

@@ -55,6 +55,8 @@ class WatchdogDecision(NamedTuple):
     velocity: np.ndarray  # [dof], what to send
     moving: bool          # False: the zero is a stop, not a servo output of zero
     reason: str           # why it stopped ("" when moving), or what the clamp changed
+    # A required actor is silent: not a transient, the arm actor latches a protective stop.
+    escalate: bool = False
 
 
 def arm_command(now_ns: int, servo: Twist | None, force: ForceOverride | None,
@@ -76,7 +78,7 @@ def arm_command(now_ns: int, servo: Twist | None, force: ForceOverride | None,
             return WatchdogDecision(zero, False, f"actor {actor} has not reported")
         if now_ns - seen > cfg.heartbeat_timeout_s * 1e9:
             return WatchdogDecision(
-                zero, False, f"actor {actor} silent for {(now_ns - seen) / 1e9:.2f} s")
+                zero, False, f"actor {actor} silent for {(now_ns - seen) / 1e9:.2f} s", True)
     if servo is None:
         return WatchdogDecision(zero, False, "no servo command yet")
     age = (now_ns - servo.stamp_ns) / 1e9

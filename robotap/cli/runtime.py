@@ -26,7 +26,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from robotap.actors.base import Actor, ActorContext
+from robotap import topics
+from robotap.actors.base import Actor, ActorContext, Select
 from robotap.actors.registry import ACTORS, Resources, build_actor, open_resources
 from robotap.actors.supervisor import Supervisor
 from robotap.bus import FakeBus, ZenohBus
@@ -97,6 +98,8 @@ class RunReport:
     failed: bool = False
     # The actor objects, for the episode runner to read outcomes and figures off.
     actors: dict[str, Actor] = field(default_factory=dict)
+    plan_outcome: str = ""  # "succeeded" / "failed" as the sequencer reported it, "" if none
+    plan_reason: str = ""
 
 
 def status_line(bus: Bus, sup: Supervisor, t0: float) -> str:
@@ -110,6 +113,29 @@ def status_line(bus: Bus, sup: Supervisor, t0: float) -> str:
             f"drops {drops} | decode errors {errors} | restarts {restarts}")
 
 
+async def watch_outcome(bus: Bus, sup: Supervisor, report: dict, stop_on_protective_stop: bool
+                        ) -> None:
+    """End the run when the plan reports its outcome (from any process), and, if asked, at
+    the first protective stop; `report` gets what was seen."""
+    statuses = bus.subscribe(topics.STAGE_STATUS)
+    stops = bus.subscribe(topics.PROTECTIVE_STOP)
+    sel = Select(sup.clock, status=statuses, stop=stops)
+    try:
+        while True:
+            got = await sel.wait()
+            st = got.get("status")
+            if st is not None and st.outcome in ("succeeded", "failed"):
+                report["plan_outcome"], report["plan_reason"] = st.outcome, st.reason
+                sup.request_stop(f"plan {st.outcome}: {st.reason}")
+            stop = got.get("stop")
+            if stop is not None and stop.engaged:
+                report.setdefault("protective_stops", []).append(f"{stop.source}: {stop.reason}")
+                if stop_on_protective_stop:
+                    sup.request_stop(f"protective stop: {stop.reason}")
+    finally:
+        sel.close()
+
+
 async def status_printer(bus: Bus, sup: Supervisor, period_s: float, t0: float) -> None:
     while True:
         await asyncio.sleep(period_s)
@@ -121,7 +147,7 @@ class StartupError(RuntimeError):
 
 
 async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources | None = None,
-              clock: Clock | None = None) -> RunReport:
+              clock: Clock | None = None, stop_on_protective_stop: bool = False) -> RunReport:
     try:
         devices = resources or open_resources(cfg, actor_names, Path(cfg.runtime.runs_dir) / "latest")
     except (ValueError, RuntimeError, OSError) as exc:
@@ -139,7 +165,9 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
         actors: list[Actor] = [build_actor(name, ctx, cfg, devices) for name in actor_names]
         sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer",))
         sup.install_signal_handlers()
-        background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0))]
+        seen: dict = {}
+        background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0)),
+                      asyncio.create_task(watch_outcome(bus, sup, seen, stop_on_protective_stop))]
         if sim_clock is not None and clock is sim_clock:
             background.append(asyncio.create_task(sim_clock.run()))
         try:
@@ -149,13 +177,16 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
                 task.cancel()
             await asyncio.gather(*background, return_exceptions=True)
             sup.remove_signal_handlers()
-        failed = bool(sup.protective_stops) or any(r.state == "failed" for r in sup.records.values())
-        failed = failed or any(getattr(a, "failed", False) for a in actors)
+        stops = list(dict.fromkeys(  # the supervisor's own stops are also seen on the bus
+            [f"supervisor: {r}" for r in sup.protective_stops] + seen.get("protective_stops", [])))
+        failed = bool(stops) or any(r.state == "failed" for r in sup.records.values())
+        failed = failed or seen.get("plan_outcome") == "failed"
         return RunReport(
             stop_reason=reason, seconds=time.monotonic() - t0,
             topics={k: vars(s).copy() for k, s in bus.stats().items()},
-            restarts=sup.restarts(), protective_stops=list(sup.protective_stops), failed=failed,
-            actors={a.name: a for a in actors})
+            restarts=sup.restarts(), protective_stops=stops, failed=failed,
+            actors={a.name: a for a in actors}, plan_outcome=seen.get("plan_outcome", ""),
+            plan_reason=seen.get("plan_reason", ""))
     finally:
         await bus.close()
 
@@ -171,6 +202,8 @@ def print_summary(report: RunReport, out=sys.stdout) -> None:
           file=out)
     for reason in report.protective_stops:
         print(f"PROTECTIVE STOP: {reason}", file=out)
+    if report.plan_outcome:
+        print(f"plan {report.plan_outcome}: {report.plan_reason}", file=out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,7 +222,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"robotap-runtime: actors {', '.join(actors)}; bus {cfg.bus.backend} "
           f"mode={cfg.bus.mode} listen={cfg.bus.listen} connect={cfg.bus.connect} "
           f"namespace={cfg.bus.namespace}", flush=True)
-    if cfg.episodes.count > 0:
+    from robotap.actors.registry import HARDWARE
+
+    # Episodes are run by the process that owns the simulated world; a process with only
+    # "brain" actors (sequencer, servo, ...) joins each run over the bus.
+    if cfg.episodes.count > 0 and set(actors) & HARDWARE:
         from robotap.episodes import main_episodes
 
         try:

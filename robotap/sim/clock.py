@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import time
 
 from robotap.sim.physics import Physics
 
@@ -21,8 +22,17 @@ class SimClock:
     def __init__(self, physics: Physics, offset_ns: int = 0) -> None:
         self.physics = physics
         self.offset_ns = offset_ns
+        # Real-time pacing (`pace_realtime`): sim time never runs ahead of the wall clock, so
+        # processes on the wall clock (a tracker elsewhere) see consistent timestamps.
+        self.realtime = False
         self._sleepers: list[tuple[int, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
+
+    def pace_realtime(self) -> None:
+        """From now on run no faster than real time, with `now_ns()` on the system monotonic
+        clock (`time.monotonic_ns`) that other processes stamp their messages with."""
+        self.offset_ns = time.monotonic_ns() - self.physics.time_ns
+        self.realtime = True
 
     def now_ns(self) -> int:
         return self.physics.time_ns + self.offset_ns
@@ -63,5 +73,9 @@ class SimClock:
                 heapq.heappush(self._sleepers, (t, next(self._order), fut))
                 self.advance_to(until_ns)
                 return
+            if self.realtime:
+                ahead = (t - time.monotonic_ns()) / 1e9
+                if ahead > 0:
+                    await asyncio.sleep(ahead)
             self.advance_to(t)
             fut.set_result(None)

@@ -44,6 +44,9 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     multisamples: Annotated[int, msgspec.Meta(ge=0, le=16)] = 0
     timestep: Annotated[float, msgspec.Meta(ge=0.0002, le=0.01)] = 0.002
     control_hz: Annotated[float, msgspec.Meta(gt=0.0, le=1000.0)] = 10.0
+    # Run no faster than real time, stamped on the system monotonic clock: needed when
+    # actors in other processes (on the wall clock) take part.
+    realtime: bool = False
     ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
 
 

@@ -138,6 +138,12 @@ async def test_silent_required_actor_stops_the_arm():
             await clock.advance(100 * MS)
         assert arm.last()[0] == "stop"
         assert "tracker silent" in bus.sent(topics.ARM_COMMAND)[-1].reason
+        [stop] = bus.sent(topics.PROTECTIVE_STOP)  # latched for everyone, once
+        assert stop.engaged and "tracker silent" in stop.reason
+        bus.publish(topics.HEARTBEAT, m.Heartbeat(stamp_ns=clock.now_ns(), actor="tracker", seq=9))
+        servo(bus, clock, [0.01, 0, 0, 0])
+        await clock.advance(1 * MS)
+        assert arm.last()[0] == "stop"  # back, but the stop stays until released
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
