@@ -81,41 +81,55 @@ class Iterate(NamedTuple):
     expected_dist: jax.Array
 
 
-def _temporal_context(h: jax.Array, past: jax.Array | None, causal: bool) -> jax.Array:
-    """h: [N, T, C] -> [N, T + 2, C], the input of a VALID kernel-3 temporal conv.
+def _temporal_taps(
+    h: jax.Array, past: tuple[jax.Array, jax.Array] | None, causal: bool
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The three inputs [N, T, C] that taps 0, 1, 2 of a kernel-3 temporal conv read.
 
-    Non-causal: one zero frame on each side (SAME). Causal: the 2 past frames `past`
-    [N, 2, C] (oldest first), or zeros when there is no past.
+    h: [N, T, C]. Non-causal: SAME padding (taps at t-1, t, t+1, zeros outside). Causal:
+    taps at t-2, t-1, t, with the 2 frames before the clip taken from `past` = (frame t-2,
+    frame t-1), each [N, C], or zeros when there is no past. Online (T = 1) this reads the
+    state directly instead of concatenating it.
     """
+    t_len = h.shape[1]
     if not causal:
-        return jnp.pad(h, ((0, 0), (1, 1), (0, 0)))
-    if past is None:
-        return jnp.pad(h, ((0, 0), (CAUSAL_CONTEXT, 0), (0, 0)))
-    return jnp.concatenate([past.astype(h.dtype), h], axis=1)
+        seq = jnp.pad(h, ((0, 0), (1, 1), (0, 0)))
+    elif past is None:
+        seq = jnp.pad(h, ((0, 0), (CAUSAL_CONTEXT, 0), (0, 0)))
+    elif t_len == 1:
+        return past[0][:, None].astype(h.dtype), past[1][:, None].astype(h.dtype), h
+    else:
+        seq = jnp.concatenate([past[0][:, None].astype(h.dtype), past[1][:, None].astype(h.dtype), h], axis=1)
+    return seq[:, 0:t_len], seq[:, 1 : t_len + 1], seq[:, 2 : t_len + 2]
 
 
-def depthwise_temporal_conv(seq: jax.Array, w: jax.Array, b: jax.Array, multiplier: int) -> jax.Array:
-    """VALID kernel-3 depthwise conv over time, output channels in group-major order.
+def depthwise_temporal_conv(
+    taps: tuple[jax.Array, jax.Array, jax.Array], w: jax.Array, b: jax.Array, multiplier: int
+) -> jax.Array:
+    """Kernel-3 depthwise conv over time, output channels in group-major order.
 
     Output channel m * C_in + c reads input channel c (the checkpoint's order is c * mult + m;
-    see `parameters.group_major`). seq: [N, T + 2, C_in]; w: [3, mult * C_in];
-    b: [mult * C_in] -> [N, T, mult * C_in].
+    see `parameters.group_major`). taps: `_temporal_taps`, each [N, T, C_in];
+    w: [3, mult * C_in]; b: [mult * C_in] -> [N, T, mult * C_in].
     """
-    n, t_pad, c_in = seq.shape
-    t_len = t_pad - 2
+    n, t_len, c_in = taps[0].shape
     w3 = w.reshape(3, multiplier, c_in)
-    out = sum(seq[:, k : k + t_len, None, :] * w3[k] for k in range(3))
+    out = sum(taps[k][:, :, None, :] * w3[k] for k in range(3))
     return out.reshape(n, t_len, multiplier * c_in) + b
 
 
 def _mixer_block(
-    x: jax.Array, p: dict, causal: bool, past1: jax.Array | None = None, past2: jax.Array | None = None
+    x: jax.Array,
+    p: dict,
+    causal: bool,
+    past1: tuple[jax.Array, jax.Array] | None = None,
+    past2: tuple[jax.Array, jax.Array] | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """One mixer block on x [N, T, 512]; returns (x, h, z): the block output and the inputs of
     its two temporal convs (h [N, T, 512] LayerNorm'd input, z [N, T, 2048] GELU output)."""
     h = layer_norm(x, p["ln0_scale"])
-    z = gelu(depthwise_temporal_conv(_temporal_context(h, past1, causal), p["dw1_w"], p["dw1_b"], MIXER_EXPANSION))
-    y = depthwise_temporal_conv(_temporal_context(z, past2, causal), p["dw2_w"], p["dw2_b"], 1)
+    z = gelu(depthwise_temporal_conv(_temporal_taps(h, past1, causal), p["dw1_w"], p["dw1_b"], MIXER_EXPANSION))
+    y = depthwise_temporal_conv(_temporal_taps(z, past2, causal), p["dw2_w"], p["dw2_b"], 1)
     # 2048 -> 512 by summing each channel's 4 copies (the second bias enters 4 times).
     x = x + y.reshape(*y.shape[:-1], MIXER_EXPANSION, MIXER_HIDDEN_DIM).sum(-2)
     g = layer_norm(x, p["ln1_scale"])
@@ -155,9 +169,7 @@ def pips_mixer_step(
     x = linear(inputs, mixer["linear_w"], mixer["linear_b"])
     hs, zs = [], []
     for b, p in enumerate(mixer["blocks"]):
-        x, h, z = _mixer_block(
-            x, p, True, jnp.stack([c1_t2[b], c1_t1[b]], axis=1), jnp.stack([c2_t2[b], c2_t1[b]], axis=1)
-        )
+        x, h, z = _mixer_block(x, p, True, (c1_t2[b], c1_t1[b]), (c2_t2[b], c2_t1[b]))
         hs.append(h[:, 0].astype(c1_t1[b].dtype))
         zs.append(z[:, 0].astype(c2_t1[b].dtype))
     out = linear(layer_norm(x, mixer["ln_scale"]), mixer["out_w"], mixer["out_b"])
