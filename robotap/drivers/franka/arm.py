@@ -14,7 +14,8 @@ Threads: every binding call runs on one worker thread owned by `FrankaArm` (neve
 event loop), bounded by `call_timeout_s`; franky's real-time loop is franky's own thread.
 
 Commands: a 10 Hz [vx, vy, vz, wz] (or 6-DoF) twist in the camera frame -> `expand_twist`
--> `limit_twist` (driver caps, direction kept) -> `camera_twist_to_base` (the tool point's
+-> `limit_twist` (driver caps, and the robot's own Cartesian velocity limits times
+`relative_dynamics_factor`, direction kept) -> `camera_twist_to_base` (the tool point's
 twist in base-parallel axes, libfranka's O_dP_EE) -> a CartesianVelocityMotion held for
 `hold_s`: if commands stop coming, the robot ramps to rest by itself.
 
@@ -56,6 +57,7 @@ class FrankaBackend(Protocol):
 
     def connect(self, config: FrankaConfig) -> None: ...
     def flange_to_tool(self) -> np.ndarray: ...  # F_T_EE [4, 4]: the tool frame franky moves
+    def velocity_limits(self) -> tuple[float, float]: ...  # robot's (m/s, rad/s) Cartesian
     def tool_pose(self) -> np.ndarray: ...  # O_T_EE [4, 4]
     def tool_twist(self) -> np.ndarray: ...  # [6] measured, base-parallel, at the tool point
     def send_velocity(self, twist_base: np.ndarray, hold_s: float) -> None: ...
@@ -100,6 +102,10 @@ class FrankyBackend:
 
     def flange_to_tool(self) -> np.ndarray:
         return np.asarray(self.robot.state.F_T_EE.matrix, dtype=float)
+
+    def velocity_limits(self) -> tuple[float, float]:
+        return (float(self.robot.translation_velocity_limit.get()),
+                float(self.robot.rotation_velocity_limit.get()))
 
     def tool_pose(self) -> np.ndarray:
         return np.asarray(self.robot.current_cartesian_state.pose.end_effector_pose.matrix,
@@ -150,6 +156,8 @@ class FrankaArm:
         self._worker = BindingWorker(self.device, call_timeout_s, "franka")
         self.t_flange_cam = config.camera.matrix()
         self.t_tool_cam: np.ndarray | None = None
+        self.max_linear_speed = config.max_linear_speed  # m/s, after connect() also <= robot's
+        self.max_angular_speed = config.max_angular_speed
         self.fault: ArmFault | None = None
         self.teaching = False
         self.commands = 0
@@ -168,6 +176,12 @@ class FrankaArm:
         f_t_tool = await self._call(self.backend.flange_to_tool, "read F_T_EE")
         # The camera in franky's tool frame (Desk's end-effector configuration sets F_T_EE).
         self.t_tool_cam = invert(f_t_tool) @ self.t_flange_cam
+        # franky's trajectory generator caps velocity at the robot's limit times the dynamics
+        # factor anyway; capping here as well keeps the direction and counts it.
+        lin, ang = await self._call(self.backend.velocity_limits, "read limits")
+        factor = self.config.relative_dynamics_factor
+        self.max_linear_speed = min(self.config.max_linear_speed, lin * factor)
+        self.max_angular_speed = min(self.config.max_angular_speed, ang * factor)
 
     async def disconnect(self) -> None:
         if not self._worker.running:
@@ -186,8 +200,7 @@ class FrankaArm:
             raise ArmFault(self.device, "velocity command while in teaching mode",
                            "robot_mode", True)
         twist = expand_twist(velocity, self.dof)
-        limited, scale = limit_twist(twist, self.config.max_linear_speed,
-                                     self.config.max_angular_speed)
+        limited, scale = limit_twist(twist, self.max_linear_speed, self.max_angular_speed)
         if scale < 1.0:
             self.clipped += 1
         await self._call(lambda: self._send(limited), "command velocity")

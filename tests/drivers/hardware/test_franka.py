@@ -205,6 +205,9 @@ class FakeBackend:
     def flange_to_tool(self) -> np.ndarray:
         return self.f_t_tool
 
+    def velocity_limits(self) -> tuple[float, float]:
+        return 1.7, 2.5  # the Panda's Cartesian limits
+
     def tool_pose(self) -> np.ndarray:
         return self.pose
 
@@ -249,6 +252,10 @@ async def test_commands_are_converted_limited_and_sent_off_the_loop() -> None:
         await arm.command_velocity(np.array([0.3, 0.0, 0.0, 0.0]))  # 3x the cap
         np.testing.assert_allclose(backend.sent[-1][0][:3], [0.1, 0, 0])
         assert arm.clipped == 1 and arm.commands == 2
+        # Robot limits x dynamics factor (0.1): 2.5 rad/s -> 0.25 rad/s, under the config's 0.6.
+        assert (arm.max_linear_speed, arm.max_angular_speed) == (0.1, pytest.approx(0.25))
+        await arm.command_velocity(np.array([0.0, 0.0, 0.0, 0.5]))
+        assert backend.sent[-1][0][5] == pytest.approx(-0.25) and arm.clipped == 2
         await arm.stop()
         np.testing.assert_array_equal(backend.sent[-1][0], np.zeros(6))
     assert threading.get_ident() not in backend.threads and len(backend.threads) == 1

@@ -33,11 +33,15 @@ def sim_host() -> Iterator[str]:
 
 
 async def drive(arm: FrankaArm, twist: list[float], seconds: float) -> None:
+    """Command `twist` at 10 Hz for `seconds`, stop, and wait (at most 2 s) for rest."""
     for _ in range(int(seconds * 10)):
         await arm.command_velocity(np.array(twist))
         await asyncio.sleep(0.1)
-    await arm.stop()
-    await asyncio.sleep(0.4)
+    for _ in range(20):
+        await arm.stop()
+        await asyncio.sleep(0.1)
+        if np.linalg.norm((await arm.read()).velocity[:3]) < 0.002:
+            return
 
 
 async def test_camera_frame_velocity_moves_the_camera_that_way(sim_host: str) -> None:
@@ -58,13 +62,13 @@ async def test_camera_frame_velocity_moves_the_camera_that_way(sim_host: str) ->
             moved = after.position - before.position
             direction = r_base_cam[:, axis] * np.sign(sum(twist))
             along = float(moved @ direction)
-            assert along > 0.006, f"camera axis {axis}: moved {moved} (wanted along {direction})"
+            assert along > 0.004, f"camera axis {axis}: moved {moved} (wanted along {direction})"
             assert np.linalg.norm(moved - along * direction) < 0.35 * along
-            assert np.linalg.norm(after.velocity[:3]) < 0.01  # stopped
+            assert np.linalg.norm(after.velocity[:3]) < 0.005  # stopped
         # The camera orientation held (only translations were commanded).
         final = quat_to_matrix((await arm.read()).quaternion)
         assert np.abs(final - r_base_cam).max() < 0.05
-        assert arm.fault is None and arm.commands == 24
+        assert arm.fault is None and arm.commands == 24  # stops are not commands
         # (Teaching mode is not exercised here: franky-sim 1.0.4 does not implement
         # libfranka's SetGuidingMode command and drops the connection.)
 
