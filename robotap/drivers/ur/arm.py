@@ -22,6 +22,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from robotap.drivers.errors import ArmFault
+from robotap.drivers.franka.faults import FrozenStateWatch
 from robotap.drivers.franka.frames import (
     base_twist_to_camera,
     camera_twist_to_base,
@@ -76,6 +77,7 @@ class RtdeBackend:
         self.control: Any = None
         self.receive: Any = None
         self.config: URConfig | None = None
+        self.watch: FrozenStateWatch | None = None
 
     def connect(self, config: URConfig) -> None:
         try:
@@ -84,6 +86,7 @@ class RtdeBackend:
         except ImportError as e:
             raise ImportError("the UR driver needs ur-rtde: pip install 'robotap[ur]'") from e
         self.config = config
+        self.watch = FrozenStateWatch(config.state_timeout_s)
         self.receive = rtde_receive.RTDEReceiveInterface(config.host, config.frequency)
         self.control = rtde_control.RTDEControlInterface(config.host, config.frequency)
         self.control.setWatchdog(config.watchdog_hz)
@@ -110,6 +113,12 @@ class RtdeBackend:
     def poll(self) -> None:
         if not (self.receive.isConnected() and self.control.isConnected()):
             raise RuntimeError("RTDE connection lost")
+        assert self.watch is not None
+        robot_ms = int(round(self.receive.getTimestamp() * 1000))
+        stuck = self.watch.frozen_for(robot_ms, time.monotonic())
+        if stuck is not None:
+            raise ArmFault("ur", f"RTDE data frozen for {stuck:.2f} s (controller clock at "
+                           f"{robot_ms} ms): link down?", "communication", False)
         fault = safety_fault(int(self.receive.getSafetyMode()), self.config.host
                              if self.config else "ur")
         if fault is not None:

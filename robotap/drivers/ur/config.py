@@ -31,6 +31,8 @@ class URConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
     watchdog_hz: Annotated[float, msgspec.Meta(gt=0.5, le=100.0)] = 4.0
     # RTDE update rate; -1: the robot's own (500 Hz e-Series, 125 Hz CB3).
     frequency: float = -1.0
+    # The controller's clock (RTDE timestamp) must advance: frozen this long is a dead link.
+    state_timeout_s: Annotated[float, msgspec.Meta(gt=0.01, le=5.0)] = 0.3
     # Zero the TCP offset at connect so poses are the flange's and the camera extrinsics
     # apply directly (a TCP set on the pendant would otherwise shift every command).
     tcp_at_flange: bool = True
