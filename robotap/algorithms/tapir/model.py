@@ -109,7 +109,7 @@ def track_from_grids(
     grids: list[FeatureGrid],
     query_points: jax.Array,
     image_size: tuple[int, int],
-    query_constraint: bool = True,
+    query_constraint: bool | jax.Array = True,
 ) -> TrackOutputs:
     """The offline pass after the backbone: query features, initial estimate, refinement.
 
@@ -120,9 +120,12 @@ def track_from_grids(
     sizes = refinement_resolutions(height, width)
     qf = query_features_from_grids(grids, query_points, (height, width))
     init = initial_estimate(params["heads"], qf[0].lowres, grids[0].lowres, config.softmax_temperature)
-    positions = init.positions
-    if query_constraint:
-        positions = constrain_to_queries(positions, query_points, (height, width))
+    # A traced flag (not a Python branch) lets one compile serve both modes.
+    positions = jnp.where(
+        jnp.asarray(query_constraint),
+        constrain_to_queries(init.positions, query_points, (height, width)),
+        init.positions,
+    )
     first = Iterate(positions, init.occlusion, init.expected_dist)
     result = refine_tracks(params, config, grids, qf, first, sizes)
     # The answer is the mean over resolutions of each resolution's last iterate.
@@ -150,7 +153,7 @@ def track_offline(
     config: TapirConfig,
     video: jax.Array,
     query_points: jax.Array,
-    query_constraint: bool = True,
+    query_constraint: bool | jax.Array = True,
 ) -> TrackOutputs:
     """The offline `__call__` (SPEC §15) on a whole clip, all queries at once.
 
@@ -179,7 +182,7 @@ def _chunk_outputs(params, config, grids, query_points, image_size, query_constr
     return out.tracks, out.occlusion, out.expected_dist
 
 
-_jit_chunk = jax.jit(_chunk_outputs, static_argnames=("config", "image_size", "query_constraint"))
+_jit_chunk = jax.jit(_chunk_outputs, static_argnames=("config", "image_size"))
 
 
 def track_video(
@@ -277,6 +280,6 @@ def online_step(
     return OnlineStep(last.positions[:, 0], last.occlusion[:, 0], last.expected_dist[:, 0], result.iterates, result.state)
 
 
-jit_track_offline = jax.jit(track_offline, static_argnames=("config", "query_constraint"))
+jit_track_offline = jax.jit(track_offline, static_argnames=("config",))
 jit_online_query_features = jax.jit(online_query_features)
 jit_online_step = jax.jit(online_step, static_argnames=("config",), donate_argnames=("state",))
