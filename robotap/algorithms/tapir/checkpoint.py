@@ -77,10 +77,22 @@ _ALLOWED = {
 }
 
 
+def _plain_dict(*args: Any, **kwargs: Any) -> dict:
+    return dict(*args, **kwargs)
+
+
+# Haiku's immutable mappings pickle as `FlatMapping(dict)` / `frozendict(dict)`; checkpoints
+# saved while haiku returned them hold those. They are read back as plain dicts, so loading
+# needs no haiku.
+_MAPPINGS = {"FlatMapping", "FlatMap", "frozendict"}
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _ALLOWED:
             return super().find_class(module, name)
+        if module.split(".")[0] == "haiku" and name in _MAPPINGS:
+            return _plain_dict
         return _Opaque
 
 

@@ -153,6 +153,43 @@ def test_restricted_unpickler_does_not_run_foreign_code(tmp_path: Path, small_tr
     assert ck.config.variant == "causal_tapir"
 
 
+def test_haiku_flatmapping_checkpoints_load_without_haiku(tmp_path: Path, small_tree: dict) -> None:
+    """Older haiku pickled params as `haiku._src.data_structures.FlatMapping(dict)`."""
+    import pickle
+    import sys
+    import types
+
+    names = ["haiku", "haiku._src", "haiku._src.data_structures"]
+    fake = {n: types.ModuleType(n) for n in names}
+
+    class FlatMapping(dict):
+        def __reduce__(self):
+            return FlatMapping, (dict(self),)
+
+    FlatMapping.__module__ = "haiku._src.data_structures"
+    FlatMapping.__qualname__ = "FlatMapping"
+    fake["haiku._src.data_structures"].FlatMapping = FlatMapping
+    saved = {n: sys.modules.get(n) for n in names}
+    sys.modules.update(fake)
+    try:
+        params = FlatMapping({m: FlatMapping(e) for m, e in small_tree.items()})
+        path = tmp_path / "causal_old_haiku.npy"
+        with open(path, "wb") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": ()})
+            pickle.dump(np.array({"params": params, "state": FlatMapping({})}, dtype=object), f, protocol=3)
+    finally:
+        for n, m in saved.items():
+            if m is None:
+                sys.modules.pop(n, None)
+            else:
+                sys.modules[n] = m
+    assert "haiku" not in sys.modules or saved["haiku"] is not None
+    ck = checkpoint.load_checkpoint(path)
+    assert ck.variant == "causal_tapir"
+    key = "tapir/~/occlusion_out"
+    np.testing.assert_array_equal(ck.params[key]["w"], small_tree[key]["w"])
+
+
 def test_default_checkpoint_dir_honours_env(monkeypatch, tmp_path: Path) -> None:
     monkeypatch.setenv("ROBOTAP_CHECKPOINT_DIR", str(tmp_path))
     assert checkpoint.default_checkpoint_dir() == tmp_path
