@@ -1,0 +1,128 @@
+"""Plan-building steps on generated data: segmentation, clustering (time and ARI), selection.
+
+`robotap-bench plan [--settings K,N,T ...] [--seeds S ...] [--steps-per-phase 200]`
+Clustering runs on synthetic rigid scenes (body 0 = static world under a moving camera,
+K-1 moving objects, 0.5 px noise, occlusions) with max_clusters = K + 1, final = K.
+Segmentation: 6 demos x 300 frames (gripper + force events, alignment of every segment).
+Selection: one servo segment of 6 demos x 1000 points x 100 aligned samples, lego_stack
+preset and auto. Tracking is not timed until the tracker backends exist (track_s null).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from robotap.algorithms.active_points import PRESETS, select_active_points
+from robotap.algorithms.clustering import ClusterParams, cluster_tracks
+from robotap.algorithms.segmentation import (
+    DemoSignals,
+    align_segment,
+    motion_metric,
+    segment_demos,
+)
+from robotap.algorithms.synthetic_scenes import (
+    TARGET_BODY,
+    adjusted_rand_index,
+    make_rigid_scene,
+    make_servo_demos,
+)
+
+
+def _demos(num: int, frames: int, rate: float, seed: int) -> dict[str, DemoSignals]:
+    rng = np.random.default_rng(seed)
+    demos = {}
+    for d in range(num):
+        grasp, contact, release = 60 + 3 * d, (140 + 2 * d, 220), 260 - d
+        opening = np.full(frames, 0.08)
+        opening[grasp:release] = 0.02
+        force = rng.normal(0, 0.5, frames)
+        force[contact[0] : contact[1]] += 12
+        ee = rng.normal(0, 0.02, (frames, 3))
+        demos[f"demo_{d}"] = DemoSignals(rate, opening, ee, np.gradient(opening) * rate, force)
+    return demos
+
+
+def bench_segmentation(repeats: int = 5) -> tuple[float, int]:
+    demos = _demos(6, 300, 30.0, 0)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        segments = segment_demos(demos, gripper_open=0.04, max_force=8.0)
+        for name, segs in segments.items():
+            metric = motion_metric(demos[name].ee_velocity, demos[name].finger_velocity)
+            for s in segs:
+                align_segment(metric, s.start, s.end, 100)
+    return (time.perf_counter() - start) / repeats, len(segments["demo_0"])
+
+
+def bench_selection() -> tuple[float, float, float]:
+    demos = make_servo_demos(6, 1000, 100, 0)
+    rng = np.random.default_rng(0)
+    errors = rng.uniform(5e-5, 2e-4, demos.labels.size)
+    start = time.perf_counter()
+    preset = select_active_points(demos.tracks, demos.visible, demos.labels, errors,
+                                  PRESETS["lego_stack"])
+    auto = select_active_points(demos.tracks, demos.visible, demos.labels, errors, "auto")
+    elapsed = (time.perf_counter() - start) / 2
+    return (elapsed, float(np.mean(demos.labels[preset.indices] == TARGET_BODY)),
+            float(np.mean(demos.labels[auto.indices] == TARGET_BODY)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="robotap-bench plan", description=__doc__.splitlines()[0])
+    parser.add_argument("--settings", nargs="+", default=["3,256,150", "4,512,200", "5,1024,300"],
+                        help="clustering problems K,N,T")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--steps-per-phase", type=int, default=200)
+    parser.add_argument("--loss-frames", type=int, default=64)
+    args = parser.parse_args(argv)
+
+    segment_s, num_segments = bench_segmentation()
+    select_s, preset_share, auto_share = bench_selection()
+    params = ClusterParams(steps_per_phase=args.steps_per_phase, loss_frames=args.loss_frames,
+                           train_centroids=False)
+    rows = []
+    for setting in args.settings:
+        k, n, t = (int(v) for v in setting.split(","))
+        for seed in args.seeds:
+            scene = make_rigid_scene(k, n, t, seed)
+            start = time.perf_counter()
+            result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, k + 1, params,
+                                    seed=seed, final_clusters=k)
+            elapsed = time.perf_counter() - start
+            kept = result.labels >= 0
+            ari = adjusted_rand_index(scene.labels[kept], result.labels[kept])
+            rows.append((k, n, t, seed, elapsed, ari, float(kept.mean())))
+            print(f"cluster K={k} N={n} T={t} seed={seed}: {elapsed:7.1f} s  ARI {ari:.3f}  "
+                  f"kept {kept.mean():.2f}", flush=True)
+
+    print()
+    print(f"{'step':<34}{'seconds':>10}")
+    print(f"{'segmentation + alignment (6x300)':<34}{segment_s:>10.4f}   ({num_segments} segments/demo)")
+    print(f"{'selection (6 demos x 1000 pts)':<34}{select_s:>10.4f}   "
+          f"(on target: preset {preset_share:.2f}, auto {auto_share:.2f})")
+    print(f"\n{'K':>2} {'N':>5} {'T':>4} {'seed':>4} {'seconds':>8} {'ARI':>6}")
+    for k, n, t, seed, elapsed, ari, _ in rows:
+        print(f"{k:>2} {n:>5} {t:>4} {seed:>4} {elapsed:>8.1f} {ari:>6.3f}")
+    print(json.dumps({
+        "bench": "plan",
+        "track_s": None,
+        "segment_s": round(segment_s, 5),
+        "cluster_s": round(float(np.mean([r[4] for r in rows])), 2) if rows else None,
+        "select_s": round(select_s, 4),
+        "cluster_ari_mean": round(float(np.mean([r[5] for r in rows])), 4) if rows else None,
+        "cluster_runs": [
+            {"K": r[0], "N": r[1], "T": r[2], "seed": r[3], "seconds": round(r[4], 2),
+             "ari": round(r[5], 4)} for r in rows
+        ],
+        "select_on_target_preset": round(preset_share, 4),
+        "select_on_target_auto": round(auto_share, 4),
+    }))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,119 @@
+"""Motion clustering: the pieces against direct formulas, and the whole on a generated scene."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from robotap.algorithms.clustering import ClusterParams, cluster_tracks, fit, model
+from robotap.algorithms.synthetic_scenes import adjusted_rand_index, make_rigid_scene
+
+
+def test_episode_conv_is_a_cross_correlation_within_episodes():
+    rng = np.random.default_rng(0)
+    frames = 150
+    state = rng.normal(size=(frames, 64)).astype(np.float32)
+    w = rng.normal(size=(128, 64)).astype(np.float32)
+    layout = np.full((2, 128), -1, np.int32)
+    layout[0, :100] = np.arange(100)
+    layout[1, :50] = np.arange(100, 150)
+    params = {"conv": {"w": jnp.asarray(w), "b": jnp.full((64,), 0.5)}}
+    out = np.asarray(model._episode_conv(params, jnp.asarray(state), jnp.asarray(layout)))
+    episode = np.r_[np.zeros(100, int), np.ones(50, int)]
+    expected = np.full((frames, 64), 0.5)
+    for t in range(frames):
+        for m in range(128):
+            s = t - 63 + m
+            if 0 <= s < frames and episode[s] == episode[t]:
+                expected[t] += w[m] * state[s]
+    np.testing.assert_allclose(out, expected, atol=1e-3)
+
+
+def test_encoder_matches_direct_distance():
+    rng = np.random.default_rng(1)
+    n, t = 6, 20
+    points = rng.random((n, t, 2)).astype(np.float32) * 0.1
+    vis = (rng.random((n, t)) > 0.3).astype(np.float32)
+    centroids = rng.random((model.NUM_CENTROIDS, t, 2)).astype(np.float32) * 0.1
+    weight = (rng.random((model.NUM_CENTROIDS, t)) > 0.5).astype(np.float32)
+    params = {"centroid_pos": jnp.asarray(centroids), "centroid_tw_raw": jnp.asarray(100 * weight)}
+    enc = np.asarray(model.encode_points(params, jnp.asarray(points), jnp.asarray(vis)))
+    d = np.einsum("nt,ct,nctd->nc", vis, weight,
+                  (points[:, None] - centroids[None]) ** 2)  # binary weights: plain distance
+    expected = np.exp(-10 * d)
+    expected /= expected.sum(1, keepdims=True)
+    np.testing.assert_allclose(enc, expected, rtol=1e-3, atol=1e-6)
+
+
+def test_in_plane_transform_and_projection():
+    raw = np.zeros((1, 1, 12), np.float32)
+    raw[..., 4], raw[..., 5] = 3.0, 4.0  # m[1,0], m[1,1] -> angle atan2(4, 3)
+    raw[..., 3], raw[..., 7], raw[..., 11] = 0.1, 0.2, 0.25  # translation
+    cos, sin, trans = model.in_plane_transforms(jnp.asarray(raw))
+    assert float(cos[0, 0]) == pytest.approx(0.6) and float(sin[0, 0]) == pytest.approx(0.8)
+    point = jnp.asarray([[[1.0, 0.0, 0.5]]])  # [N=1, K=1, 3]
+    x, y, oob = model.project(point, cos, sin, trans, 1.0, (-0.5, 1.0))
+    depth = 0.5 + 0.25 + 1.0
+    assert float(x[0, 0, 0]) == pytest.approx((0.6 + 0.1) / depth)
+    assert float(y[0, 0, 0]) == pytest.approx((0.8 + 0.2) / depth)
+    assert float(oob[0, 0, 0]) == 0.0
+    far = jnp.asarray([[[0.0, 0.0, 3.0]]])  # Z = 3.25: depth clamps at 2, penalty 2.25
+    x, _, oob = model.project(far, cos, sin, trans, 1.0, (-0.5, 1.0))
+    assert float(x[0, 0, 0]) == pytest.approx(0.1 / 2.0)
+    assert float(oob[0, 0, 0]) == pytest.approx(2.25)
+
+
+def test_candidate_losses_split_and_delete():
+    # 3 points, 3 slots of which 2 active; heads: base, fork1, fork2.
+    base = np.array([[1.0, 5.0, 0.0], [4.0, 2.0, 0.0], [9.0, 3.0, 0.0]])
+    fork1 = np.full((3, 3), 7.0)
+    fork2 = np.full((3, 3), 7.0)
+    fork1[0, 0], fork2[2, 0] = 0.5, 1.0  # splitting cluster 0 helps points 0 and 2
+    errors = jnp.asarray(np.stack([base, fork1, fork2]))
+    active = jnp.asarray([True, True, False])
+    split, delete = fit._candidate_losses(errors, active, jnp.float32(2.0))
+    # Split 0: point 0 -> 0.5 (fork1), point 1 -> 2 (base 1), point 2 -> 1 (fork2).
+    assert float(split[0]) == pytest.approx((0.5 + 2 + 1) / 2)
+    # Split 1: forks of 1 are 7; points keep base 0 (1, 4, 9) or fork 7.
+    assert float(split[1]) == pytest.approx((1 + 4 + 7) / 2)
+    # Delete 0: everyone on cluster 1; delete 1: everyone on cluster 0.
+    assert float(delete[0]) == pytest.approx((5 + 2 + 3) / 2)
+    assert float(delete[1]) == pytest.approx((1 + 4 + 9) / 2)
+    assert float(split[2]) >= 1e9 and float(delete[2]) >= 1e9
+
+
+def test_buckets():
+    assert fit._bucket_points(200) == 256 and fit._bucket_points(257) == 512
+    assert fit._bucket_frames(150) == 192 and fit._bucket_frames(300) == 320
+
+
+def test_validation_names_the_problem():
+    with pytest.raises(ValueError, match=r"tracks must be \[N, T, 2\]"):
+        cluster_tracks(np.zeros((4, 5)), np.ones((4, 5), bool), (8, 8), 2)
+    with pytest.raises(ValueError, match="visible must be"):
+        cluster_tracks(np.zeros((4, 5, 2)), np.ones((4, 6), bool), (8, 8), 2)
+    with pytest.raises(ValueError, match="final_clusters"):
+        cluster_tracks(np.zeros((4, 5, 2)), np.ones((4, 5), bool), (8, 8), 2, final_clusters=3)
+    with pytest.raises(ValueError, match="episode_starts"):
+        cluster_tracks(np.zeros((4, 5, 2)), np.ones((4, 5), bool), (8, 8), 2,
+                       episode_starts=np.array([0, 7]))
+
+
+@pytest.mark.slow
+def test_recovers_rigid_bodies_on_a_generated_scene():
+    # 3 bodies (static world + 2 objects), moving camera, 0.5 px noise, occlusions.
+    scene = make_rigid_scene(3, 256, 150, seed=1)
+    params = ClusterParams(steps_per_phase=200, loss_frames=64, train_centroids=False)
+    result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 4, params, seed=1,
+                            final_clusters=3)
+    assert result.num_clusters == 3 and result.sum_errors.shape == (256, 3)
+    kept = result.labels >= 0
+    assert kept.mean() > 0.95
+    assert adjusted_rand_index(scene.labels[kept], result.labels[kept]) >= 0.9
+    # Errors are small for a rigid fit: median below (2 px)^2 in (x/W, y/H) units.
+    assert np.median(result.errors[kept]) < 2 * (2 / 256) ** 2
+    np.testing.assert_array_equal(
+        result.labels[kept],
+        np.argmin(result.sum_errors[kept], axis=1),
+    )
