@@ -106,3 +106,20 @@ def test_otsu_and_validation():
         msgspec.convert({"saliencyy": 0.5}, PlanThresholds)
     assert PRESETS["juggling_stack"].avg_err_removal == 0.0005
     assert PRESETS["pass_butter"].cross_demo_var == 60
+
+
+def test_auto_segmentation_thresholds_split_the_modes():
+    from scipy.ndimage import gaussian_filter1d
+
+    from robotap.algorithms.active_points import auto_gripper_open, auto_max_force
+
+    rng = np.random.default_rng(4)
+    openings = np.r_[rng.normal(0.08, 0.003, 400), rng.normal(0.015, 0.003, 200)]
+    picked = auto_gripper_open(openings)
+    assert picked.name == "gripper_open" and 0.03 < picked.value < 0.065
+    assert picked.samples == 600 and picked.q10 < picked.value < picked.q90
+    force = rng.normal(0, 0.5, 900)
+    force[300:600] += 12.0
+    smooth = gaussian_filter1d(np.abs(force), 47)
+    max_force = auto_max_force(smooth).value
+    assert 2.0 < max_force < 11.0  # above free-motion noise, below the contact plateau
