@@ -5,6 +5,15 @@ objectives as in `shared/specs/clustering/SPEC.md` sections 7-11. Each phase of
 `steps_per_phase` optimiser steps runs as one jitted `lax.scan`; the split / delete events
 between phases are done on the host with numpy, on padded cluster slots, so a problem size
 bucket (N, T, K slots) compiles once for all its phases.
+
+Where we depart from the reference (each switchable in `ClusterParams` unless noted):
+* `fit_first`, `point_fit`, `depth_penalty="clamp"`: fixes for dead clusters, for points that
+  cannot move to a better cluster, and for depths stuck at the clamp (see the fields); with
+  the reference's settings, synthetic 3-body scenes mostly ended at ARI 0.4-0.8.
+* The random out-of-range depth noise is replaced by its expected cost (`model.project`).
+* Rotations are proper (det +1) rather than the reference's reflection (`model`).
+* A phase's EMA of candidate losses starts from 0 as in the reference; the last deletion is
+  not followed by an optimiser step (the reference makes one at a tiny rate).
 """
 
 from __future__ import annotations
@@ -28,7 +37,8 @@ _PENALTY_RANGES = {"reference": (0.5, 2.0), "clamp": (-0.5, 1.0)}
 
 
 class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """Optimisation settings; defaults are the reference's (SPEC 10).
+    """Optimisation settings; defaults are the reference's (SPEC 10), except `fit_first`,
+    `depth_penalty` and `point_fit`, which default to our fixes.
 
     steps_per_phase: optimiser steps between two split / delete events.
     learning_rate: Adam step (after global-norm clipping to `clip_norm`).
