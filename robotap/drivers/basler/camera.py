@@ -129,7 +129,9 @@ class BaslerCamera:
     async def read(self) -> Frame:
         if self._thread is None:
             raise DeviceDisconnected(self.device, "not open (call open() first)")
-        frame, seq = await self._latest.next_after(self._last_seq, self.config.frame_timeout_s)
+        timeout_s = (self.config.frame_timeout_s if self._last_seq else
+                     max(self.config.frame_timeout_s, self.config.first_frame_timeout_s))
+        frame, seq = await self._latest.next_after(self._last_seq, timeout_s)
         self.dropped += seq - self._last_seq - 1
         self._last_seq = seq
         self.delivered += 1

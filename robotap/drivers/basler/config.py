@@ -33,5 +33,7 @@ class BaslerCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True
     # OpenCV YAML calibration for undistortion (see robotap/drivers/opencv/calibration.py).
     calibration: str | None = None
     undistort_alpha: Annotated[float, msgspec.Meta(ge=0, le=1)] | None = None
-    # read() raises CameraStalled when no new frame arrives within this time.
+    # read() raises CameraStalled when no new frame arrives within this time; the first
+    # frame after open() may take `first_frame_timeout_s` (devices start slowly).
     frame_timeout_s: Positive = 1.0
+    first_frame_timeout_s: Positive = 3.0

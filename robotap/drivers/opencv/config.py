@@ -33,8 +33,10 @@ class OpenCVCameraConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True
     # None: keep the calibrated camera matrix (edges cropped); a number: alpha of
     # cv2.getOptimalNewCameraMatrix (0 = only valid pixels, 1 = all source pixels).
     undistort_alpha: Annotated[float, msgspec.Meta(ge=0, le=1)] | None = None
-    # read() raises CameraStalled when no new frame arrives within this time.
+    # read() raises CameraStalled when no new frame arrives within this time; the first
+    # frame after open() may take `first_frame_timeout_s` (devices start slowly).
     frame_timeout_s: Positive = 1.0
+    first_frame_timeout_s: Positive = 3.0
     # Video files: play at the file's frame rate (like a live camera) and loop at the end.
     real_time: bool = True
     loop: bool = False

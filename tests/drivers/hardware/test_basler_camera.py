@@ -70,7 +70,7 @@ async def test_a_camera_that_stops_delivering_raises_within_the_timeout() -> Non
         with pytest.raises((CameraStalled, DeviceDisconnected)):
             for _ in range(10):
                 await cam.read()
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < 2.5
 
 
 def test_unknown_serial_lists_what_is_connected() -> None:

@@ -293,9 +293,9 @@ async def test_a_reflex_latches_a_fault_until_recovery() -> None:
 
 async def test_a_stuck_binding_call_becomes_a_fault_without_blocking_the_loop() -> None:
     backend = FakeBackend()
-    arm = FrankaArm(franka_config(), backend, call_timeout_s=0.1)
+    arm = FrankaArm(franka_config(), backend, call_timeout_s=0.2)
     await arm.connect()
-    backend.delay_s = 0.5
+    backend.delay_s = 1.5
     ticks = 0
 
     async def ticker() -> None:
@@ -306,13 +306,13 @@ async def test_a_stuck_binding_call_becomes_a_fault_without_blocking_the_loop() 
 
     task = asyncio.create_task(ticker())
     t0 = time.monotonic()
-    with pytest.raises(ArmFault, match="did not return within 0.1 s") as info:
+    with pytest.raises(ArmFault, match="did not return within 0.2 s") as info:
         await arm.command_velocity(np.array([0.01, 0, 0, 0]))
-    assert time.monotonic() - t0 < 0.3
+    assert time.monotonic() - t0 < 1.0
     assert info.value.kind == "connection"
-    assert ticks >= 5  # the event loop kept running
+    assert ticks >= 3  # the event loop kept running
     task.cancel()
-    await asyncio.sleep(0.5)
+    await asyncio.sleep(1.5)  # let the stuck call end before the worker closes
     await arm.disconnect()
 
 

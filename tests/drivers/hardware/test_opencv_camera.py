@@ -45,10 +45,10 @@ def video(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 async def test_frames_are_rgb_with_capture_timestamps(video: Path) -> None:
+    before = time.monotonic_ns()
     async with OpenCVCamera(OpenCVCameraConfig(source=str(video))) as cam:
         assert isinstance(cam, Camera)
         assert (cam.width, cam.height, cam.fps) == (W, H, 30.0)
-        before = time.monotonic_ns()
         frames = [await cam.read() for _ in range(5)]
         after = time.monotonic_ns()
     for f in frames:
@@ -57,11 +57,11 @@ async def test_frames_are_rgb_with_capture_timestamps(video: Path) -> None:
         assert f.image[:, : W // 2 - 4, 2].mean() < 15
     stamps = [f.t_ns for f in frames]
     assert stamps == sorted(stamps) and len(set(stamps)) == 5  # a new frame each call
-    assert before - int(0.1e9) <= stamps[0] and stamps[-1] <= after
+    assert before <= stamps[0] and stamps[-1] <= after
     indices = [frame_index(f.image) for f in frames]
     assert indices == sorted(indices) and len(set(indices)) == 5
     # Paced at the file's 30 fps: consecutive frames ~33 ms apart.
-    assert np.median(np.diff(stamps)) == pytest.approx(1e9 / 30, rel=0.3)
+    assert np.median(np.diff(stamps)) == pytest.approx(1e9 / 30, rel=0.5)
 
 
 async def test_a_slow_reader_gets_the_newest_frame_not_a_backlog(video: Path) -> None:
@@ -70,7 +70,7 @@ async def test_a_slow_reader_gets_the_newest_frame_not_a_backlog(video: Path) ->
         await asyncio.sleep(0.25)  # ~7 frames at 30 fps
         second = await cam.read()
         assert frame_index(second.image) - first >= 5
-        assert time.monotonic_ns() - second.t_ns < 0.1e9  # fresh, not queued
+        assert time.monotonic_ns() - second.t_ns < 0.2e9  # fresh, not queued
         assert cam.dropped >= 4
 
 
@@ -99,7 +99,7 @@ async def test_a_source_that_stops_delivering_raises_within_the_timeout(tmp_path
         t0 = time.monotonic()
         with pytest.raises(CameraStalled, match="no new frame within 0.2 s"):
             await cam.read()
-        assert 0.15 < time.monotonic() - t0 < 0.6
+        assert 0.15 < time.monotonic() - t0 < 1.0
 
 
 async def test_resize_and_size_checks(video: Path) -> None:

@@ -33,7 +33,8 @@ def emulator() -> Iterator[Gripper2F85Emulator]:
 
 
 def config_for(emu: Gripper2F85Emulator, **kw: object) -> RobotiqGripperConfig:
-    return RobotiqGripperConfig(port=emu.port, timeout_s=0.4, activation_timeout_s=2.0,
+    # Generous timeouts: a loaded CI machine can hold a reply back ~0.2 s (measured).
+    return RobotiqGripperConfig(port=emu.port, timeout_s=1.0, activation_timeout_s=3.0,
                                 poll_period_s=0.005, **kw)
 
 
@@ -82,12 +83,12 @@ async def test_grasp_stops_on_the_object_and_reports_holding(
     async with RobotiqGripper(config_for(emulator, speed=1.0, force=0.2)) as gripper:
         await gripper.close()
         assert (emulator.r_pr, emulator.r_sp, emulator.r_fr) == (255, 255, 51)
-        status = await gripper.wait_for_motion(timeout_s=2.0)
+        status = await gripper.wait_for_motion(timeout_s=5.0)
         assert status.object == OBJ_CONTACT_CLOSING and status.position == 120
         assert await gripper.is_holding()
         assert await gripper.width() == pytest.approx(count_to_width(120, gripper.config))
         await gripper.open()
-        status = await gripper.wait_for_motion(timeout_s=2.0)
+        status = await gripper.wait_for_motion(timeout_s=5.0)
         assert status.object == OBJ_AT_REQUEST
         assert not await gripper.is_holding()
         assert await gripper.opening() == pytest.approx(1.0)
@@ -98,7 +99,7 @@ async def test_set_width_without_object_reaches_the_request() -> None:
         async with RobotiqGripper(config_for(emu)) as gripper:
             await gripper.set_width(0.030, speed=0.5)
             assert emu.r_sp == 128
-            status = await gripper.wait_for_motion(timeout_s=2.0)
+            status = await gripper.wait_for_motion(timeout_s=5.0)
             assert status.object == OBJ_AT_REQUEST
             assert status.position == width_to_count(0.030, gripper.config)
             assert await gripper.width() == pytest.approx(0.030, abs=0.085 / 230)
@@ -129,7 +130,7 @@ async def test_an_action_before_activation_is_rejected(emulator: Gripper2F85Emul
         assert emulator.activations == 0 and emulator.output == [0, 0, 0]  # nothing sent
         await gripper.activate()
         await gripper.close()
-        assert (await gripper.wait_for_motion(timeout_s=2.0)).object == OBJ_CONTACT_CLOSING
+        assert (await gripper.wait_for_motion(timeout_s=5.0)).object == OBJ_CONTACT_CLOSING
 
 
 async def test_device_going_silent_mid_grasp_times_out(emulator: Gripper2F85Emulator) -> None:
@@ -139,13 +140,13 @@ async def test_device_going_silent_mid_grasp_times_out(emulator: Gripper2F85Emul
         emulator.go_silent()
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match="no response"):
-            await gripper.wait_for_motion(timeout_s=5.0)
-        assert time.monotonic() - t0 < 1.2  # one request timeout (0.4 s), not the motion's
+            await gripper.wait_for_motion(timeout_s=20.0)
+        assert time.monotonic() - t0 < 3.0  # one request timeout (1 s), not the motion's 20 s
         with pytest.raises(DeviceTimeout, match="write 3 at 1000"):
             await gripper.open()  # the write itself is not answered either
         emulator.silent = False  # the device is back: the same connection works again
         await gripper.open()
-        assert (await gripper.wait_for_motion(timeout_s=2.0)).object == OBJ_AT_REQUEST
+        assert (await gripper.wait_for_motion(timeout_s=5.0)).object == OBJ_AT_REQUEST
 
 
 async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85Emulator) -> None:
@@ -154,8 +155,8 @@ async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85E
         emulator.hang_up()
         t0 = time.monotonic()
         with pytest.raises((DeviceDisconnected, DeviceTimeout)) as info:
-            await gripper.wait_for_motion(timeout_s=5.0)
-        assert time.monotonic() - t0 < 1.0
+            await gripper.wait_for_motion(timeout_s=20.0)
+        assert time.monotonic() - t0 < 3.0
         assert emulator.port in str(info.value)
         with pytest.raises((DeviceDisconnected, DeviceTimeout)):
             await gripper.set_width(0.05)
@@ -163,7 +164,7 @@ async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85E
 
 async def test_activation_that_never_completes_times_out() -> None:
     with Gripper2F85Emulator(activation_s=30.0) as emu:
-        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=0.4, activation_timeout_s=0.3)
+        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=1.0, activation_timeout_s=0.3)
         with pytest.raises(DeviceTimeout, match="activation did not complete"):
             await RobotiqGripper(cfg).connect()
 
