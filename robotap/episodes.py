@@ -134,6 +134,10 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
 
     demo_paths = ensure_demos(cfg)
     world = SimWorld.create(cfg.sim)
+    # The first colour and depth renders create GL contexts (a second or more on a loaded
+    # CPU): do it now, not in the middle of an episode that other processes follow live.
+    world.physics.render(cfg.sim.camera_width, cfg.sim.camera_height)
+    world.physics.render_depth(cfg.sim.camera_width, cfg.sim.camera_height)
     tracker = make_tracker(cfg.tracker, world)
     plan, path, built = ensure_plan(cfg, demo_paths, tracker)
     print(f"plan {path} ({'built now' if built else 'cached'}): {len(plan.stages)} stages, "

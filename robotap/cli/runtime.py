@@ -104,8 +104,7 @@ class RunReport:
 
 def status_line(bus: Bus, sup: Supervisor, t0: float) -> str:
     stats = bus.stats()
-    parts = [f"{k} {s.published}/{s.received}" for k, s in sorted(stats.items())
-             if k != "health/heartbeat"]
+    parts = [f"{k} {s.published}/{s.received}" for k, s in sorted(stats.items())]
     drops = sum(s.dropped for s in stats.values())  # queue overflows; superseded is by design
     errors = sum(s.decode_errors for s in stats.values())
     restarts = sum(sup.restarts().values())

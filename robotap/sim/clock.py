@@ -76,6 +76,10 @@ class SimClock:
             if self.realtime:
                 ahead = (t - time.monotonic_ns()) / 1e9
                 if ahead > 0:
-                    await asyncio.sleep(ahead)
+                    # Wait in short slices: a task busy just now may still register an
+                    # earlier deadline, which must not wait for this one.
+                    heapq.heappush(self._sleepers, (t, next(self._order), fut))
+                    await asyncio.sleep(min(ahead, 0.002))
+                    continue
             self.advance_to(t)
             fut.set_result(None)

@@ -1,26 +1,50 @@
-"""One short end-to-end RoboTAP run in simulation, as the README's demo does it: scripted demos
--> motion plan -> an evaluation episode on a new seed, every actor over a real zenoh session,
-overlays recorded to Rerun and read back. Small images and the oracle tracker keep it short."""
+"""End-to-end RoboTAP runs in simulation, as the README's demo does them: scripted demos ->
+motion plan -> evaluation episodes on new seeds, every actor over real zenoh sessions,
+overlays recorded to Rerun and read back. Small images and the oracle tracker keep it short.
+
+One module-scoped run records the demos and builds the plan; the multi-process tests reuse
+them, splitting the actors over two processes on loopback."""
 
 import json
 import os
+import re
+import signal
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
+import pytest
 from rerun.chunk import RrdReader
 
 REPO = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+DEVICES = "camera,tracker,gripper,ft,arm,monitor"   # the robot side (owns the sim world)
+BRAIN = "sequencer,servo,force"                     # the decision side
 
 
-def test_pick_place_episode_end_to_end(tmp_path):
-    cfg = tmp_path / "run.toml"
+def runtime(cfg: Path, *args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "robotap.cli.runtime", "--config", str(cfg),
+                             *args], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kw)
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    cfg = root / "run.toml"
     cfg.write_text(textwrap.dedent(f"""
         include = ["{REPO}/configs/sim_pick_place.toml"]
         [runtime]
-        actors = ["camera", "tracker", "sequencer", "servo", "gripper", "ft", "force", "arm", "monitor"]
-        runs_dir = "{tmp_path}/runs"
+        runs_dir = "{root}/runs"
         [sim]
         camera_width = 320
         camera_height = 240
@@ -28,29 +52,106 @@ def test_pick_place_episode_end_to_end(tmp_path):
         backend = "oracle"
         [planning]
         selection = "ground_truth"
-        cache_dir = "{tmp_path}/cache"
+        cache_dir = "{root}/cache"
         [planning.dense]
         points = 512
         [plan]
-        path = "{tmp_path}/pick_place.plan"
+        path = "{root}/pick_place.plan"
         [episodes]
         count = 1
         demos = 2
-        demos_dir = "{tmp_path}/demos"
+        demos_dir = "{root}/demos"
         max_seconds = 45
     """))
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    p = subprocess.run([sys.executable, "-m", "robotap.cli.runtime", "--config", str(cfg)],
-                       cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    p = runtime(cfg)
+    out, _ = p.communicate(timeout=600)
+    return root, cfg, p.returncode, out
+
+
+def test_pick_place_episode_end_to_end(world):
+    root, _, code, out = world
+    assert code == 0, out[-4000:]
+    summary = json.loads(out.strip().splitlines()[-1])
     assert summary["task"] == "pick_place" and summary["episodes"] == 1
-    assert summary["successes"] == 1, p.stdout[-3000:]
+    assert summary["successes"] == 1, out[-3000:]
     assert summary["placement_error_mm_median"] < 15.0
     assert summary["latency_ms_p99"] is not None
-    assert (tmp_path / "pick_place.plan").exists()
-    assert len(list((tmp_path / "demos").glob("*.npz"))) == 2
-    [rrd] = list((tmp_path / "runs").rglob("*.rrd"))
+    assert (root / "pick_place.plan").exists()
+    assert len(list((root / "demos").glob("*.npz"))) == 2
+    [rrd] = list((root / "runs").rglob("episode_01000.rrd"))
     entities = {str(c.entity_path) for c in RrdReader(rrd).stream().to_chunks()}
-    assert {"/camera/image", "/camera/points", "/camera/goals", "/camera/motion", "/stage"} <= entities
-    assert not list((tmp_path / "runs").rglob("*.partial"))
+    assert {"/camera/image", "/camera/points", "/camera/goals", "/camera/motion", "/stage",
+            "/commands"} <= entities
+    assert not list((root / "runs").rglob("*.partial"))
+
+
+def split_config(root: Path, base: Path, seed: int) -> Path:
+    cfg = root / f"split_{seed}.toml"
+    cfg.write_text(textwrap.dedent(f"""
+        include = ["{base}"]
+        [sim]
+        realtime = true           # the other process is on the wall clock
+        [episodes]
+        first_seed = {seed}
+        [arm.watchdog]
+        required_actors = ["sequencer", "servo"]
+        heartbeat_timeout_s = 1.0
+        [sequencer]
+        tracks_timeout_s = 10.0   # a loaded CI machine can stall the sim process for seconds
+    """))
+    return cfg
+
+
+def test_two_processes_on_loopback_run_an_episode(world):
+    root, base, code, _ = world
+    assert code == 0
+    cfg = split_config(root, base, 2000)
+    ep = free_endpoint()
+    robot = runtime(cfg, "--only", DEVICES, "--listen", ep)
+    time.sleep(1.0)
+    brain = runtime(cfg, "--only", BRAIN, "--connect", ep)
+    try:
+        out, _ = robot.communicate(timeout=300)
+        brain_out, _ = brain.communicate(timeout=60)
+    finally:
+        for p in (robot, brain):
+            if p.poll() is None:
+                p.kill()
+    assert robot.returncode == 0, out[-4000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["successes"] == 1, out[-4000:] + brain_out[-2000:]
+    assert "plan succeeded" in brain_out, brain_out[-3000:]
+    # The robot side measured latency across the process boundary from message stamps.
+    assert summary["latency_ms_p99"] is not None
+
+
+def test_killing_the_brain_stops_the_arm_and_ends_the_run_clearly(world):
+    root, base, code, _ = world
+    assert code == 0
+    cfg = split_config(root, base, 3000)
+    ep = free_endpoint()
+    robot = runtime(cfg, "--only", DEVICES, "--listen", ep, "--log-level", "INFO")
+    time.sleep(1.0)
+    brain = runtime(cfg, "--only", BRAIN, "--connect", ep)
+    try:
+        # Wait until the brain is up (its banner comes once its config is loaded), then let
+        # it servo for a while: mid-reach.
+        assert brain.stdout.readline().startswith("robotap-runtime: actors"), "brain did not start"
+        time.sleep(6.0)
+        assert robot.poll() is None and brain.poll() is None
+        os.kill(brain.pid, signal.SIGKILL)
+        out, _ = robot.communicate(timeout=120)
+    finally:
+        for p in (robot, brain):
+            if p.poll() is None:
+                p.kill()
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["successes"] == 0
+    # The servo commands stop with the brain: the arm is stopped when the last one goes
+    # stale, by the next watchdog tick (one 0.1 s control period after the 0.15 s timeout).
+    stale = [float(a) for a in re.findall(r"arm stopped: servo command stale \(([\d.]+) s old\)", out)]
+    assert stale, out[-4000:]
+    assert stale[-1] <= 0.15 + 0.1 + 0.05, stale
+    # Then the silent actors latch a protective stop, and the episode ends with that reason.
+    assert re.search(r"protective stop: actor (sequencer|servo) silent", out), out[-4000:]
+    assert re.search(r"FAILURE \| plan running \(protective stop: actor (sequencer|servo) silent", out), out[-4000:]
