@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import math
 import queue
+import re
 import threading
 from pathlib import Path
 
@@ -130,8 +131,10 @@ class MonitorActor(Actor):
             _, cmd, wrench, force, servo = item
             log.at(cmd.stamp_ns)
             reasons = (cmd.reason, servo.reason if servo is not None else "")
-            if reasons != self._last_reasons:  # why the arm does what it does, on change
-                self._last_reasons = reasons
+            # Why the arm does what it does, when that changes (ages and counts aside).
+            key = tuple(re.sub(r"[\d.]+", "#", r) for r in reasons)
+            if key != self._last_reasons:
+                self._last_reasons = key
                 log.text("commands", f"arm: {reasons[0]} | servo: {reasons[1]}")
             for axis, value in zip(("vx", "vy", "vz", "wz", "w5", "w6"), cmd.twist, strict=False):
                 log.scalar(f"plots/velocity/{axis}", value)
