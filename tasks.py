@@ -68,7 +68,7 @@ def main(argv: list[str]) -> int:
         cmd = [str(PY), "-m", "pytest", "-q", *rest]
     else:
         cmd = [str(VENV / "bin" / "robotap-runtime"), "--config",
-               str(ROOT / "configs" / "demo.toml"), *rest]
+               str(ROOT / "configs" / "sim_pick_place.toml"), *rest]
     return subprocess.run(cmd, cwd=ROOT, env=_env()).returncode
 
 
