@@ -158,7 +158,9 @@ class OpenCVCamera:
                 delay = (next_ns - time.monotonic_ns()) / 1e9
                 if delay > 0:
                     time.sleep(delay)
-                next_ns += period_ns
+                # Like a camera, a late file never bursts to catch up: the next frame is
+                # one period after this one, not after where it should have been.
+                next_ns = max(next_ns + period_ns, time.monotonic_ns() + period_ns // 2)
             ok, bgr = cap.read()
             t_ns = time.monotonic_ns()
             if not ok or bgr is None:

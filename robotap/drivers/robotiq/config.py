@@ -21,7 +21,9 @@ class RobotiqGripperConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=Tr
     port: str = "/dev/robotiq_gripper"
     baudrate: int = 115200  # factory setting of the 2F grippers
     device_id: DeviceId = 9  # factory slave id
-    # One request/response; the gripper answers in about 5 ms at 115200 baud.
+    # One request/response; the gripper answers in about 5 ms at 115200 baud. `retries`:
+    # re-sends after a timeout (a silent gripper is then reported after
+    # (retries + 1) * timeout_s).
     timeout_s: Seconds = 0.2
     retries: Annotated[int, msgspec.Meta(ge=0, le=5)] = 0
     # Activation (fingers open and close once to calibrate): about 2 s on a real gripper.
@@ -55,6 +57,7 @@ class FT300Config(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
     baudrate: int = 19200  # factory setting of the FT 300
     device_id: DeviceId = 9
     timeout_s: Seconds = 0.2
+    retries: Annotated[int, msgspec.Meta(ge=0, le=5)] = 0
     # "stream": the sensor pushes 100 frames/s (read() returns the latest, no bus traffic);
     # "poll": read() reads registers 180-185 (about 60 reads/s at 19200 baud).
     mode: Literal["stream", "poll"] = "stream"

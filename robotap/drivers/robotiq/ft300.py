@@ -131,7 +131,8 @@ class RobotiqFT300:
         # A sensor left streaming by a previous run ignores Modbus until it is stopped.
         await asyncio.to_thread(self._send_stop_burst)
         self._link = ModbusRtuLink(cfg.port, baudrate=cfg.baudrate, device_id=cfg.device_id,
-                                   timeout_s=cfg.timeout_s, name="robotiq-ft300")
+                                   timeout_s=cfg.timeout_s, retries=cfg.retries,
+                                   name="robotiq-ft300")
         await self._link.connect()
         try:
             regs = await self._link.read_registers(SERIAL_REGISTER, 4)

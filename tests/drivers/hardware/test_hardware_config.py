@@ -70,11 +70,13 @@ source = "{video}"
 [devices.gripper]
 driver = "robotiq_2f85"
 port = "{grip.port}"
-timeout_s = 0.5
+timeout_s = 1.0
+retries = 1
 [devices.ft]
 driver = "robotiq_ft300"
 port = "{ft.port}"
-timeout_s = 0.5
+timeout_s = 1.0
+retries = 1
 stale_after_s = 0.3
 """
         (tmp_path / "hw.toml").write_text(text)

@@ -48,6 +48,7 @@ async def wait_until(condition, timeout_s: float = 1.0) -> None:
 def config_for(emu: FT300Emulator, **kw: object) -> FT300Config:
     # Generous timeouts: a loaded CI machine can hold a reply back ~0.2 s (measured).
     kw.setdefault("stale_after_s", 1.0)
+    kw.setdefault("retries", 1)
     return FT300Config(port=emu.port, timeout_s=1.0, **kw)
 
 

@@ -33,7 +33,9 @@ def emulator() -> Iterator[Gripper2F85Emulator]:
 
 
 def config_for(emu: Gripper2F85Emulator, **kw: object) -> RobotiqGripperConfig:
-    # Generous timeouts: a loaded CI machine can hold a reply back ~0.2 s (measured).
+    # Generous: on a machine with every core busy, a reply through the pty was seen held
+    # back 0.2 s, and (rarely) never seen by the client within 1 s; one retry covers that.
+    kw.setdefault("retries", 1)
     return RobotiqGripperConfig(port=emu.port, timeout_s=1.0, activation_timeout_s=3.0,
                                 poll_period_s=0.005, **kw)
 
@@ -141,7 +143,7 @@ async def test_device_going_silent_mid_grasp_times_out(emulator: Gripper2F85Emul
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match="no response"):
             await gripper.wait_for_motion(timeout_s=20.0)
-        assert time.monotonic() - t0 < 3.0  # one request timeout (1 s), not the motion's 20 s
+        assert time.monotonic() - t0 < 5.0  # one request and its retry (2 x 1 s), not 20 s
         with pytest.raises(DeviceTimeout, match="write 3 at 1000"):
             await gripper.open()  # the write itself is not answered either
         emulator.silent = False  # the device is back: the same connection works again
@@ -156,7 +158,7 @@ async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85E
         t0 = time.monotonic()
         with pytest.raises((DeviceDisconnected, DeviceTimeout)) as info:
             await gripper.wait_for_motion(timeout_s=20.0)
-        assert time.monotonic() - t0 < 3.0
+        assert time.monotonic() - t0 < 5.0
         assert emulator.port in str(info.value)
         with pytest.raises((DeviceDisconnected, DeviceTimeout)):
             await gripper.set_width(0.05)
@@ -164,7 +166,7 @@ async def test_port_vanishing_mid_command_is_a_disconnect(emulator: Gripper2F85E
 
 async def test_activation_that_never_completes_times_out() -> None:
     with Gripper2F85Emulator(activation_s=30.0) as emu:
-        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=1.0, activation_timeout_s=0.3)
+        cfg = RobotiqGripperConfig(port=emu.port, timeout_s=1.0, retries=1, activation_timeout_s=0.3)
         with pytest.raises(DeviceTimeout, match="activation did not complete"):
             await RobotiqGripper(cfg).connect()
 
