@@ -171,7 +171,15 @@ class FrankaArm:
         await self.disconnect()
 
     async def connect(self) -> None:
+        self.fault = None
         self._worker.start()
+        try:
+            await self._connect()
+        except BaseException:
+            await self._worker.close()
+            raise
+
+    async def _connect(self) -> None:
         await self._call(lambda: self.backend.connect(self.config), "connect")
         f_t_tool = await self._call(self.backend.flange_to_tool, "read F_T_EE")
         # The camera in franky's tool frame (Desk's end-effector configuration sets F_T_EE).

@@ -164,8 +164,13 @@ class URArm:
         await self.disconnect()
 
     async def connect(self) -> None:
+        self.fault = None
         self._worker.start()
-        await self._call(lambda: self.backend.connect(self.config), "connect")
+        try:
+            await self._call(lambda: self.backend.connect(self.config), "connect")
+        except BaseException:
+            await self._worker.close()
+            raise
 
     async def disconnect(self) -> None:
         if not self._worker.running:
