@@ -14,6 +14,7 @@ from robotap.actors.supervisor import RestartPolicy
 from robotap.algorithms.arm_watchdog import WatchdogConfig
 from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.bus.config import BusConfig
+from robotap.drivers.hardware_config import HardwareConfig
 from robotap.episodes import EpisodesSection
 from robotap.planning.build import PlanningSection
 from robotap.rerun_view import RerunConfig
@@ -44,10 +45,10 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
             raise ValueError(f"log_level {self.log_level!r}: one of DEBUG, INFO, WARNING, ERROR")
 
 
-class DevicesSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    """The `[devices]` table: where the drivers come from. `sim` uses the `[sim]` table."""
-
-    backend: Literal["sim"] = "sim"
+class DevicesSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True,
+                     tag_field="backend", tag="sim"):
+    """The `[devices]` table with `backend = "sim"`: the MuJoCo world of the `[sim]` table.
+    `backend = "hardware"` is `robotap.drivers.hardware_config.HardwareConfig` instead."""
 
 
 class ArmSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -68,7 +69,7 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     runtime: RunSection = RunSection()
     bus: BusConfig = BusConfig()
     supervisor: RestartPolicy = RestartPolicy()
-    devices: DevicesSection = DevicesSection()
+    devices: DevicesSection | HardwareConfig = DevicesSection()
     sim: SimConfig = SimConfig()
     camera: CameraActorConfig = CameraActorConfig()
     gripper: GripperActorConfig = GripperActorConfig()

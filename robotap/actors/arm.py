@@ -26,6 +26,7 @@ from robotap.algorithms.arm_watchdog import (
     arm_command,
 )
 from robotap.algorithms.limits import ControlLimits
+from robotap.drivers.errors import ArmFault, protective_stop
 from robotap.drivers.protocols import Arm
 
 
@@ -99,7 +100,17 @@ class ArmActor(Actor):
             self.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(
                 stamp_ns=now, source=self.name, engaged=True, reason=decision.reason))
         if decision.moving:
-            await self.arm.command_velocity(decision.velocity)
+            try:
+                await self.arm.command_velocity(decision.velocity)
+            except ArmFault as fault:
+                # A reflex or a lost link: the robot has stopped itself; make it a protective
+                # stop for everyone, with the binding's reason, until explicitly released.
+                self.stop_reason = str(fault)
+                self.log.error("arm fault: %s", fault)
+                self.publish(topics.PROTECTIVE_STOP, protective_stop(fault, self.name, now))
+                decision = WatchdogDecision(np.zeros(self.dof), False, f"arm fault: {fault}")
+                await self.arm.stop()
+                self.stops_sent += 1
         else:
             await self.arm.stop()
             self.stops_sent += 1

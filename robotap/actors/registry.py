@@ -20,7 +20,7 @@ from robotap.actors.recorder import RecorderActor
 from robotap.actors.sequencer import SequencerActor
 from robotap.actors.servo import ServoActor
 from robotap.actors.tracker import TrackerActor
-from robotap.config import RuntimeConfig
+from robotap.config import DevicesSection, RuntimeConfig
 from robotap.motion_plan import MotionPlan, ServoStage, load_plan
 
 
@@ -93,9 +93,10 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
 
     names = set(actor_names)
     res = Resources(run_dir=run_dir)
-    if names & HARDWARE or (cfg.tracker.backend == "oracle" and "tracker" in names):
-        if cfg.devices.backend != "sim":
-            raise ValueError(f"devices.backend {cfg.devices.backend!r} is not available")
+    sim = isinstance(cfg.devices, DevicesSection)
+    if not sim and cfg.tracker.backend == "oracle":
+        raise ValueError("tracker.backend = 'oracle' needs devices.backend = 'sim'")
+    if sim and (names & HARDWARE or (cfg.tracker.backend == "oracle" and "tracker" in names)):
         if world is None:
             from robotap.drivers.sim.devices import SimWorld
 
@@ -107,7 +108,7 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
         if plan is None:
             from robotap.episodes import plan_path
 
-            path = cfg.plan.path or (str(plan_path(cfg)) if cfg.devices.backend == "sim" else "")
+            path = cfg.plan.path or (str(plan_path(cfg)) if sim else "")
             if not path:
                 raise ValueError(f"actors {sorted(names & NEEDS_PLAN)} need plan.path")
             plan = load_plan(path)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import sys
 import time
@@ -28,13 +29,15 @@ from pathlib import Path
 
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
-from robotap.actors.registry import ACTORS, Resources, build_actor, open_resources
+from robotap.actors.registry import ACTORS, HARDWARE, Resources, build_actor, open_resources
 from robotap.actors.supervisor import Supervisor
 from robotap.bus import FakeBus, ZenohBus
 from robotap.bus.base import Bus
 from robotap.clock import Clock, MonotonicClock
 from robotap.config import RuntimeConfig
 from robotap.config_loader import ConfigError, load_config
+from robotap.drivers.errors import DriverError
+from robotap.drivers.hardware_config import HardwareConfig, open_hardware
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
 
@@ -147,10 +150,22 @@ class StartupError(RuntimeError):
 
 async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources | None = None,
               clock: Clock | None = None, stop_on_protective_stop: bool = False) -> RunReport:
-    try:
-        devices = resources or open_resources(cfg, actor_names, Path(cfg.runtime.runs_dir) / "latest")
-    except (ValueError, RuntimeError, OSError) as exc:
-        raise StartupError(str(exc)) from exc
+    async with contextlib.AsyncExitStack() as stack:
+        try:
+            devices = resources or open_resources(cfg, actor_names,
+                                                  Path(cfg.runtime.runs_dir) / "latest")
+            if (isinstance(cfg.devices, HardwareConfig) and resources is None
+                    and set(actor_names) & HARDWARE):
+                hw = await stack.enter_async_context(open_hardware(cfg.devices))
+                devices.camera, devices.arm = hw.camera, hw.arm
+                devices.gripper, devices.force_torque = hw.gripper, hw.ft
+        except (ValueError, RuntimeError, OSError, DriverError) as exc:
+            raise StartupError(str(exc)) from exc
+        return await _run(cfg, actor_names, devices, clock, stop_on_protective_stop)
+
+
+async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
+               clock: Clock | None, stop_on_protective_stop: bool) -> RunReport:
     # In simulation time is the physics time: the world's clock paces every actor.
     sim_clock = devices.world.clock if devices.world is not None else None
     clock = clock or sim_clock or MonotonicClock()
@@ -221,8 +236,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"robotap-runtime: actors {', '.join(actors)}; bus {cfg.bus.backend} "
           f"mode={cfg.bus.mode} listen={cfg.bus.listen} connect={cfg.bus.connect} "
           f"namespace={cfg.bus.namespace}", flush=True)
-    from robotap.actors.registry import HARDWARE
-
     # Episodes are run by the process that owns the simulated world; a process with only
     # "brain" actors (sequencer, servo, ...) joins each run over the bus.
     if cfg.episodes.count > 0 and set(actors) & HARDWARE:

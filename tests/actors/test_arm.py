@@ -155,3 +155,23 @@ async def test_cancel_leaves_the_arm_stopped(rig):
     await clock.advance(1 * MS)
     await actor.on_stop()
     assert arm.last()[0] == "stop"
+
+
+async def test_an_arm_fault_becomes_a_latched_protective_stop_with_the_reason(rig):
+    from robotap.drivers.errors import ArmFault
+
+    bus, clock, arm, actor = rig
+
+    async def reflex(twist):
+        raise ArmFault("franka", "cartesian_reflex: collision detected", "reflex", True)
+
+    arm.command_velocity = reflex
+    servo(bus, clock, [0.05, 0, 0, 0])
+    await clock.advance(1 * MS)
+    assert arm.last()[0] == "stop"
+    [stop] = bus.sent(topics.PROTECTIVE_STOP)
+    assert stop.engaged and "collision detected" in stop.reason and stop.source == "arm"
+    servo(bus, clock, [0.05, 0, 0, 0])
+    await clock.advance(1 * MS)
+    assert arm.last()[0] == "stop"
+    assert "protective stop" in bus.sent(topics.ARM_COMMAND)[-1].reason
