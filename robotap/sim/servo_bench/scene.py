@@ -88,7 +88,7 @@ class ServoScene:
         vis = spec.visual
         vis.global_.offwidth = 640
         vis.global_.offheight = 480
-        vis.quality.shadowsize = 0  # shadows and MSAA cost 15x per frame on a software renderer
+        vis.quality.shadowsize = 0  # shadows and MSAA cost ~20x per frame on a software renderer
         vis.quality.offsamples = 0
         vis.headlight.ambient = [0.4, 0.4, 0.4]
         vis.headlight.diffuse = [0.45, 0.45, 0.45]
