@@ -23,9 +23,22 @@ import numpy as np
 
 from robotap.algorithms.active_points import PlanThresholds
 from robotap.algorithms.clustering.fit import ClusterParams
+from robotap.algorithms.segmentation import (
+    DemoSignals,
+    EventKind,
+    Segment,
+    SegmentationParams,
+    SegmentCountMismatch,
+    align_segment,
+    constant_motion,
+    motion_metric,
+    resample,
+    segment_demos,
+)
 from robotap.demo_format import Demo, read_demo
 from robotap.motion_plan import (
     ConstantMotionStage,
+    ForceStage,
     GripperStage,
     MotionPlan,
     ServoStage,
@@ -58,6 +71,9 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     dense: DenseTrackingParams = DenseTrackingParams()
     gripper_open: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.75
+    # The paper's "Max force" (f_threshold of the force normalisation), N: a contact phase is
+    # where the smoothed |f_z| exceeds half of max(max_force, its 5 s local maximum).
+    max_force: Annotated[float, msgspec.Meta(gt=0.0)] = 10.0
     resample_frames: Annotated[int, msgspec.Meta(ge=2, le=500)] = 40
     selection: Literal["paper", "ground_truth"] = "paper"
     max_points: Annotated[int, msgspec.Meta(ge=8, le=256)] = 128
@@ -81,66 +97,6 @@ class PlanBuildError(ValueError):
     """The demos cannot make a plan (disagreeing segments, too few active points, ...)."""
 
 
-@dataclass
-class Segment:
-    """Frames [start, end) of one demo that belong to one stage of the plan."""
-
-    start: int
-    end: int
-
-
-@dataclass
-class Segmentation:
-    """kinds: the stage kind after each boundary ("servo" segments alternate with gripper
-    events); segments[d][s]: demo d's frames of servo segment s; events[s]: the gripper action
-    ("close"/"open") that ends servo segment s (None for the last one)."""
-
-    segments: list[list[Segment]]
-    events: list[str | None]
-
-
-def gripper_segmentation(demos: list[Demo], names: list[str], gripper_open: float) -> Segmentation:
-    """Servo segments between the frames where the gripper opening crosses `gripper_open`.
-    All demos must show the same sequence of gripper events; a demo that does not is named."""
-    per_demo = []
-    for demo in demos:
-        closed = demo.array("gripper_opening") < gripper_open
-        change = np.flatnonzero(np.diff(closed.astype(np.int8))) + 1
-        events = ["close" if closed[i] else "open" for i in change]
-        per_demo.append((change, events))
-    reference = per_demo[0][1]
-    bad = [n for n, (_, ev) in zip(names, per_demo, strict=True) if ev != reference]
-    if bad:
-        detail = "; ".join(f"{n}: {ev}" for n, (_, ev) in zip(names, per_demo, strict=True))
-        raise PlanBuildError(f"demos disagree on their gripper events ({detail}); "
-                             f"demos {bad} differ from {names[0]}")
-    segments = []
-    for demo, (change, _) in zip(demos, per_demo, strict=True):
-        bounds = [0, *change.tolist(), len(demo)]
-        segments.append([Segment(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1)])
-    return Segmentation(segments, [*reference, None])
-
-
-def motion_metric(demo: Demo) -> np.ndarray:
-    """[T] the paper's per-step motion metric ||v_ee||^2 / 0.04 + ||v_fingers||^2 / 0.5."""
-    v = demo.array("ee_velocity")[:, :3]
-    width = demo.array("gripper_width").astype(np.float64)
-    hz = demo.metadata.control_hz
-    v_fingers = np.gradient(width) * hz
-    return (v ** 2).sum(axis=1) / 0.04 + v_fingers ** 2 / 0.5
-
-
-def resample_indices(metric: np.ndarray, start: int, end: int, count: int) -> np.ndarray:
-    """[count] fractional frame indices in [start, end - 1], evenly spaced along the distance
-    travelled (cumulative sqrt of the motion metric), so static phases are not oversampled."""
-    if end - start < 2:
-        return np.full(count, float(start))
-    speed = np.sqrt(np.maximum(metric[start:end - 1], 0.0)) + 1e-3
-    s = np.concatenate([[0.0], np.cumsum(speed)])
-    targets = np.linspace(0.0, s[-1], count)
-    return start + np.interp(targets, s, np.arange(end - start, dtype=np.float64))
-
-
 def interpolate_tracks(tracks: np.ndarray, visible: np.ndarray, at: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray]:
     """tracks [N, T, 2], visible [N, T] at fractional frames `at` [L] -> [L, N, 2], [L, N]."""
@@ -159,37 +115,69 @@ Selector = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
 @dataclass
 class PlanSegments:
-    """The temporal decomposition, independent of the tracked points: the gripper events, the
-    frames of each servo segment per demo (after any lift primitive), its resampling, and
-    the lift primitives that follow each gripper event."""
+    """The temporal decomposition, independent of the tracked points: for each servo (or
+    force) segment, the event that starts it, its frames per demo (after any constant-motion
+    primitive), their resampling along the distance travelled, and the primitive itself."""
 
-    segmentation: Segmentation
-    frames: list[list[Segment]]       # [segment][demo]
-    resampled: list[list[np.ndarray]]  # [segment][demo] -> [L] fractional frame indices
-    lifts: list[ConstantMotionStage | None]  # [segment]: the primitive starting it
+    segments: list[list[Segment]]          # [segment][demo]
+    starts: list[EventKind | None]         # [segment]: the event that starts it
+    resampled: list[list[np.ndarray]]      # [segment][demo] -> [L] fractional frame indices
+    lifts: list[ConstantMotionStage | None]  # [segment]: the primitive that opens it
+    force_n: list[float | None]            # [segment]: the demos' median force in contact
+
+
+def demo_signals(demo: Demo) -> DemoSignals:
+    hz = demo.metadata.control_hz
+    width = demo.array("gripper_width").astype(np.float64)
+    return DemoSignals(rate_hz=hz, gripper_opening=demo.array("gripper_opening").astype(np.float64),
+                       ee_velocity=demo.array("ee_velocity")[:, :3],
+                       finger_velocity=np.gradient(width) * hz,
+                       force_z=demo.array("wrench")[:, 2].astype(np.float64))
 
 
 def plan_segments(demos: list[Demo], names: list[str], params: PlanningSection) -> PlanSegments:
-    seg = gripper_segmentation(demos, names, params.gripper_open)
-    n = len(seg.events)
-    frames: list[list[Segment]] = []
-    resampled: list[list[np.ndarray]] = []
-    lifts: list[ConstantMotionStage | None] = [None] * n
-    for s in range(n):
-        skip = 0
-        if s > 0:
-            lift = _lift_primitive(demos, seg, s, f"lift {s}")
-            if lift is not None:
-                lifts[s], skip = lift
-        parts = []
-        for d in range(len(demos)):
-            part = seg.segments[d][s]
-            parts.append(Segment(min(part.start + skip, part.end - 1), part.end))
-        frames.append(parts)
-        resampled.append([resample_indices(motion_metric(demo), part.start, part.end,
-                                           params.resample_frames)
-                          for demo, part in zip(demos, parts, strict=True)])
-    return PlanSegments(seg, frames, resampled, lifts)
+    """Segment every demo at its gripper and force events (`algorithms.segmentation`), align
+    each segment along the distance travelled, and find the constant-motion primitive after
+    each grasp and release."""
+    signals = {n: demo_signals(d) for n, d in zip(names, demos, strict=True)}
+    seg_params = SegmentationParams(block_length=params.resample_frames)
+    try:
+        by_demo = segment_demos(signals, params.gripper_open, params.max_force, seg_params)
+    except SegmentCountMismatch as exc:
+        raise PlanBuildError(str(exc)) from exc
+    metrics = {n: motion_metric(sig.ee_velocity, sig.finger_velocity, seg_params)
+               for n, sig in signals.items()}
+    v_max = max(float(np.linalg.norm(sig.ee_velocity, axis=1).max()) for sig in signals.values())
+    out = PlanSegments([], [], [], [], [])
+    for s in range(len(by_demo[names[0]])):
+        parts = [by_demo[n][s] for n in names]
+        after = parts[0].after
+        lift = None
+        if after in ("grasp", "release"):
+            positions = np.stack([align_segment(metrics[n], p.start, p.end, params.resample_frames)
+                                  for n, p in zip(names, parts, strict=True)])
+            velocity = np.stack([resample(signals[n].ee_velocity, pos)
+                                 for n, pos in zip(names, positions, strict=True)])
+            motion = constant_motion(velocity, positions, [signals[n].rate_hz for n in names],
+                                     v_max, seg_params)
+            if motion is not None and motion.end < params.resample_frames - 1:
+                # The camera's own twist (x right, y down, z along the optical axis).
+                lift = ConstantMotionStage(name=f"move after {after} {s}",
+                                           velocity=(*motion.velocity, 0.0),
+                                           duration_s=motion.duration)
+                parts = [Segment(int(np.ceil(pos[motion.end])), p.end, p.after, p.in_contact)
+                         for p, pos in zip(parts, positions, strict=True)]
+        force = None
+        if parts[0].in_contact:
+            force = float(np.median(np.concatenate(
+                [signals[n].force_z[p.start:p.end] for n, p in zip(names, parts, strict=True)])))
+        out.segments.append(parts)
+        out.starts.append(after)
+        out.lifts.append(lift)
+        out.force_n.append(force)
+        out.resampled.append([align_segment(metrics[n], p.start, p.end, params.resample_frames)
+                              for n, p in zip(names, parts, strict=True)])
+    return out
 
 
 def segment_blocks(segments: PlanSegments, dense: DenseTracks, s: int
@@ -212,12 +200,12 @@ def densify_queries(demos: list[Demo], segments: PlanSegments, dense: DenseTrack
     """
     rng = np.random.default_rng(params.seed + 7)
     wanted: list[tuple[int, int, np.ndarray]] = []  # (demo, frame, box x0 y0 x1 y1)
-    for s in range(len(segments.frames)):
+    for s in range(len(segments.segments)):
         tracks, visible = segment_blocks(segments, dense, s)
         chosen = np.asarray(select(tracks, visible, s), dtype=np.int64)
         if chosen.size < 3:
             continue
-        for d, part in enumerate(segments.frames[s]):
+        for d, part in enumerate(segments.segments[s]):
             for t in range(part.start, part.end, 2):
                 vis = dense.visible[d][chosen, t] > 0.5
                 if 3 <= vis.sum() < params.densify_below:
@@ -242,36 +230,44 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
                params: PlanningSection, select: Selector, task_name: str,
                task_config: dict | None = None,
                segments: PlanSegments | None = None) -> MotionPlan:
+    """Stages in order: for each segment, the gripper action of the event that starts it,
+    its constant-motion primitive, then a servo stage (a force stage inside a contact)."""
     segments = segments or plan_segments(demos, names, params)
-    seg = segments.segmentation
     h, w = demos[0].frames.shape[1:3]
     stages: list[Stage] = []
-    n_segments = len(seg.events)
+    n_segments = len(segments.segments)
     for s in range(n_segments):
+        after = segments.starts[s]
+        if after in ("grasp", "release"):
+            # Close fully (the fingers stop on the object); open as wide as the demos did.
+            action = "close" if after == "grasp" else "open"
+            target = 0.0 if action == "close" else max(
+                float(demo.array("gripper_width").max()) for demo in demos)
+            stages.append(GripperStage(name=f"{action} gripper {s}", action=action,
+                                       target_width_m=target))
         if segments.lifts[s] is not None:
             stages.append(segments.lifts[s])
         tracks, visible = segment_blocks(segments, dense, s)
         chosen = np.asarray(select(tracks, visible, s), dtype=np.int64)
-        event = seg.events[s]
-        stage_name = _stage_name(s, event, n_segments)
+        stage_name = _stage_name(s, segments, n_segments)
         if chosen.size < params.min_points:
             if s == n_segments - 1:
                 # The retreat after the last release often has nothing to servo on: the plan
-                # ends with the release (and its lift primitive).
+                # ends with the release (and its primitive).
                 break
             raise PlanBuildError(f"servo stage {s} ({stage_name}): only {chosen.size} active "
                                  f"points (need {params.min_points})")
         if chosen.size > params.max_points:
             chosen = _spread_sample(chosen, dense.queries, params.max_points, params.seed + s)
-        stages.append(ServoStage(name=stage_name, segment=make_servo_segment(
+        segment = make_servo_segment(
             subset_features(dense.features, chosen), tracks[:, :, chosen], visible[:, :, chosen],
-            (h, w), point_ids=chosen.astype(np.int32), demo_names=names)))
-        if event is not None:
-            # Close fully (the fingers stop on the object); open as wide as the demos did.
-            target = 0.0 if event == "close" else max(
-                float(demo.array("gripper_width").max()) for demo in demos)
-            stages.append(GripperStage(name=f"{event} gripper", action=event,
-                                       target_width_m=target))
+            (h, w), point_ids=chosen.astype(np.int32), demo_names=names)
+        force = segments.force_n[s]
+        if force is not None:
+            stages.append(ForceStage(name=stage_name, segment=segment,
+                                     target_force_n=max(force, 0.0)))
+        else:
+            stages.append(ServoStage(name=stage_name, segment=segment))
     return MotionPlan(task_name=task_name, task_config=task_config or {},
                       tracker_backend=tracker.name, tracker_fingerprint=tracker.fingerprint(),
                       stages=stages, demo_names=names,
@@ -288,50 +284,18 @@ def _spread_sample(chosen: np.ndarray, queries: np.ndarray, k: int, seed: int) -
     return np.sort(order[np.unique(take)])
 
 
-def _stage_name(s: int, event: str | None, n: int) -> str:
-    if event == "close":
+def _stage_name(s: int, segments: PlanSegments, n: int) -> str:
+    """reach / carry / press / finish, by what ends and what starts the segment."""
+    if segments.force_n[s] is not None:
+        return f"press {s}"
+    ends_with = segments.starts[s + 1] if s + 1 < n else None
+    if ends_with == "grasp":
         return f"reach {s}"
-    if event == "open":
+    if ends_with == "release":
         return f"place {s}"
+    if ends_with == "contact_start":
+        return f"approach {s}"
     return f"finish {s}"
-
-
-def _lift_primitive(demos: list[Demo], seg: Segmentation, s: int, name: str
-                    ) -> tuple[ConstantMotionStage, int] | None:
-    """The constant-motion primitive right after a grasp or release (paper: the gripper hides
-    the scene then): the first run of frames of segment s in which every demo moves the same
-    way (v_min > 0.5 v_std and v_min > 0.03 v_max on the vertical axis), as a mean velocity,
-    and the number of frames of segment s it covers (servoing resumes after them)."""
-    hz = demos[0].metadata.control_hz
-    vz_rows = []
-    for d, demo in enumerate(demos):
-        part = seg.segments[d][s]
-        v = demo.array("ee_velocity")[part.start:part.end, 2]
-        vz_rows.append(v)
-    length = min(len(v) for v in vz_rows)
-    if length < 2:
-        return None
-    vz = np.stack([v[:length] for v in vz_rows])  # [D, L] camera-frame z (optical axis)
-    # Lifting away from the table is -z in the camera frame (z looks down at the scene).
-    away = -vz
-    v_min, v_std = away.min(axis=0), away.std(axis=0)
-    v_max = np.abs(away).max()
-    reliable = (v_min > 0.5 * v_std) & (v_min > 0.03 * v_max)
-    # Skip the first steps while the gripper is still settling, then take the reliable run.
-    start = int(np.argmax(reliable)) if reliable.any() else 0
-    if not reliable.any():
-        return None
-    end = start
-    while end < length and reliable[end]:
-        end += 1
-    if end - start < 2:
-        return None
-    mean_vz = float(vz[:, start:end].mean())
-    # The camera's own twist (x right, y down, z along the optical axis), as the stage
-    # machine sends it.
-    stage = ConstantMotionStage(name=name, velocity=(0.0, 0.0, mean_vz, 0.0),
-                                duration_s=(end - start) / hz)
-    return stage, end
 
 
 def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
