@@ -156,3 +156,36 @@ def test_goal_tracks_put_each_query_where_it_was_queried(scene):
     assert seen.mean() > 0.9
     assert np.allclose(at_query[seen], queries[seen][:, [2, 1]], atol=0.75)
     assert data.goal_visibility[0].mean() > 0.6 and data.goal_visibility[-1].mean() > 0.6
+
+
+def _ablation_main():
+    import runpy
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "ablation.py"
+    return runpy.run_path(str(path), run_name="ablation_test")["main"]
+
+
+def test_ablation_command_prints_the_table_and_a_json_last_line(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "res.json"
+    rc = _ablation_main()(["--trajectories", "1", "--jobs", "1", "--out", str(out),
+                           "--variants", "full,single_direction"])
+    assert rc == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    last = json.loads(lines[-1])
+    assert last["bench"] == "ablation" and last["n"] == 1 and last["tracker"] == "oracle"
+    assert 0.0 <= last["full"] <= 1.0 and 0.0 <= last["single_direction"] <= 1.0
+    assert any(line.startswith("Full RoboTAP") and "83.8 +- 1.7" in line for line in lines)
+    saved = json.loads(out.read_text())
+    assert [r["variant"] for r in saved["trajectories"][0]["runs"]] == ["full",
+                                                                         "single_direction"]
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_ablation_with_tapir_and_no_checkpoint_says_so(capsys, monkeypatch):
+    monkeypatch.delenv("ROBOTAP_TAPIR_CHECKPOINT", raising=False)
+    rc = _ablation_main()(["--trajectories", "1", "--tracker", "tapir", "--checkpoint", ""])
+    assert rc == 2
+    assert "checkpoint" in capsys.readouterr().err
