@@ -1,0 +1,98 @@
+"""The plan builder on synthetic demos: stage order, force stages, disagreeing demos named,
+the 128-point cap spread over query frames, features matching point ids."""
+
+import numpy as np
+import pytest
+
+from robotap.arrays import pack, unpack
+from robotap.demo_format import Demo, make_metadata
+from robotap.motion_plan import ConstantMotionStage, ForceStage, GripperStage, ServoStage
+from robotap.planning.build import PlanBuildError, PlanningSection, build_plan, plan_segments
+from robotap.planning.dense_tracking import DenseTracks
+from robotap.tracking.protocol import QueryFeatures
+
+HZ = 10.0
+
+
+def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | None = None,
+         seed: int = 0) -> Demo:
+    """Gripper open 1.0 / closed 0.5; moves down (camera +z) before a grasp, up after it."""
+    rng = np.random.default_rng(seed)
+    opening = np.ones(t)
+    closed = False
+    for frame, kind in events:
+        closed = kind == "close"
+        opening[frame:] = 0.5 if closed else 1.0
+    vel = np.zeros((t, 6))
+    vel[:, 0] = 0.05 + 0.01 * rng.standard_normal(t)  # always some motion to align on
+    for frame, _ in events:  # lift straight up right after every gripper event
+        vel[frame + 3:frame + 13, 2] = -0.1
+    wrench = np.zeros((t, 6))
+    if press:
+        wrench[press[0]:press[1], 2] = 1.5
+    meta = make_metadata("synthetic", HZ, np.arange(t) * 100_000_000, np.zeros((t, 7)), vel,
+                         opening, opening * 0.085, wrench)
+    return Demo(meta, np.zeros((t, 8, 8, 3), np.uint8))
+
+
+def dense(n: int, t: int, d: int) -> DenseTracks:
+    queries = np.stack([np.zeros(n), np.arange(n) % t, np.zeros(n), np.zeros(n)], axis=1)
+    feats = QueryFeatures("fake", "fp", n, {"id": pack(np.arange(n, dtype=np.int32))})
+    tracks = [np.tile(np.arange(n, dtype=np.float32)[:, None, None], (1, t, 2)) for _ in range(d)]
+    return DenseTracks(queries, feats, tracks, [np.ones((n, t), np.float32) for _ in range(d)])
+
+
+class FakeTracker:
+    name = "fake"
+
+    def fingerprint(self):
+        return "fp"
+
+
+def test_pick_and_place_gives_servo_grip_move_servo_grip_stages():
+    demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(3)]
+    names = ["a", "b", "c"]
+    params = PlanningSection(resample_frames=20, min_points=4)
+    plan = build_plan(demos, names, dense(300, 120, 3), FakeTracker(), params,
+                      lambda tr, vis, s: np.arange(50 * s, 50 * s + 200), "synthetic")
+    kinds = [type(st) for st in plan.stages]
+    assert kinds[:4] == [ServoStage, GripperStage, ConstantMotionStage, ServoStage]
+    assert plan.stages[1].action == "close" and plan.stages[4].action == "open"
+    lift = plan.stages[2]
+    assert lift.velocity[2] == pytest.approx(-0.1, abs=0.02) and 0.5 < lift.duration_s < 1.5
+    seg = plan.stages[0].segment
+    ids, tracks, vis = seg.arrays()
+    assert tracks.shape == (3, 20, 128, 2) and len(ids) == 128  # capped at 128
+    # The features of the kept points are exactly those points' features.
+    np.testing.assert_array_equal(unpack(seg.features.arrays["id"]), ids)
+    # Spread evenly over the query frames (0..119 here), not a random clump.
+    frames = ids % 120
+    assert frames.min() <= 2 and frames.max() >= 117
+    quarters = np.histogram(frames, bins=4, range=(0, 120))[0]
+    assert quarters.min() >= 0.75 * quarters.mean(), quarters
+    assert plan.tracker_backend == "fake" and plan.tracker_fingerprint == "fp"
+
+
+def test_a_contact_segment_becomes_a_force_stage_with_the_demos_force():
+    demos = [demo([(30, "close")], t=150, press=(60, 110), seed=i) for i in range(2)]
+    params = PlanningSection(resample_frames=20, min_points=4, max_force=2.0)
+    segs = plan_segments(demos, ["a", "b"], params)
+    assert segs.starts == [None, "grasp", "contact_start", "contact_end"]
+    plan = build_plan(demos, ["a", "b"], dense(64, 150, 2), FakeTracker(), params,
+                      lambda tr, vis, s: np.arange(32), "synthetic", segments=segs)
+    [force] = [st for st in plan.stages if isinstance(st, ForceStage)]
+    assert force.target_force_n == pytest.approx(1.5, abs=0.1) and force.name.startswith("press")
+
+
+def test_demos_that_disagree_on_their_events_are_named():
+    demos = [demo([(40, "close"), (80, "open")]), demo([(40, "close")]), demo([(40, "close"), (80, "open")])]
+    with pytest.raises(PlanBuildError, match="b"):
+        plan_segments(demos, ["a", "b", "c"], PlanningSection(resample_frames=20))
+
+
+def test_too_few_active_points_is_an_error_naming_the_stage():
+    demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(2)]
+    with pytest.raises(PlanBuildError, match=r"servo stage 0 \(reach 0\): only 3 active points"):
+        build_plan(demos, ["a", "b"], dense(64, 120, 2), FakeTracker(),
+                   PlanningSection(resample_frames=20, min_points=8),
+                   lambda tr, vis, s: np.arange(3), "synthetic")
