@@ -54,7 +54,7 @@ def test_pick_and_place_gives_servo_grip_move_servo_grip_stages():
     names = ["a", "b", "c"]
     params = PlanningSection(resample_frames=20, min_points=4)
     plan = build_plan(demos, names, dense(300, 120, 3), FakeTracker(), params,
-                      lambda tr, vis, s: np.arange(50 * s, 50 * s + 200), "synthetic")
+                      lambda tr, vis, s: np.arange(240), "synthetic")  # 2 per query frame
     kinds = [type(st) for st in plan.stages]
     assert kinds[:4] == [ServoStage, GripperStage, ConstantMotionStage, ServoStage]
     assert plan.stages[1].action == "close" and plan.stages[4].action == "open"
