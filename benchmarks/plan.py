@@ -2,7 +2,8 @@
 
 `robotap-bench plan [--settings K,N,T ...] [--seeds S ...] [--steps-per-phase 200]`
 Clustering runs on synthetic rigid scenes (body 0 = static world under a moving camera,
-K-1 moving objects, 0.5 px noise, occlusions) with max_clusters = K + 1, final = K.
+K-1 moving objects, 0.5 px noise, occlusions), split up to K + extra clusters, then deleted
+down to K (over-segmenting then deleting is markedly more reliable than splitting to K).
 Segmentation: 6 demos x 300 frames (gripper + force events, alignment of every segment).
 Selection: one servo segment of 6 demos x 1000 points x 100 aligned samples, lego_stack
 preset and auto. Tracking is not timed until the tracker backends exist (track_s null).
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--steps-per-phase", type=int, default=200)
     parser.add_argument("--loss-frames", type=int, default=64)
+    parser.add_argument("--extra-clusters", type=int, default=2)
     args = parser.parse_args(argv)
 
     segment_s, num_segments = bench_segmentation()
@@ -90,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             scene = make_rigid_scene(k, n, t, seed)
             start = time.perf_counter()
-            result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, k + 1, params,
+            result = cluster_tracks(scene.tracks, scene.visible, scene.image_size,
+                                    k + args.extra_clusters, params,
                                     seed=seed, final_clusters=k)
             elapsed = time.perf_counter() - start
             kept = result.labels >= 0
