@@ -99,6 +99,9 @@ class StageTimeouts(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     servo_s: _Seconds = 120.0
     force_s: _Seconds = 120.0
+    # A servo/force stage that cannot pick a demo this long (its points are not in view:
+    # the gripper hides them, or they are out of the image) fails now, not at its timeout.
+    select_s: _Seconds = 10.0
     gripper_s: _Seconds = 10.0
     constant_motion_margin_s: _Seconds = 2.0
 
@@ -450,10 +453,14 @@ class StageMachine:
             choice = choose_nearest_demo(points, vis, seg.tracks[:, 0], seg.visibility[:, 0],
                                          p.targets)
             if choice.index < 0:
-                return self._finish(
-                    state, now, None, "camera",
-                    f"no demo shares {p.targets.min_common_points} visible points with the "
-                    "current detections", self._status(state, now))
+                reason = (f"no demo shares {p.targets.min_common_points} visible points with "
+                          "the current detections")
+                waited = now - state.stage_started_s  # type: ignore[operator]
+                if waited > p.timeouts.select_s:
+                    reason = (f"stage {i} ({stage.name!r}): {reason} for {waited:.1f} s "
+                              "(its points are hidden or out of view)")
+                    state = msgspec.structs.replace(state, outcome="failed", reason=reason)
+                return self._finish(state, now, None, "camera", reason, self._status(state, now))
             phase = "follow" if seg.num_frames > 1 else "final"
             state = msgspec.structs.replace(state, phase=phase, demo_index=choice.index,
                                             frame_index=0, final_steps=0, frame_steps=0)

@@ -410,3 +410,20 @@ def test_outputs_are_finite_and_within_limits(which, offsets, vis, force, steps)
         v = np.asarray(out.velocity)
         assert np.isfinite(v).all()
         assert (np.abs(v) <= speed + 1e-12).all()
+
+
+def test_a_stage_whose_points_are_never_in_view_fails_after_select_s():
+    from robotap.algorithms.stage_machine import StageTimeouts
+
+    _, plan = _follow_plan()
+    machine = StageMachine(plan, StageMachineParams(timeouts=StageTimeouts(select_s=2.0)))
+    state = machine.initial_state()
+    hidden = np.zeros(10)
+    for k in range(25):
+        obs = Observation(time_s=0.1 * k, points=_grid(), visibility=hidden,
+                          tracks_time_s=0.1 * k, tracks_stage=0)
+        state, out = machine.step(state, obs)
+        if out.outcome != "running":
+            break
+    assert out.outcome == "failed" and "hidden or out of view" in out.reason
+    assert 2.0 < 0.1 * k <= 2.3  # failed at the first step after 2 s, long before servo_s
