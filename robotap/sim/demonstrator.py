@@ -40,14 +40,14 @@ class Style:
     via_jitter: float = 0.02  # m, random offset of via-points
     # m, TCP height when moving between objects: high enough that the wrist camera sees the
     # target after a grasp (as a person lifts to look), which is what servoing to it needs.
-    clearance: float = 0.26
+    clearance: float = 0.32
     aim_error: tuple[float, float] = (0.0, 0.0)  # m, where this "hand" misjudges the target
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> Style:
         return cls(speed=float(rng.uniform(0.08, 0.15)), yaw_speed=float(rng.uniform(0.5, 1.0)),
                    pause_max=float(rng.uniform(0.1, 0.6)), via_jitter=float(rng.uniform(0, 0.03)),
-                   clearance=float(rng.uniform(0.23, 0.29)),
+                   clearance=float(rng.uniform(0.30, 0.34)),
                    aim_error=tuple(np.clip(rng.normal(0, 0.0015, 2), -0.004, 0.004)))
 
 
