@@ -292,7 +292,7 @@ def run_episode(physics: Physics, task: Task, seed: int, *, render: bool = False
     physics.set_ee_velocity(np.zeros(4))
     if record:  # the state the last action led to, one control period after it
         steps.append(record_step(physics, np.zeros(4), render))
-    return EpisodeResult(task.name, seed, steps, task.success(physics), task.score(physics))
+    return EpisodeResult(task.name, seed, steps, bool(task.success(physics)), task.score(physics))
 
 
 def script_for(task: Task, demo: Demonstrator) -> Script:
@@ -354,7 +354,8 @@ def episode_to_demo(result: EpisodeResult, physics: Physics) -> Demo:
         wrench=np.array([s.wrench for s in steps]),
         commanded_velocity=np.array([s.command for s in steps]),
         sim_qpos=np.array([s.qpos for s in steps]),
-        source="sim", seed=result.seed, success=result.success, score=result.score,
+        source="sim", seed=result.seed, success=bool(result.success),
+        score={k: float(v) for k, v in result.score.items()},
         camera_intrinsics=CameraIntrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
     )
     return Demo(meta, frames)
