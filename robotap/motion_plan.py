@@ -95,6 +95,9 @@ class ServoSegment(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
     target_visibility: NDArray
     image_size: tuple[int, int]
     demo_names: list[str] = []
+    # Per demo, the frame index (in the demo file) of the segment's last resampled frame:
+    # where its goal comes from (for displays; may be empty).
+    end_frames: list[int] = []
 
     def arrays(self) -> SegmentArrays:
         return SegmentArrays(
@@ -202,6 +205,7 @@ def make_servo_segment(
     image_size: tuple[int, int],
     point_ids: np.ndarray | None = None,
     demo_names: list[str] | None = None,
+    end_frames: list[int] | None = None,
 ) -> ServoSegment:
     """Pack numpy arrays into a `ServoSegment` (casting to the file's dtypes; ids default to
     0..N-1)."""
@@ -216,6 +220,7 @@ def make_servo_segment(
         target_visibility=pack(vis),
         image_size=(int(image_size[0]), int(image_size[1])),
         demo_names=list(demo_names or []),
+        end_frames=[int(f) for f in (end_frames or [])],
     )
 
 

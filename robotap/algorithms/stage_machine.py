@@ -479,7 +479,10 @@ class StageMachine:
                 state, now, None, "camera", result.reason, self._status(state, now),
                 servo_target=ServoTargetOut(used=np.zeros(seg.num_points, bool), **target_out))
         mask = result.selection.mask
-        error = percentile_error_px(points, goal, mask, p.targets.error_percentile)
+        percentile = p.targets.error_percentile
+        if state.phase == "final" and p.targets.final_error_percentile is not None:
+            percentile = p.targets.final_error_percentile
+        error = percentile_error_px(points, goal, mask, percentile)
         action = result.velocity
         force_out = None
         force_ok = True

@@ -33,6 +33,10 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     final_threshold_px: initial threshold of the final phase (paper: 2).
     final_threshold_growth: its factor per step in the final phase (paper: 1.01).
     error_percentile: which percentile of per-point errors is compared (paper: 30).
+    final_error_percentile: the same for the final phase; None = `error_percentile`. The
+        paper names the 30th percentile for the follow phase only; a higher one in the final
+        phase also sees a scale (z) error, which barely moves the points near the centre of
+        the zoom that a low percentile looks at.
     visibility_threshold: visible means visibility >= this, for demo choice.
     min_common_points: a demo needs this many points visible in both its first frame and the
         current detections to be chosen.
@@ -46,6 +50,7 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     final_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 2.0
     final_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.01
     error_percentile: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 30.0
+    final_error_percentile: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] | None = None
     visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
     min_common_points: Annotated[int, msgspec.Meta(ge=1)] = 8
     follow_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.0

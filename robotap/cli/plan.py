@@ -1,6 +1,12 @@
 """`robotap-plan`: build motion plans from demos, and run their steps alone.
 
-Subcommands (more slot in beside them):
+Subcommands:
+  build    --demos DIR --config TASK.toml --out plans/NAME.plan [--set key=value ...]
+           the whole builder (dense tracking, segmentation, selection, stages) with the
+           config's [tracker] and [planning]; writes the plan atomically plus its summary.
+  show     PLAN [--demos DIR --png OUT_DIR]
+           the stage table; with --demos, one PNG per servo/force stage with its active
+           points (red) drawn on the goal frame of each demo (the paper's Fig. 3).
   cluster  --tracks TRACKS.npz --max-clusters K --out OUT.npz
            rigid-motion clustering of any point tracks (as the official colab does).
            Input keys: `tracks` [N, T, 2] float (x, y pixels), `visible` [N, T] bool,
@@ -93,6 +99,70 @@ def cmd_cluster(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_build(args: argparse.Namespace) -> int:
+    from robotap.config import RuntimeConfig
+    from robotap.config_loader import ConfigError, load_config
+    from robotap.demo_format import DemoFormatError, list_demos
+    from robotap.motion_plan import save_plan, summary_path
+    from robotap.planning.build import PlanBuildError, build_plan_from_files
+
+    try:
+        cfg = load_config(args.config, RuntimeConfig, args.overrides)
+    except ConfigError as exc:
+        raise InputError("\n".join(exc.problems)) from None
+    demos = list_demos(args.demos)
+    if not demos:
+        raise InputError(f"--demos {args.demos}: no demo files (*.npz)")
+    t0 = time.monotonic()
+    try:
+        plan = build_plan_from_files(demos, cfg)
+    except (PlanBuildError, DemoFormatError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    path = save_plan(args.out, plan)
+    print(f"wrote {path} ({len(plan.stages)} stages, {time.monotonic() - t0:.1f} s); "
+          f"summary in {summary_path(path)}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from robotap.demo_format import list_demos, read_demo
+    from robotap.motion_plan import PlanFileError, load_plan, summarize_plan
+
+    try:
+        plan = load_plan(args.plan)
+    except PlanFileError as exc:
+        raise InputError(str(exc)) from None
+    print(summarize_plan(plan))
+    if args.demos is None:
+        return 0
+    import cv2
+
+    demos = {p.stem: p for p in list_demos(args.demos)}
+    out = Path(args.png or "plan_stages")
+    out.mkdir(parents=True, exist_ok=True)
+    for i, stage in enumerate(plan.stages):
+        segment = getattr(stage, "segment", None)
+        if segment is None:
+            continue
+        _, tracks, vis = segment.arrays()
+        tiles = []
+        for d, name in enumerate(segment.demo_names or plan.demo_names):
+            if name not in demos:
+                continue
+            demo = read_demo(demos[name])
+            frame = segment.end_frames[d] if d < len(segment.end_frames) else len(demo) - 1
+            image = np.ascontiguousarray(demo.frames[frame][..., ::-1])  # RGB -> BGR
+            for (x, y), v in zip(tracks[d, -1], vis[d, -1], strict=True):
+                if v > 0.5:
+                    cv2.circle(image, (int(x), int(y)), 3, (40, 40, 255), -1)
+            tiles.append(image)
+        if tiles:
+            path = out / f"stage_{i:02d}.png"
+            cv2.imwrite(str(path), np.concatenate(tiles[:3], axis=1))
+            print(f"stage {i} ({stage.name}): {path}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -103,6 +173,18 @@ def _positive_int(text: str) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robotap-plan", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    build = sub.add_parser("build", help="build a motion plan from demos")
+    build.add_argument("--demos", required=True, type=Path, help="folder of demo .npz files")
+    build.add_argument("--config", required=True, help="runtime config TOML ([tracker], [planning])")
+    build.add_argument("--out", required=True, type=Path, help="the plan file to write")
+    build.add_argument("--set", action="append", default=[], dest="overrides",
+                       metavar="KEY=VALUE", help="override one config value (repeatable)")
+    build.set_defaults(run=cmd_build)
+    show = sub.add_parser("show", help="print a plan's stages (and draw its active points)")
+    show.add_argument("plan", type=Path)
+    show.add_argument("--demos", type=Path, default=None, help="demo folder, to draw the points")
+    show.add_argument("--png", default=None, help="folder for the stage images")
+    show.set_defaults(run=cmd_show)
     cluster = sub.add_parser("cluster", help="cluster point tracks by rigid motion")
     cluster.add_argument("--tracks", required=True, help="input .npz (tracks, visible, image_size)")
     cluster.add_argument("--max-clusters", required=True, type=_positive_int,

@@ -261,7 +261,8 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
             chosen = _spread_sample(chosen, dense.queries, params.max_points, params.seed + s)
         segment = make_servo_segment(
             subset_features(dense.features, chosen), tracks[:, :, chosen], visible[:, :, chosen],
-            (h, w), point_ids=chosen.astype(np.int32), demo_names=names)
+            (h, w), point_ids=chosen.astype(np.int32), demo_names=names,
+            end_frames=[int(round(at[-1])) for at in segments.resampled[s]])
         force = segments.force_n[s]
         if force is not None:
             stages.append(ForceStage(name=stage_name, segment=segment,
