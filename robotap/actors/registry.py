@@ -21,7 +21,7 @@ from robotap.actors.sequencer import SequencerActor
 from robotap.actors.servo import ServoActor
 from robotap.actors.tracker import TrackerActor
 from robotap.config import DevicesSection, RuntimeConfig
-from robotap.motion_plan import MotionPlan, ServoStage, load_plan
+from robotap.motion_plan import MotionPlan, load_plan
 
 
 @dataclass
@@ -113,8 +113,6 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
                 raise ValueError(f"actors {sorted(names & NEEDS_PLAN)} need plan.path")
             plan = load_plan(path)
         res.plan = plan
-        if not any(isinstance(s, ServoStage) for s in plan.stages):
-            pass  # a plan of gripper/motion stages only is valid; the tracker just idles
     if "tracker" in names:
         res.tracker = make_tracker(cfg.tracker, res.world)
     return res
