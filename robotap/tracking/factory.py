@@ -11,14 +11,13 @@ from robotap.sim.oracle import OracleConfig
 from robotap.tracking.classical import ClassicalTrackerConfig
 from robotap.tracking.protocol import Tracker
 
-DEFAULT_CHECKPOINT_DIR = Path("~/.cache/robotap/checkpoints").expanduser()
-
 
 class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """backend: `classical` (no weights; the default), `tapir` (needs `checkpoint`), or
     `oracle` (simulation only: ground truth through the sim, with optional noise).
     checkpoint: path to an official TAPIR `.npy` checkpoint (relative: under
-    ~/.cache/robotap/checkpoints). variant: override the variant inferred from the file name.
+    $ROBOTAP_CHECKPOINT_DIR or ~/.cache/robotap/checkpoints). variant: override the variant
+    inferred from the file name.
     """
 
     backend: Literal["classical", "tapir", "oracle"] = "classical"
@@ -32,8 +31,10 @@ def checkpoint_path(section: TrackerSection) -> Path:
     if not section.checkpoint:
         raise ValueError("tracker.backend = 'tapir' needs tracker.checkpoint (an official TAPIR "
                          "checkpoint .npy; see docs/checkpoints.md for where to download it)")
+    from robotap.algorithms.tapir.checkpoint import default_checkpoint_dir
+
     path = Path(section.checkpoint).expanduser()
-    return path if path.is_absolute() else DEFAULT_CHECKPOINT_DIR / path
+    return path if path.is_absolute() else default_checkpoint_dir() / path
 
 
 def make_tracker(section: TrackerSection, world: Any = None) -> Tracker:
