@@ -18,7 +18,7 @@ import msgspec
 import numpy as np
 
 from robotap.demo_format import Demo
-from robotap.tracking.protocol import QueryFeatures, Tracker, concat_features
+from robotap.tracking.protocol import QueryFeatures, Tracker, concat_features, subset_features
 
 
 class DenseTrackingParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -114,15 +114,22 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
             if progress:
                 progress(done, total, f"demo {d} (cached)")
             continue
-        tracker.set_queries(features)
         pts = np.zeros((features.count, len(demo.frames), 2), np.float32)
         vis = np.zeros((features.count, len(demo.frames)), np.float32)
-        for t, frame in enumerate(demo.frames):
-            p, v = tracker.step(frame)
-            pts[:, t], vis[:, t] = p, v
-            done += 1
-            if progress and (t % 10 == 0 or t == len(demo.frames) - 1):
-                progress(done, total, f"demo {d}")
+        # A tracker with a bounded query set (TAPIR's largest bucket) takes the points in
+        # chunks, each through the whole demo with its own online state.
+        chunk = getattr(tracker, "max_queries", None) or features.count
+        starts = range(0, features.count, chunk)
+        for c, lo in enumerate(starts):
+            idx = np.arange(lo, min(lo + chunk, features.count))
+            tracker.set_queries(features if len(starts) == 1 else subset_features(features, idx))
+            for t, frame in enumerate(demo.frames):
+                p, v = tracker.step(frame)
+                pts[idx, t], vis[idx, t] = p, v
+                if c == len(starts) - 1:
+                    done += 1
+                if progress and (t % 10 == 0 or t == len(demo.frames) - 1):
+                    progress(done, total, f"demo {d}, points {lo}-{idx[-1]}")
         if cached is not None:
             _save_npz_atomic(cached, tracks=pts, visible=vis)
         tracks.append(pts)

@@ -113,6 +113,12 @@ class TapirTracker:
         """Load an official checkpoint (`causal_*` files are causal unless `variant` says otherwise)."""
         return cls(load_checkpoint(path, variant=variant), config)
 
+    @property
+    def max_queries(self) -> int:
+        """The most points one query set may hold (the largest bucket); callers with more
+        track them in chunks (`robotap.planning.dense_tracking`)."""
+        return self.config.buckets[-1]
+
     # -- protocol ------------------------------------------------------------------------------
 
     def fingerprint(self) -> str:

@@ -96,3 +96,32 @@ def test_too_few_active_points_is_an_error_naming_the_stage():
         build_plan(demos, ["a", "b"], dense(64, 120, 2), FakeTracker(),
                    PlanningSection(resample_frames=20, min_points=8),
                    lambda tr, vis, s: np.arange(3), "synthetic")
+
+
+def test_dense_tracking_takes_a_bounded_tracker_s_points_in_chunks():
+    from robotap.planning.dense_tracking import DenseTrackingParams, track_demos
+
+    class Bounded:
+        """Reports each point's id as its x; refuses more than 16 points at once."""
+        name, max_queries = "bounded", 16
+
+        def fingerprint(self):
+            return "b"
+
+        def query_features(self, frames, queries):
+            n = len(queries)
+            return QueryFeatures("bounded", "b", n, {"y": pack(queries[:, 1].astype(np.float32))})
+
+        def set_queries(self, f):
+            assert f.count <= 16
+            self.ys = unpack(f.arrays["y"])
+
+        def step(self, frame):
+            return np.stack([self.ys, self.ys], 1), np.ones(len(self.ys), np.float32)
+
+    demos = [demo([(10, "close")], t=20, seed=i) for i in range(2)]
+    dense = track_demos(demos, Bounded(), DenseTrackingParams(points=40, query_frames=2, margin_px=0))
+    for tracks in dense.tracks:
+        assert tracks.shape == (40, 20, 2)
+        # Every point came back from its own chunk, in the order of the queries.
+        np.testing.assert_allclose(tracks[:, 0, 0], dense.queries[:, 2])
