@@ -96,6 +96,7 @@ def split_config(root: Path, base: Path, seed: int) -> Path:
         realtime = true           # the other process is on the wall clock
         [episodes]
         first_seed = {seed}
+        max_seconds = 90          # real time here: a loaded machine runs the sim slower
         [arm.watchdog]
         required_actors = ["sequencer", "servo"]
         heartbeat_timeout_s = 1.0
