@@ -25,13 +25,13 @@ import math
 import multiprocessing
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import msgspec
 from tqdm import tqdm
 
+from robotap.atomic import write_atomic
 from robotap.sim.oracle import OracleConfig
 from robotap.sim.servo_bench import runner, trajectories
 
@@ -78,18 +78,6 @@ def _outcomes(results: list[runner.TrajectoryResult], variant: str) -> str:
             if r.variant == variant:
                 counts[r.outcome] = counts.get(r.outcome, 0) + 1
     return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
-
-
-def _write_atomic(path: Path, payload: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConfig) -> None:
@@ -228,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         "paper": {name: {"success": v[0] / 100, "se": v[1] / 100} for name, v in PAPER.items()},
         "trajectories": msgspec.to_builtins(results),
     }
-    _write_atomic(args.out, json.dumps(payload, indent=1).encode())
+    write_atomic(args.out, json.dumps(payload, indent=1).encode())
     print(f"results: {args.out}")
     line: dict[str, object] = {"bench": "ablation", "n": len(results), "tracker": args.tracker}
     for name in runner.VARIANTS:

@@ -14,8 +14,6 @@ is truncated or corrupt raises `DemoFormatError` naming the file.
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ import msgspec
 import numpy as np
 
 from robotap.arrays import NDArray, pack, unpack
+from robotap.atomic import atomic_path
 
 FORMAT_VERSION = 1
 
@@ -138,20 +137,9 @@ def write_demo(path: str | Path, demo: Demo) -> Path:
     """Write atomically (temp file in the same folder, then rename). Returns the path."""
     path = Path(path)
     validate(demo, str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = np.frombuffer(msgspec.msgpack.encode(demo.metadata), dtype=np.uint8)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, frames=demo.frames, metadata=meta)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; demos are ordinary files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, frames=demo.frames, metadata=meta)
     return path
 
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Annotated, Any, Literal, NamedTuple
 
@@ -36,6 +35,7 @@ import msgspec
 import numpy as np
 
 from robotap.arrays import NDArray, pack, unpack
+from robotap.atomic import write_atomic
 from robotap.tracking.protocol import QueryFeatures
 
 __all__ = [
@@ -380,30 +380,13 @@ def summary_path(path: str | os.PathLike[str]) -> Path:
     return p.with_name(p.name + ".summary.txt")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def save_plan(path: str | os.PathLike[str], plan: MotionPlan) -> Path:
     """Validate and write `plan` to `path` atomically, plus its summary next to it
     (`summary_path(path)`). A reader never sees a half-written plan. Returns the plan's path."""
     p = Path(path)
     data = encode_plan(plan)
-    _atomic_write(p, data)
-    _atomic_write(summary_path(p), summarize_plan(plan, size_bytes=len(data)).encode())
+    write_atomic(p, data)
+    write_atomic(summary_path(p), summarize_plan(plan, size_bytes=len(data)).encode())
     return p
 
 

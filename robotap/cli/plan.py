@@ -19,15 +19,14 @@ Subcommands:
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from robotap.algorithms.clustering import ClusterParams, cluster_tracks
+from robotap.atomic import atomic_path
 
 
 class InputError(ValueError):
@@ -66,15 +65,8 @@ def _load_tracks(path: Path) -> tuple[np.ndarray, np.ndarray, tuple[int, int], n
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:
     """Write atomically: a temporary file in the same folder, then rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, ".npz") as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def cmd_cluster(args: argparse.Namespace) -> int:

@@ -17,10 +17,11 @@ import argparse
 import os
 import pickle
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from robotap.atomic import atomic_path
 
 
 def _world(task_name: str, width: int, height: int, seed: int = 0):
@@ -95,12 +96,8 @@ def cmd_tapvid(args: argparse.Namespace) -> int:
         seed = args.seed + i
         out[f"{args.task}_{seed:04d}"] = tapvid_video(args.task, seed, args.points, args.width,
                                                       args.height, task, physics)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{args.out.name}.", dir=args.out.parent)
-    with os.fdopen(fd, "wb") as fh:
+    with atomic_path(args.out) as tmp, open(tmp, "wb") as fh:
         pickle.dump(out, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, args.out)
     print(f"wrote {len(out)} videos x {args.points} points to {args.out}")
     return 0
 

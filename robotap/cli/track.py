@@ -31,13 +31,13 @@ import argparse
 import importlib
 import os
 import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from robotap.algorithms.tapvid_metrics import visible_from_logits
+from robotap.atomic import atomic_path
 from robotap.tracking.classical import ClassicalTracker, logits_from_visibility
 from robotap.tracking.protocol import Tracker
 from robotap.tracking.video_io import VideoReadError, read_video
@@ -176,17 +176,11 @@ def write_tracks(path: str | os.PathLike[str], queries: np.ndarray, tracks: np.n
     path = Path(path)
     if not path.parent.is_dir():
         raise CliError(f"--out {path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, tracks=tracks, occlusion_logits=occlusion_logits,
-                     expected_dist_logits=expected_dist_logits,
-                     visible=visible_from_logits(occlusion_logits, expected_dist_logits),
-                     queries=queries)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path, ".npz") as tmp, open(tmp, "wb") as f:
+        np.savez(f, tracks=tracks, occlusion_logits=occlusion_logits,
+                 expected_dist_logits=expected_dist_logits,
+                 visible=visible_from_logits(occlusion_logits, expected_dist_logits),
+                 queries=queries)
 
 
 def default_backend(backend: str | None, checkpoint: str | None) -> str:

@@ -7,8 +7,6 @@ backend fingerprint and query set, so a rebuilt plan does not re-track.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Annotated
 import msgspec
 import numpy as np
 
+from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
 from robotap.tracking.protocol import QueryFeatures, Tracker, concat_features, subset_features
 
@@ -70,15 +69,8 @@ def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray) -> str:
 
 
 def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
 
 
 def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams,

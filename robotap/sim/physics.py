@@ -11,15 +11,15 @@ if no GL context can be made, rendering raises a RuntimeError saying what to ins
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from robotap.sim import GL_INSTALL_HINT, robot, textures
+from robotap.sim import robot, textures
 from robotap.sim.config import SimConfig
+from robotap.sim.rendering import CameraRenders
 
 CAMERA = "wrist_cam"
 
@@ -119,7 +119,7 @@ class Physics:
         self._ft_torque = model.sensor_adr[model.sensor("ft_torque").id]
         self._ft_bias = np.zeros(6)
         self._grip_target = robot.MAX_WIDTH / 2
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renders = CameraRenders(model, CAMERA)
         self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
         # Sensor noise; tasks reseed it on reset so episodes stay deterministic per seed.
         self.noise_rng = np.random.default_rng(0)
@@ -297,56 +297,28 @@ class Physics:
         f = 0.5 * h / math.tan(fovy / 2)
         return Intrinsics(f, f, w / 2, h / 2, w, h)
 
-    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
-        key = (width, height)
-        if key not in self._renderers:
-            try:
-                self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
-            except Exception as e:  # MuJoCo raises FatalError or a GL library error
-                raise RuntimeError(
-                    f"cannot render the sim camera with MUJOCO_GL={os.environ.get('MUJOCO_GL')}"
-                    f" ({e}); {GL_INSTALL_HINT}") from e
-        return self._renderers[key]
+    def _size(self, width: int | None, height: int | None) -> tuple[int, int]:
+        return width or self.config.camera_width, height or self.config.camera_height
 
     def render(self, width: int | None = None, height: int | None = None,
                data: mujoco.MjData | None = None) -> np.ndarray:
         """Wrist camera RGB [H, W, 3] uint8."""
-        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
-        r.update_scene(self.data if data is None else data, camera=CAMERA)
-        return r.render()
+        return self._renders.rgb(self.data if data is None else data, *self._size(width, height))
 
     def render_depth(self, width: int | None = None, height: int | None = None,
                      data: mujoco.MjData | None = None) -> np.ndarray:
         """Wrist camera depth [H, W] float32, metres along the optical axis (of `data`'s state,
         default the live one)."""
-        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
-        r.enable_depth_rendering()
-        try:
-            r.update_scene(self.data if data is None else data, camera=CAMERA)
-            return r.render().copy()
-        finally:
-            r.disable_depth_rendering()
+        return self._renders.depth(self.data if data is None else data, *self._size(width, height))
 
     def render_segmentation(self, width: int | None = None, height: int | None = None,
                             data: mujoco.MjData | None = None) -> np.ndarray:
         """Body id seen at each pixel [H, W] int32 (-1 where nothing is seen)."""
-        r = self._renderer(width or self.config.camera_width, height or self.config.camera_height)
-        r.enable_segmentation_rendering()
-        try:
-            r.update_scene(self.data if data is None else data, camera=CAMERA)
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-        geom, kind = seg[..., 0], seg[..., 1]
-        body = np.full(geom.shape, -1, np.int32)
-        is_geom = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (geom >= 0)
-        body[is_geom] = self.model.geom_bodyid[geom[is_geom]]
-        return body
+        return self._renders.segmentation(self.data if data is None else data,
+                                          *self._size(width, height))
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        self._renders.close()
 
     def qpos(self) -> np.ndarray:
         return self.data.qpos.copy()

@@ -16,12 +16,13 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from robotap.atomic import atomic_path
 
 
 class VideoReadError(ValueError):
@@ -91,20 +92,14 @@ def write_video_mp4(path: str | os.PathLike[str], frames: np.ndarray, fps: float
     """Write uint8 [T, H, W, 3] RGB as an mp4 (mp4v), atomically."""
     frames = check_video(frames)
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(suffix=".mp4", dir=path.parent)
-    os.close(fd)
-    try:
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps,
+    with atomic_path(path, ".mp4") as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
                                  (frames.shape[2], frames.shape[1]))
         if not writer.isOpened():
             raise OSError(f"{path}: OpenCV cannot write mp4")
         for frame in frames:
             writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
         writer.release()
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 @dataclass(frozen=True)
@@ -301,11 +296,5 @@ def write_tapvid_pickle(path: str | os.PathLike[str], videos: dict[str, Syntheti
             "points": (v.tracks / np.array([w, h], np.float32)).astype(np.float32),
             "occluded": v.occluded,
         }
-    fd, tmp = tempfile.mkstemp(suffix=".pkl", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            pickle.dump(data, f)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path, ".pkl") as tmp, open(tmp, "wb") as f:
+        pickle.dump(data, f)

@@ -13,7 +13,6 @@ import hashlib
 import io
 import os
 import pickle
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from robotap.algorithms.tapir.parameters import (
     prepare_params,
     split_key,
 )
+from robotap.atomic import atomic_path
 
 DEFAULT_CHECKPOINT_DIR = Path("~/.cache/robotap/checkpoints")
 CHECKPOINT_DIR_ENV = "ROBOTAP_CHECKPOINT_DIR"
@@ -255,12 +255,5 @@ def save_checkpoint(path: str | os.PathLike, params: Mapping[str, Mapping[str, n
     """Write `params` in the official format, atomically (temp file + os.replace)."""
     p = Path(path)
     tree = {"params": {m: dict(e) for m, e in params.items()}, "state": dict(state or {})}
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, np.array(tree, dtype=object), allow_pickle=True)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(p) as tmp, open(tmp, "wb") as f:
+        np.save(f, np.array(tree, dtype=object), allow_pickle=True)

@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 from robotap.sim.ground_truth import CAMERA  # noqa: E402
 from robotap.sim.physics import Intrinsics  # noqa: E402
+from robotap.sim.rendering import CameraRenders  # noqa: E402
 from robotap.sim.servo_bench import assets  # noqa: E402
 
 __all__ = ["CameraPose", "ServoScene", "CAMERA_FOVY_DEG", "BACKGROUND_TILE_M"]
@@ -126,7 +127,7 @@ class ServoScene:
         self.object_body_ids = np.array([m.body(f"object_{i}").id for i in range(num_objects)])
         self._object_geoms = [np.flatnonzero(m.geom_bodyid == b) for b in self.object_body_ids]
         self._cam = m.camera(CAMERA).id
-        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._renders = CameraRenders(m, CAMERA)
         self._shown: tuple[int, int] = (-1, -1)
         self.show(0, 0)
         self.set_camera_pose(CameraPose(np.array([0.0, 0.0, 0.3]),
@@ -200,46 +201,19 @@ class ServoScene:
         f = 0.5 * height / np.tan(np.radians(self.model.cam_fovy[self._cam]) / 2)
         return Intrinsics(float(f), float(f), width / 2, height / 2, width, height)
 
-    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
-        key = (width, height)
-        if key not in self._renderers:
-            self._renderers[key] = mujoco.Renderer(self.model, height=height, width=width)
-        return self._renderers[key]
-
     def render(self, width: int, height: int, data: mujoco.MjData | None = None) -> np.ndarray:
         """RGB [H, W, 3] uint8 of the camera."""
-        r = self._renderer(width, height)
-        r.update_scene(self.data if data is None else data, camera=CAMERA)
-        return r.render()
+        return self._renders.rgb(self.data if data is None else data, width, height)
 
     def render_depth(self, width: int, height: int,
                      data: mujoco.MjData | None = None) -> np.ndarray:
         """Depth [H, W] float32, metres along the optical axis."""
-        r = self._renderer(width, height)
-        r.enable_depth_rendering()
-        try:
-            r.update_scene(self.data if data is None else data, camera=CAMERA)
-            return r.render().copy()
-        finally:
-            r.disable_depth_rendering()
+        return self._renders.depth(self.data if data is None else data, width, height)
 
     def render_segmentation(self, width: int, height: int,
                             data: mujoco.MjData | None = None) -> np.ndarray:
         """Body id seen at each pixel [H, W] int32 (-1 where nothing is seen)."""
-        r = self._renderer(width, height)
-        r.enable_segmentation_rendering()
-        try:
-            r.update_scene(self.data if data is None else data, camera=CAMERA)
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-        geom, kind = seg[..., 0], seg[..., 1]
-        body = np.full(geom.shape, -1, np.int32)
-        is_geom = (kind == int(mujoco.mjtObj.mjOBJ_GEOM)) & (geom >= 0)
-        body[is_geom] = self.model.geom_bodyid[geom[is_geom]]
-        return body
+        return self._renders.segmentation(self.data if data is None else data, width, height)
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        self._renders.close()
