@@ -127,8 +127,6 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
 
 
 async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
-    from robotap.actors.registry import open_resources
-    from robotap.cli.runtime import run
     from robotap.drivers.sim.devices import SimWorld
     from robotap.tracking.factory import make_tracker
 
@@ -145,43 +143,57 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
     outcomes: list[EpisodeOutcome] = []
     latencies: list[int] = []
-    ep_cfg = msgspec.structs.replace(
-        cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))
     for k in range(cfg.episodes.count):
         seed = cfg.episodes.first_seed + k
-        world.reset(seed)
-        if cfg.sim.realtime:
-            world.clock.pace_realtime()
-        run_dir = run_root / f"episode_{seed:05d}"
-        monitor = msgspec.structs.replace(cfg.monitor, path=f"episode_{seed:05d}.rrd")
-        this_cfg = msgspec.structs.replace(ep_cfg, monitor=monitor)
-        res = open_resources(this_cfg, actor_names, run_dir, world=world, plan=plan)
-        res.tracker = tracker if "tracker" in actor_names else None
-        t0 = world.clock.now_ns()
-        report = await run(this_cfg, actor_names, res, stop_on_protective_stop=True)
-        sim_s = (world.clock.now_ns() - t0) / 1e9
-        # Let the scene come to rest with the arm stopped before scoring.
-        world.clock.advance_to(world.clock.now_ns() + int(cfg.episodes.settle_s * 1e9))
-        seq = report.actors.get("sequencer")
-        arm = report.actors.get("arm")
-        monitor_actor = report.actors.get("monitor")
-        if arm is not None:
-            latencies += list(arm.latencies_ns)
-        plan_outcome = report.plan_outcome or getattr(seq, "outcome", "") or "running"
-        outcome = EpisodeOutcome(
-            seed=seed, success=bool(world.task.success(world.physics)),
-            plan_outcome=plan_outcome,
-            reason=report.plan_reason or getattr(seq, "reason", "") or report.stop_reason,
-            sim_seconds=sim_s,
-            score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
-            recording=str(getattr(monitor_actor, "recording_path", "") or ""))
+        outcome = await run_one_episode(cfg, actor_names, world, tracker, plan, seed, run_root,
+                                        latencies)
         outcomes.append(outcome)
         score = ", ".join(f"{k2} {v:.1f}" for k2, v in outcome.score.items())
         print(f"episode {k + 1}/{cfg.episodes.count} seed {seed}: "
               f"{'SUCCESS' if outcome.success else 'FAILURE'} | plan {outcome.plan_outcome} "
-              f"({outcome.reason}) | {sim_s:.1f} s sim | {score}", flush=True)
+              f"({outcome.reason}) | {outcome.sim_seconds:.1f} s sim | {score}", flush=True)
     world.physics.close()
     return summarize(cfg, outcomes, latencies, run_root)
+
+
+async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tracker, plan,
+                          seed: int, run_root: Path, latencies_ns: list[int] | None = None
+                          ) -> EpisodeOutcome:
+    """Reset `world` with `seed`, run every actor in `actor_names` over the bus until the plan
+    ends or `episodes.max_seconds` of simulated time pass, let the scene settle, score it.
+    The arm's command latencies are appended to `latencies_ns`. The world is left as the
+    episode ended (callers may read more from it)."""
+    from robotap.actors.registry import open_resources
+    from robotap.cli.runtime import run
+
+    ep_cfg = msgspec.structs.replace(
+        cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))
+    world.reset(seed)
+    if cfg.sim.realtime:
+        world.clock.pace_realtime()
+    run_dir = run_root / f"episode_{seed:05d}"
+    monitor = msgspec.structs.replace(cfg.monitor, path=f"episode_{seed:05d}.rrd")
+    this_cfg = msgspec.structs.replace(ep_cfg, monitor=monitor)
+    res = open_resources(this_cfg, actor_names, run_dir, world=world, plan=plan)
+    res.tracker = tracker if "tracker" in actor_names else None
+    t0 = world.clock.now_ns()
+    report = await run(this_cfg, actor_names, res, stop_on_protective_stop=True)
+    sim_s = (world.clock.now_ns() - t0) / 1e9
+    # Let the scene come to rest with the arm stopped before scoring.
+    world.clock.advance_to(world.clock.now_ns() + int(cfg.episodes.settle_s * 1e9))
+    seq = report.actors.get("sequencer")
+    arm = report.actors.get("arm")
+    monitor_actor = report.actors.get("monitor")
+    if arm is not None and latencies_ns is not None:
+        latencies_ns += list(arm.latencies_ns)
+    plan_outcome = report.plan_outcome or getattr(seq, "outcome", "") or "running"
+    return EpisodeOutcome(
+        seed=seed, success=bool(world.task.success(world.physics)),
+        plan_outcome=plan_outcome,
+        reason=report.plan_reason or getattr(seq, "reason", "") or report.stop_reason,
+        sim_seconds=sim_s,
+        score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
+        recording=str(getattr(monitor_actor, "recording_path", "") or ""))
 
 
 def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: list[int],

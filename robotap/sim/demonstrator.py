@@ -304,7 +304,7 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
         yield from demo.pick("cube", grasp_z=pick_place.CUBE_HALF, symmetry=math.pi / 2)
         pad = ph.body_position("pad")
         yield from demo.place("cube", pad[:2], pad[2] + pick_place.PAD_HALF[2]
-                              + pick_place.CUBE_HALF)
+                              + pick_place.CUBE_HALF, target_yaw=task.place_tcp_yaw(ph))
     elif isinstance(task, stack.Stack):
         yield from demo.pick("block_top", grasp_z=stack.TOP_HALF, symmetry=math.pi / 2)
         base = ph.body_position("block_base")
