@@ -31,6 +31,7 @@ from pathlib import Path
 import msgspec
 from tqdm import tqdm
 
+from robotap.algorithms.servo import ServoGains
 from robotap.atomic import write_atomic
 from robotap.sim.oracle import OracleConfig
 from robotap.sim.servo_bench import runner, trajectories
@@ -91,6 +92,9 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
     print(f"Simulated controller ablation: {n} trajectories x {len(config.variants)} variants, "
           f"tracker {tracker}, {w}x{h} frames")
     print(f"success: {config.tolerance.describe()}")
+    g = config.gains
+    print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
+          f"tilt {g.tilt:g}")
     print()
     print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s} "
           f"{'full minus row (paired)':>26s}   outcomes")
@@ -144,6 +148,12 @@ def main(argv: list[str] | None = None) -> int:
                          "reported visible")
     ap.add_argument("--oracle-dropout", type=float, default=0.05,
                     help="oracle: probability per point and frame of a false occlusion")
+    g = runner.BENCH_GAINS
+    ap.add_argument("--gains", default=f"{g.translation:g},{g.z:g},{g.rotation:g},{g.tilt:g}",
+                    help="servo gains translation,z,rotation,tilt (default: the bench's, "
+                         "each axis closing half its error per step at 0.2 m; a diagnostic "
+                         "knob: the ratio of translation to rotation per step decides what "
+                         "orthogonalisation changes, see docs/ablation.md)")
     ap.add_argument("--variants", default=",".join(runner.VARIANTS),
                     help="comma-separated subset of " + ", ".join(runner.VARIANTS))
     args = ap.parse_args(argv)
@@ -153,6 +163,15 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         print(f"ablation: unknown variants {unknown}; known: {list(runner.VARIANTS)}",
               file=sys.stderr)
+        return 2
+    try:
+        kt, kz, kr, ktilt = (float(x) for x in args.gains.split(","))
+        if min(kt, kz, kr, ktilt) < 0:
+            raise ValueError("a gain is negative")
+        gains = ServoGains(translation=kt, z=kz, rotation=kr, tilt=ktilt)
+    except ValueError as exc:
+        print(f"ablation: --gains {args.gains!r}: four comma-separated non-negative numbers "
+              f"expected ({exc})", file=sys.stderr)
         return 2
     try:
         indices = trajectories.spread_indices(args.trajectories)
@@ -176,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
     config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
-                                oracle=oracle, dataset_seed=args.seed, variants=variants)
+                                oracle=oracle, dataset_seed=args.seed, variants=variants,
+                                gains=gains)
 
     t0 = time.perf_counter()
     results: list[runner.TrajectoryResult] = []
@@ -223,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         if name in rates:
             line[name] = round(rates[name][0], 4)
     line["se"] = {name: round(se, 4) for name, (_, se) in rates.items()}
+    if gains != runner.BENCH_GAINS:
+        line["gains"] = [kt, kz, kr, ktilt]
     if args.tracker == "oracle":
         line["oracle"] = {"noise_px": oracle.noise_px, "outliers": oracle.outlier_prob,
                           "dropout": oracle.dropout_prob}

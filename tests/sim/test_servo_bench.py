@@ -189,3 +189,21 @@ def test_ablation_with_tapir_and_no_checkpoint_says_so(capsys, monkeypatch):
     rc = _ablation_main()(["--trajectories", "1", "--tracker", "tapir", "--checkpoint", ""])
     assert rc == 2
     assert "checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", ["1,2,3", "0.7,1,-5,5", "a,b,c,d"])
+def test_ablation_rejects_bad_gains(bad, capsys):
+    assert _ablation_main()(["--trajectories", "1", "--gains", bad]) == 2
+    assert "--gains" in capsys.readouterr().err
+
+
+def test_ablation_gains_reach_the_controller(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "res.json"
+    assert _ablation_main()(["--trajectories", "1", "--jobs", "1", "--out", str(out),
+                             "--variants", "full", "--gains", "0.7,1,1,5"]) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["gains"] == [0.7, 1.0, 1.0, 5.0]
+    gains = json.loads(out.read_text())["config"]["gains"]
+    assert (gains["translation"], gains["z"], gains["rotation"], gains["tilt"]) == (0.7, 1, 1, 5)
