@@ -91,7 +91,8 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
     h, w = config.image_size
     print(f"Simulated controller ablation: {n} trajectories x {len(config.variants)} variants, "
           f"tracker {tracker}, {w}x{h} frames")
-    print(f"success: {config.tolerance.describe()}")
+    print(f"success: {config.tolerance.describe()}; object centre within +-"
+          f"{config.image_half_range:g} of the 0.70 image half-width")
     g = config.gains
     print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
           f"tilt {g.tilt:g}")
@@ -154,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
                          "each axis closing half its error per step at 0.2 m; a diagnostic "
                          "knob: the ratio of translation to rotation per step decides what "
                          "orthogonalisation changes, see docs/ablation.md)")
+    ap.add_argument("--image-range", type=float, default=trajectories.IMAGE_HALF_RANGE,
+                    help="the object's centre at a trajectory's ends lies within +-this in "
+                         "true normalised coordinates (image half-width 0.70; default "
+                         f"{trajectories.IMAGE_HALF_RANGE:g})")
     ap.add_argument("--variants", default=",".join(runner.VARIANTS),
                     help="comma-separated subset of " + ", ".join(runner.VARIANTS))
     args = ap.parse_args(argv)
@@ -172,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"ablation: --gains {args.gains!r}: four comma-separated non-negative numbers "
               f"expected ({exc})", file=sys.stderr)
+        return 2
+    if not 0 < args.image_range < 0.70:
+        print(f"ablation: --image-range {args.image_range} outside (0, 0.70)", file=sys.stderr)
         return 2
     try:
         indices = trajectories.spread_indices(args.trajectories)
@@ -196,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
                                 oracle=oracle, dataset_seed=args.seed, variants=variants,
-                                gains=gains)
+                                gains=gains, image_half_range=args.image_range)
 
     t0 = time.perf_counter()
     results: list[runner.TrajectoryResult] = []
@@ -243,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
         if name in rates:
             line[name] = round(rates[name][0], 4)
     line["se"] = {name: round(se, 4) for name, (_, se) in rates.items()}
+    if args.image_range != trajectories.IMAGE_HALF_RANGE:
+        line["image_range"] = args.image_range
     if gains != runner.BENCH_GAINS:
         line["gains"] = [kt, kz, kr, ktilt]
     if args.tracker == "oracle":

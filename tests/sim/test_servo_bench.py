@@ -207,3 +207,17 @@ def test_ablation_gains_reach_the_controller(tmp_path, capsys):
     assert last["gains"] == [0.7, 1.0, 1.0, 5.0]
     gains = json.loads(out.read_text())["config"]["gains"]
     assert (gains["translation"], gains["z"], gains["rotation"], gains["tilt"]) == (0.7, 1, 1, 5)
+
+
+def test_image_range_scales_where_the_object_goes():
+    from robotap.sim.servo_bench.trajectories import IMAGE_HALF_RANGE, make_trajectory
+
+    base = make_trajectory(7)
+    assert make_trajectory(7, image_half_range=IMAGE_HALF_RANGE) == base
+    wide = make_trajectory(7, image_half_range=0.6)
+    k = 0.6 / IMAGE_HALF_RANGE
+    for v0, v1 in ((base.start, wide.start), (base.end, wide.end)):
+        assert (v1.a, v1.b) == pytest.approx((k * v0.a, k * v0.b))
+        assert (v1.distance, v1.yaw) == (v0.distance, v0.yaw)
+    with pytest.raises(ValueError):
+        make_trajectory(7, image_half_range=0.8)

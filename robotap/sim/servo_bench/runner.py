@@ -45,7 +45,12 @@ from robotap.algorithms.targets import (
 )
 from robotap.sim.oracle import OracleConfig, OracleTracker
 from robotap.sim.servo_bench.scene import CameraPose, ServoScene
-from robotap.sim.servo_bench.trajectories import Trajectory, demo_poses, make_trajectory
+from robotap.sim.servo_bench.trajectories import (
+    IMAGE_HALF_RANGE,
+    Trajectory,
+    demo_poses,
+    make_trajectory,
+)
 from robotap.tracking.protocol import QueryFeatures, Tracker
 
 __all__ = [
@@ -131,6 +136,8 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     image_size: tuple[int, int] = (256, 256)
     num_points: int = 128
     dataset_seed: int = 0
+    # Where the object's centre may be at a trajectory's ends (trajectories.make_trajectory).
+    image_half_range: float = IMAGE_HALF_RANGE
     gains: ServoGains = BENCH_GAINS
     limits: ControlLimits = BENCH_LIMITS
     targets: TargetParams = TargetParams()
@@ -356,7 +363,8 @@ def run_trajectory(index: int, config: BenchConfig,
     """Trajectory `index` with every variant of `config.variants` (or the given controllers)."""
     t0 = time.perf_counter()
     scene = scene or scene_for(config.dataset_seed)
-    traj = make_trajectory(index, config.dataset_seed, scene.num_backgrounds)
+    traj = make_trajectory(index, config.dataset_seed, scene.num_backgrounds,
+                           config.image_half_range)
     if controllers is None:
         controllers = {name: servo_controller(VARIANTS[name], config)
                        for name in config.variants}

@@ -81,12 +81,18 @@ def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
     return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
 
 
-def make_trajectory(index: int, dataset_seed: int = 0, num_backgrounds: int = 16) -> Trajectory:
-    """Trajectory `index` of the dataset `dataset_seed` (deterministic)."""
+def make_trajectory(index: int, dataset_seed: int = 0, num_backgrounds: int = 16,
+                    image_half_range: float = IMAGE_HALF_RANGE) -> Trajectory:
+    """Trajectory `index` of the dataset `dataset_seed` (deterministic). image_half_range: the
+    object's centre is drawn in [-h, h] of true normalised coordinates at both ends (the
+    image's half-width is 0.70); the same draws scaled, so a wider range moves the same
+    motions further out."""
     if not 0 <= index < NUM_TRAJECTORIES:
         raise ValueError(f"trajectory index {index} outside [0, {NUM_TRAJECTORIES})")
+    if not 0 < image_half_range < math.tan(math.radians(35)):
+        raise ValueError(f"image_half_range {image_half_range} outside (0, 0.70)")
     rng = np.random.default_rng([dataset_seed, index, 0x7A])
-    h = IMAGE_HALF_RANGE
+    h = image_half_range
     end_yaw = float(rng.uniform(-math.pi, math.pi))
     end = View(float(rng.uniform(-h, h)), float(rng.uniform(-h, h)),
                _log_uniform(rng, *END_DISTANCE_M), end_yaw)
