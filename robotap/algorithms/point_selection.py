@@ -14,7 +14,7 @@ from typing import Annotated, NamedTuple
 import msgspec
 import numpy as np
 
-__all__ = ["PointSelectionParams", "PointSelection", "select_active_points"]
+__all__ = ["PointSelectionParams", "PointSelection", "select_active_points", "similarity_inliers"]
 
 
 class PointSelectionParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -26,11 +26,22 @@ class PointSelectionParams(msgspec.Struct, frozen=True, forbid_unknown_fields=Tr
     visibility_threshold: a point counts as visible in a frame when its visibility is at least
         this (TAPIR's occlusion logit threshold of 0.5); a point must be visible in both the
         current frame and the target frame to be usable.
+    reject_outliers: an extension (off in the paper's controller): drop points whose motion
+        to the target disagrees with the others'. The points of a stage lie on one object, so
+        current -> target is close to one image similarity (the 4-DoF camera motion); a
+        robust fit of it (median-based, `outlier_iterations` reweighting passes) marks as
+        outliers the points off it by more than max(`outlier_min_px`, `outlier_mads` robust
+        standard deviations). A tracker that jumps to a look-alike or follows an occluder
+        gives such points; the paper's top-30 % by visibility cannot see them.
     """
 
     top_fraction: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.3
     min_points: Annotated[int, msgspec.Meta(ge=2)] = 8
     visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
+    reject_outliers: bool = False
+    outlier_min_px: Annotated[float, msgspec.Meta(gt=0.0)] = 8.0
+    outlier_mads: Annotated[float, msgspec.Meta(gt=0.0)] = 3.0
+    outlier_iterations: Annotated[int, msgspec.Meta(ge=1, le=10)] = 3
 
 
 _DEFAULT_SELECTION = PointSelectionParams()  # frozen: safe to share as a default
@@ -83,6 +94,13 @@ def select_active_points(
             f"only {n_usable} of {n} points visible in both the current and the target frame "
             f"(need {params.min_points})",
         )
+    if params.reject_outliers:
+        idx = np.flatnonzero(usable)
+        inl = similarity_inliers(cur[idx], tgt[idx], params.outlier_min_px, params.outlier_mads,
+                                 params.outlier_iterations)
+        if np.count_nonzero(inl) >= params.min_points:
+            usable[idx[~inl]] = False
+            n_usable = int(np.count_nonzero(usable))
     keep = min(max(math.ceil(params.top_fraction * n), params.min_points), n_usable)
     if keep == n_usable:
         return PointSelection(usable, n_usable, "")
@@ -91,3 +109,43 @@ def select_active_points(
     mask = np.zeros(n, dtype=bool)
     mask[order[:keep]] = True
     return PointSelection(mask, keep, "")
+
+
+def similarity_inliers(src: np.ndarray, dst: np.ndarray, min_px: float, mads: float,
+                       iterations: int) -> np.ndarray:
+    """[M] bool: the points whose src -> dst motion fits one robust 2D similarity.
+
+    src, dst: [M, 2] pixels (x, y), M >= 2. The fit starts from the median translation (robust
+    to any minority of outliers), then alternates a weighted least-squares similarity (scale,
+    rotation, translation) over the current inliers with re-thresholding the residuals at
+    max(min_px, mads * 1.4826 * MAD). Costs a few 2x2 solves: cheap enough for every step.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    m = src.shape[0]
+    if m < 3:
+        return np.ones(m, dtype=bool)
+    residual = np.linalg.norm(dst - src - np.median(dst - src, axis=0), axis=1)
+    inliers = residual <= _threshold(residual, min_px, mads)
+    for _ in range(iterations):
+        if np.count_nonzero(inliers) < 3:
+            break
+        a, b = src[inliers], dst[inliers]
+        ca, cb = a.mean(axis=0), b.mean(axis=0)
+        za = (a - ca) @ np.array([1.0, 1j])
+        zb = (b - cb) @ np.array([1.0, 1j])
+        denom = float(np.vdot(za, za).real)
+        if denom <= 1e-12:
+            break
+        k = np.vdot(za, zb) / denom  # scale * e^{i angle}
+        pred = ((src - ca) @ np.array([1.0, 1j])) * k
+        fit = np.stack([pred.real, pred.imag], axis=1) + cb
+        residual = np.linalg.norm(dst - fit, axis=1)
+        inliers = residual <= _threshold(residual[inliers], min_px, mads)
+    return inliers
+
+
+def _threshold(residual: np.ndarray, min_px: float, mads: float) -> float:
+    med = float(np.median(residual))
+    mad = float(np.median(np.abs(residual - med)))
+    return max(min_px, med + mads * 1.4826 * mad)

@@ -35,6 +35,7 @@ from robotap.algorithms.segmentation import (
     resample,
     segment_demos,
 )
+from robotap.algorithms.track_cleaning import clean_target_tracks
 from robotap.demo_format import Demo, read_demo
 from robotap.motion_plan import (
     ConstantMotionStage,
@@ -51,7 +52,7 @@ from robotap.planning.dense_tracking import (
     merge_dense,
     track_demos,
 )
-from robotap.tracking.protocol import Tracker, subset_features
+from robotap.tracking.protocol import Tracker, concat_features, subset_features
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -91,6 +92,16 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     densify_below: Annotated[int, msgspec.Meta(ge=1)] = 24
     # ground_truth selection: keep body points visible in at least this fraction of frames.
     gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
+    # Mark as not visible the demo-frame positions of active points that disagree with the
+    # stage's other points (`algorithms.track_cleaning`): tracker errors, not motion.
+    clean_tracks: bool = True
+    # Where a stage's live query features come from: each point's own dense query ("dense"),
+    # or the demo frame nearest the segment's start where the point is tracked ("segment_start":
+    # the view the live tracker must find it in when the stage begins; a point queried on a
+    # close-up is hard to find from afar, most of all for the classical tracker).
+    stage_queries: Literal["dense", "segment_start"] = "segment_start"
+    # segment_start: look for that frame in the first this fraction of the segment.
+    stage_query_window: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.25
 
 
 class PlanBuildError(ValueError):
@@ -180,6 +191,17 @@ def plan_segments(demos: list[Demo], names: list[str], params: PlanningSection) 
     return out
 
 
+def segment_anchors(segments: PlanSegments, demos: list[Demo]) -> list[np.ndarray]:
+    """Per demo, [K] frame indices of the same events in every demo: first frame, each
+    segment's start and end, last frame (dense tracking aligns the demos' phases with them)."""
+    out = []
+    for d, demo in enumerate(demos):
+        marks = [0] + [x for seg in segments.segments for x in (seg[d].start, seg[d].end)]
+        marks.append(len(demo.frames) - 1)
+        out.append(np.maximum.accumulate(np.clip(marks, 0, len(demo.frames) - 1)))
+    return out
+
+
 def segment_blocks(segments: PlanSegments, dense: DenseTracks, s: int
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Servo segment s of every demo, resampled: tracks [D, L, N, 2], visibility [D, L, N]."""
@@ -235,6 +257,7 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
     segments = segments or plan_segments(demos, names, params)
     h, w = demos[0].frames.shape[1:3]
     stages: list[Stage] = []
+    cleaning: dict[str, str] = {}
     n_segments = len(segments.segments)
     for s in range(n_segments):
         after = segments.starts[s]
@@ -259,8 +282,20 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
                                  f"points (need {params.min_points})")
         if chosen.size > params.max_points:
             chosen = _spread_sample(chosen, dense.queries, params.max_points, params.seed + s)
+        stage_visible = visible[:, :, chosen]
+        if params.clean_tracks:
+            stage_visible, dropped = clean_target_tracks(tracks[:, :, chosen], stage_visible)
+            cleaning[stage_name] = (f"{dropped} of {int((visible[:, :, chosen] >= 0.5).sum())} "
+                                    "visible positions dropped as inconsistent")
+        if params.stage_queries == "segment_start":
+            features = segment_start_features(
+                demos, tracker, [t[chosen] for t in dense.tracks], stage_visible,
+                segments.resampled[s], params.stage_query_window,
+                subset_features(dense.features, chosen))
+        else:
+            features = subset_features(dense.features, chosen)
         segment = make_servo_segment(
-            subset_features(dense.features, chosen), tracks[:, :, chosen], visible[:, :, chosen],
+            features, tracks[:, :, chosen], stage_visible,
             (h, w), point_ids=chosen.astype(np.int32), demo_names=names,
             end_frames=[int(round(at[-1])) for at in segments.resampled[s]])
         force = segments.force_n[s]
@@ -273,7 +308,46 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
                       tracker_backend=tracker.name, tracker_fingerprint=tracker.fingerprint(),
                       stages=stages, demo_names=names,
                       notes={"selection": params.selection,
-                             "points_tracked": str(dense.features.count)})
+                             "points_tracked": str(dense.features.count),
+                             **{f"selection stage {s}": note
+                                for s, note in getattr(select, "report", {}).items()}})
+
+
+def segment_start_features(demos: list[Demo], tracker: Tracker, tracks: list[np.ndarray],
+                           visible: np.ndarray, resampled: list[np.ndarray], window: float,
+                           fallback) -> object:
+    """Query features of a stage's points taken at the start of its segment.
+
+    tracks: per demo, [N, T_d, 2] the points' dense tracks; visible [D, L, N]: their (cleaned)
+    visibility in the segment's resampled frames; resampled: per demo, [L] fractional frame
+    indices. Each point is queried in the earliest resampled frame (within the first `window`
+    of the segment, any demo) where it is visible, at its tracked position in that demo frame;
+    a point visible in none of them keeps its `fallback` (dense query) features. Returns
+    QueryFeatures in the points' order.
+    """
+    d_count, length, n = visible.shape
+    first = max(1, int(np.ceil(window * length)))
+    seen = visible[:, :first] >= 0.5  # [D, L', N]
+    # Earliest frame over demos, ties to the most confident demo.
+    score = np.where(seen, 2.0 - np.arange(first)[None, :, None] / first + visible[:, :first], -1)
+    flat = score.reshape(d_count * first, n)
+    best = flat.argmax(axis=0)
+    has = flat.max(axis=0) > 0
+    d_of, l_of = np.divmod(best, first)
+    parts, order = [], []
+    for d in np.unique(d_of[has]):
+        idx = np.flatnonzero(has & (d_of == d))
+        frame = np.round(resampled[d][l_of[idx]]).astype(int)
+        xy = tracks[d][idx, frame]
+        queries = np.stack([frame, xy[:, 1], xy[:, 0]], axis=1).astype(np.float32)
+        parts.append(tracker.query_features(demos[d].frames, queries))
+        order.append(idx)
+    missing = np.flatnonzero(~has)
+    if missing.size:
+        parts.append(subset_features(fallback, missing))
+        order.append(missing)
+    joined = concat_features(parts)
+    return subset_features(joined, np.argsort(np.concatenate(order)))
 
 
 def _spread_sample(chosen: np.ndarray, queries: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -327,8 +401,9 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
         bar.refresh()
 
     cache = Path(cfg.planning.cache_dir)
-    dense = track_demos(demos, tracker, cfg.planning.dense, cache, report)
     segments = plan_segments(demos, names, cfg.planning)
+    anchors = segment_anchors(segments, demos)
+    dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors)
 
     def selector(tracks: DenseTracks) -> Selector:
         if cfg.planning.selection == "ground_truth":
@@ -345,7 +420,7 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
         bar.reset(total=sum(len(d) for d in demos))
         bar.set_description("tracking extra points")
         dense = merge_dense(dense, track_demos(demos, tracker, cfg.planning.dense, cache,
-                                               report, queries=extra))
+                                               report, queries=extra, anchors=anchors))
         select = selector(dense)
     bar.close()
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,

@@ -59,10 +59,14 @@ def sample_queries(demos: list[Demo], params: DenseTrackingParams) -> np.ndarray
     return np.concatenate(rows).astype(np.float64)
 
 
-def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray) -> str:
+def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray,
+               starts: np.ndarray | None = None) -> str:
     h = hashlib.sha256()
     h.update(fingerprint.encode())
     h.update(np.ascontiguousarray(queries).tobytes())
+    if starts is not None:
+        h.update(b"video")
+        h.update(np.ascontiguousarray(starts).tobytes())
     h.update(np.ascontiguousarray(demo.frames[:: max(1, len(demo.frames) // 8)]).tobytes())
     h.update(str(demo.frames.shape).encode())
     return h.hexdigest()[:24]
@@ -73,13 +77,35 @@ def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
         np.savez(f, **arrays)
 
 
+def align_frames(t: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Frames `t` [N] of one demo mapped to another, piecewise linearly between matching
+    anchors (`src`, `dst` [K] increasing frame indices of the same events in the two demos:
+    start, grasp, release, ..., end). Returns [N] int frame indices of the other demo."""
+    return np.round(np.interp(np.asarray(t, float), src, dst)).astype(np.int64)
+
+
+def start_frames(queries: np.ndarray, anchors: list[np.ndarray], d: int) -> np.ndarray:
+    """[N] the frame of demo d at the same phase of the task as each query's own frame."""
+    out = np.zeros(len(queries), np.int64)
+    for q in np.unique(queries[:, 0]).astype(int):
+        sel = queries[:, 0] == q
+        out[sel] = align_frames(queries[sel, 1], anchors[q], anchors[d])
+    return out
+
+
 def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams,
                 cache_dir: Path | None = None,
                 progress: Callable[[int, int, str], None] | None = None,
-                queries: np.ndarray | None = None) -> DenseTracks:
+                queries: np.ndarray | None = None,
+                anchors: list[np.ndarray] | None = None) -> DenseTracks:
     """Track `params.points` queries, sampled over all demos (or the given `queries` [N, 4]
     (demo, t, y, x)), through every demo.
 
+    anchors: per demo, [K] frame indices of the same K events (segment boundaries), for
+    trackers that track a recorded video from a start frame per point (`track_video`, the
+    classical tracker): each point starts in each demo where that demo is at the phase of the
+    point's query frame. None: the demos' time fractions. Trackers without `track_video`
+    (TAPIR, the oracle) run online through each demo from its first frame.
     progress(done_frames, total_frames, label) is called as tracking goes.
     """
     queries = sample_queries(demos, params) if queries is None else np.asarray(queries, float)
@@ -95,8 +121,12 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     total = sum(len(demo.frames) for demo in demos)
     done = 0
     tracks, visible = [], []
+    by_video = hasattr(tracker, "track_video")
+    if by_video and anchors is None:
+        anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
     for d, demo in enumerate(demos):
-        key = _cache_key(demo, tracker.fingerprint(), queries)
+        starts = start_frames(queries, anchors, d) if by_video else None
+        key = _cache_key(demo, tracker.fingerprint(), queries, starts)
         cached = cache_dir / f"{key}.npz" if cache_dir is not None else None
         if cached is not None and cached.exists():
             with np.load(cached) as z:
@@ -105,6 +135,18 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
             done += len(demo.frames)
             if progress:
                 progress(done, total, f"demo {d} (cached)")
+            continue
+        if by_video:
+            # Own-demo points start exactly at their query; the others are searched for.
+            own = (queries[:, 0] == d) & (starts == np.round(queries[:, 1]))
+            pts, vis = tracker.track_video(demo.frames, features, starts, own)
+            done += len(demo.frames)
+            if progress:
+                progress(done, total, f"demo {d}")
+            if cached is not None:
+                _save_npz_atomic(cached, tracks=pts, visible=vis)
+            tracks.append(pts)
+            visible.append(vis)
             continue
         pts = np.zeros((features.count, len(demo.frames), 2), np.float32)
         vis = np.zeros((features.count, len(demo.frames)), np.float32)

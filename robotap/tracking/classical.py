@@ -273,6 +273,64 @@ class ClassicalTracker:
         occlusion, expected_dist = logits_from_visibility(visibility)
         return tracks, occlusion, expected_dist
 
+    def track_video(self, frames: np.ndarray, features: QueryFeatures, start_frames: np.ndarray,
+                    exact: np.ndarray, acquire_frames: int = 6
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Track query features through a whole recorded video, forward and backward from a
+        start frame per point (dense demo tracking: a plan's targets come from this).
+
+        frames [T, H, W, 3] uint8; features: N query features (from this video or another);
+        start_frames [N] int: where each point's tracking begins in this video; exact [N] bool:
+        the point is at its query position in its start frame (the query's own video and
+        frame), else it is looked for there by the context vote, and in the next
+        `acquire_frames` frames of each direction until found.
+        Returns tracks [N, T, 2] (x, y) raster px, visibility [N, T] in [0, 1].
+
+        Online tracking from frame 0 must find a point queried on a close-up in frames where its
+        object is a few pixels wide; starting where the other video is at the same phase of the
+        task (same scale, same view) turns that into a short, reliable search.
+        """
+        frames = _check_frames(frames)
+        features = self._check_features(features)
+        t_count = frames.shape[0]
+        start = np.clip(np.asarray(start_frames, np.int64), 0, t_count - 1)
+        exact = np.asarray(exact, bool)
+        if start.shape != (features.count,) or exact.shape != (features.count,):
+            raise ValueError(f"start_frames {start.shape} and exact {exact.shape} must both be "
+                             f"({features.count},)")
+        tracks = np.zeros((features.count, t_count, 2), np.float32)
+        visibility = np.zeros((features.count, t_count), np.float32)
+        grays = [_gray(f) for f in frames]
+        detections: dict[int, tuple[np.ndarray, ...]] = {}
+
+        def detect_at(t: int):
+            def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):
+                if t not in detections:
+                    detections[t] = self._detect(grays[t])
+                return _keypoints_in(detections[t], roi)
+            return detect
+
+        for direction in (1, -1):
+            order = range(t_count) if direction == 1 else range(t_count - 1, -1, -1)
+            state = _PointSet.from_features(features, self.config, frames.shape[1:3], None)
+            state.active[:] = False
+            for t in order:
+                state.detect = detect_at(t)
+                born = start == t
+                state.advance(grays[t], start=born & exact)
+                state.active[born] = True
+                # Points born here without a position: the context vote on the whole frame,
+                # now and for a few frames on (the phase alignment is approximate).
+                since = (t - start) * direction
+                seek = np.flatnonzero(state.active & ~state.acquired & ~exact
+                                      & (since >= 0) & (since <= acquire_frames))
+                if seek.size:
+                    state._global_search(grays[t], seek, None)
+                take = (since >= 0) if direction == 1 else (since > 0)
+                tracks[take, t] = state.raster_points()[take]
+                visibility[take, t] = state.visibility()[take]
+        return tracks, visibility
+
     # -- Internals -----------------------------------------------------------------------------
 
     def _detect(self, gray: np.ndarray, roi: tuple[int, int, int, int] | None = None

@@ -68,3 +68,33 @@ def test_non_finite_points_and_visibilities_are_unusable():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="shapes disagree"):
         select_active_points(_pts(5), np.ones(4), _pts(5), np.ones(5))
+
+
+def _similar_scene(rng, n=60, angle=0.7, scale=2.5, outlier_share=0.3):
+    src = rng.uniform(0, 640, (n, 2))
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    dst = (src - 320) @ rot.T * scale + [300, 200] + rng.normal(0, 1, (n, 2))
+    wrong = rng.random(n) < outlier_share
+    dst[wrong] += rng.choice([-1, 1], (wrong.sum(), 2)) * rng.uniform(30, 90, (wrong.sum(), 2))
+    return src, dst, wrong
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_similarity_inliers_find_the_points_that_move_differently(seed):
+    from robotap.algorithms.point_selection import similarity_inliers
+
+    src, dst, wrong = _similar_scene(np.random.default_rng(seed))
+    inliers = similarity_inliers(src, dst, 8.0, 3.0, 3)
+    assert not (inliers & wrong).any()
+    assert inliers[~wrong].all()
+
+
+def test_outlier_rejection_keeps_only_consistent_points_and_is_off_by_default():
+    src, dst, wrong = _similar_scene(np.random.default_rng(7), n=40)
+    vis = np.ones(40)
+    plain = select_active_points(src, vis, dst, vis, PointSelectionParams(top_fraction=1.0))
+    assert plain.mask.all()
+    robust = select_active_points(
+        src, vis, dst, vis, PointSelectionParams(top_fraction=1.0, reject_outliers=True))
+    assert robust.reason == ""
+    np.testing.assert_array_equal(robust.mask, ~wrong)

@@ -37,22 +37,30 @@ def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | N
 
 def dense(n: int, t: int, d: int) -> DenseTracks:
     queries = np.stack([np.zeros(n), np.arange(n) % t, np.zeros(n), np.zeros(n)], axis=1)
-    feats = QueryFeatures("fake", "fp", n, {"id": pack(np.arange(n, dtype=np.int32))})
+    feats = QueryFeatures("fake", "fp", n, {"id": pack(np.arange(n, dtype=np.int32)),
+                                            "query": pack(np.zeros((n, 3), np.float32))})
     tracks = [np.tile(np.arange(n, dtype=np.float32)[:, None, None], (1, t, 2)) for _ in range(d)]
     return DenseTracks(queries, feats, tracks, [np.ones((n, t), np.float32) for _ in range(d)])
 
 
 class FakeTracker:
+    """Names the query each feature was made from: (t, y, x) and id -1."""
+
     name = "fake"
 
     def fingerprint(self):
         return "fp"
 
+    def query_features(self, frames, queries):
+        q = np.asarray(queries, np.float32)
+        return QueryFeatures("fake", "fp", len(q), {"id": pack(np.full(len(q), -1, np.int32)),
+                                                    "query": pack(q)})
+
 
 def test_pick_and_place_gives_servo_grip_move_servo_grip_stages():
     demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(3)]
     names = ["a", "b", "c"]
-    params = PlanningSection(resample_frames=20, min_points=4)
+    params = PlanningSection(resample_frames=20, min_points=4, stage_queries="dense")
     plan = build_plan(demos, names, dense(300, 120, 3), FakeTracker(), params,
                       lambda tr, vis, s: np.arange(240), "synthetic")  # 2 per query frame
     kinds = [type(st) for st in plan.stages]
@@ -125,3 +133,23 @@ def test_dense_tracking_takes_a_bounded_tracker_s_points_in_chunks():
         assert tracks.shape == (40, 20, 2)
         # Every point came back from its own chunk, in the order of the queries.
         np.testing.assert_allclose(tracks[:, 0, 0], dense.queries[:, 2])
+
+
+def test_stage_points_are_queried_where_their_segment_starts():
+    demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(3)]
+    params = PlanningSection(resample_frames=20, min_points=4)
+    segments = plan_segments(demos, ["a", "b", "c"], params)
+    plan = build_plan(demos, ["a", "b", "c"], dense(300, 120, 3), FakeTracker(), params,
+                      lambda tr, vis, s: np.arange(240), "synthetic", segments=segments)
+    servo = [st for st in plan.stages if isinstance(st, ServoStage)]
+    assert len(servo) >= 2
+    for k, stage in enumerate(servo):
+        ids = unpack(stage.segment.point_ids)
+        q = unpack(stage.segment.features.arrays["query"])
+        assert (unpack(stage.segment.features.arrays["id"]) == -1).all()  # made anew
+        # Every point is visible everywhere: the earliest frame of the first demo's segment,
+        # at the point's tracked position there (the fake track of point i sits at (i, i)).
+        start = round(float(segments.resampled[k][0][0]))
+        np.testing.assert_array_equal(q[:, 0], start)
+        np.testing.assert_array_equal(q[:, 1], ids)
+        np.testing.assert_array_equal(q[:, 2], ids)

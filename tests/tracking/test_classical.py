@@ -171,3 +171,37 @@ def test_features_survive_a_msgpack_round_trip(plane_video):
     for (pa, va), (pb, vb) in zip(*results, strict=True):
         np.testing.assert_array_equal(pa, pb)
         np.testing.assert_array_equal(va, vb)
+
+
+def test_track_video_starts_each_point_where_asked_in_both_directions():
+    # Queries from a demo video, tracked through another recording of the same plane from a
+    # start frame per point (the dense demo tracking of a plan): exact starts for the points of
+    # this video's own queries, a search for the others.
+    texture = plane_texture(384, np.random.default_rng(5))
+    demo = synthetic_plane_video(14, 192, 192, 24, seed=21, texture=texture, gain=0.85,
+                                 noise_std=2.0, occluder=False)
+    other = synthetic_plane_video(14, 192, 192, seed=22, texture=texture, occluder=False,
+                                  plane_points=demo.plane_points, motion=1.5)
+    t_demo = 7
+    keep = ~demo.occluded[:, t_demo]
+    q = np.stack([np.full(keep.sum(), t_demo), demo.tracks[keep, t_demo, 1],
+                  demo.tracks[keep, t_demo, 0]], axis=-1).astype(np.float32)
+    tracker = ClassicalTracker()
+    features = tracker.query_features(demo.frames, q)
+    n = int(keep.sum())
+    start = np.full(n, 6)
+    tracks, vis = tracker.track_video(other.frames, features, start, np.zeros(n, bool))
+    assert tracks.shape == (n, 14, 2) and vis.shape == (n, 14)
+    gt, gt_occ = other.tracks[keep], other.occluded[keep]
+    err = np.linalg.norm(tracks - gt, axis=-1)
+    both = (vis > 0.5) & ~gt_occ
+    assert both.sum() > 0.8 * (~gt_occ).sum()
+    assert np.mean(err[both] < 2.0) > 0.9
+    # Frames before the start were reached by the backward pass.
+    assert both[:, :6].sum() > 0.8 * (~gt_occ[:, :6]).sum()
+    # Exact starts in the query's own video: at the query frame the point is the query.
+    own, own_vis = tracker.track_video(demo.frames, features, np.full(n, t_demo), np.ones(n, bool))
+    np.testing.assert_allclose(own[:, t_demo], q[:, [2, 1]], atol=1e-4)
+    assert (own_vis[:, t_demo] > 0.5).all()
+    with pytest.raises(ValueError, match="start_frames"):
+        tracker.track_video(demo.frames, features, np.zeros(n - 1, int), np.ones(n, bool))
