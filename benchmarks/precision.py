@@ -262,7 +262,7 @@ def scatter_png(results: dict, title: str, size: int = 640) -> bytes:
     every = np.array([p for v in points.values() for p in v] or [(0.0, 0.0)])
     half = max(10.0, 5.0 * math.ceil(float(np.abs(every).max()) * 1.1 / 5.0))
     img = np.full((size, size, 3), 255, np.uint8)
-    m0, m1 = 60, size - 20  # plot area in pixels
+    m0, m1 = 60, size - 40  # plot area in pixels
 
     def px(x: float, y: float) -> tuple[int, int]:
         # +y up, like a plot (the pad's y axis)
@@ -290,7 +290,7 @@ def scatter_png(results: dict, title: str, size: int = 640) -> bytes:
             else:
                 cv2.circle(img, px(x, y), 4, COLOURS[name], -1, cv2.LINE_AA)
     cv2.putText(img, title, (m0, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "x / mm (pad frame)", (size // 2 - 50, size - 2), cv2.FONT_HERSHEY_SIMPLEX,
+    cv2.putText(img, "x / mm (pad frame)", (size // 2 - 50, size - 8), cv2.FONT_HERSHEY_SIMPLEX,
                 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "y / mm", (2, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     for i, (name, pts) in enumerate(points.items()):
