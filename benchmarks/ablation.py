@@ -92,7 +92,9 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
     print(f"Simulated controller ablation: {n} trajectories x {len(config.variants)} variants, "
           f"tracker {tracker}, {w}x{h} frames")
     print(f"success: {config.tolerance.describe()}; object centre within +-"
-          f"{config.image_half_range:g} of the 0.70 image half-width")
+          f"{config.image_half_range:g} of the 0.70 image half-width"
+          + (f"; rotations about an axis {config.rotation_axis_offset_m:g} m along camera y"
+             if config.rotation_axis_offset_m else ""))
     g = config.gains
     print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
           f"tilt {g.tilt:g}")
@@ -159,6 +161,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the object's centre at a trajectory's ends lies within +-this in "
                          "true normalised coordinates (image half-width 0.70; default "
                          f"{trajectories.IMAGE_HALF_RANGE:g})")
+    ap.add_argument("--rotation-axis-offset", type=float, default=0.0, metavar="M",
+                    help="execute the commanded rotation about an axis M metres along the "
+                         "camera's y instead of the camera centre (a wrist camera beside the "
+                         "flange; default 0)")
     ap.add_argument("--variants", default=",".join(runner.VARIANTS),
                     help="comma-separated subset of " + ", ".join(runner.VARIANTS))
     args = ap.parse_args(argv)
@@ -204,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
                                 oracle=oracle, dataset_seed=args.seed, variants=variants,
-                                gains=gains, image_half_range=args.image_range)
+                                gains=gains, image_half_range=args.image_range,
+                                rotation_axis_offset_m=args.rotation_axis_offset)
 
     t0 = time.perf_counter()
     results: list[runner.TrajectoryResult] = []
@@ -253,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
     line["se"] = {name: round(se, 4) for name, (_, se) in rates.items()}
     if args.image_range != trajectories.IMAGE_HALF_RANGE:
         line["image_range"] = args.image_range
+    if args.rotation_axis_offset:
+        line["rotation_axis_offset_m"] = args.rotation_axis_offset
     if gains != runner.BENCH_GAINS:
         line["gains"] = [kt, kz, kr, ktilt]
     if args.tracker == "oracle":

@@ -221,3 +221,19 @@ def test_image_range_scales_where_the_object_goes():
         assert (v1.distance, v1.yaw) == (v0.distance, v0.yaw)
     with pytest.raises(ValueError):
         make_trajectory(7, image_half_range=0.8)
+
+
+def test_rotation_about_an_offset_axis_keeps_that_axis_still():
+    # A wrist camera 0.055 m from the flange axis: turning about that axis moves the camera
+    # on a circle around it, so the axis' point (camera frame (0, r, 0)) stays put in the world.
+    pose = trajectories.view_pose(View(0.1, -0.1, 0.3, 0.4), np.zeros(3))
+    r = 0.055
+    axis_world = pose.position + pose.rotation @ np.array([0.0, r, 0.0])
+    turned = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1, r)
+    after = turned.position + turned.rotation @ np.array([0.0, r, 0.0])
+    # First order in the angle (0.05 rad): the axis moves by ~r * angle^2 / 2, not r * angle.
+    assert np.linalg.norm(after - axis_world) < 0.1 * r * 0.05
+    assert np.linalg.norm(turned.position - pose.position) == pytest.approx(r * 0.05, rel=1e-6)
+    assert runner.pose_error(turned, pose)[1] == pytest.approx(math.degrees(0.05))
+    same = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1)
+    assert np.array_equal(same.position, pose.position)

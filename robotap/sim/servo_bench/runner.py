@@ -138,6 +138,9 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     dataset_seed: int = 0
     # Where the object's centre may be at a trajectory's ends (trajectories.make_trajectory).
     image_half_range: float = IMAGE_HALF_RANGE
+    # 0: commands rotate the camera about its own centre; else about a parallel axis this far
+    # along the camera's y (integrate_camera).
+    rotation_axis_offset_m: float = 0.0
     gains: ServoGains = BENCH_GAINS
     limits: ControlLimits = BENCH_LIMITS
     targets: TargetParams = TargetParams()
@@ -197,10 +200,18 @@ def pose_error(pose: CameraPose, goal: CameraPose) -> tuple[float, float]:
     return dt, math.degrees(math.acos(cos))
 
 
-def integrate_camera(pose: CameraPose, action: np.ndarray, dt_s: float) -> CameraPose:
+def integrate_camera(pose: CameraPose, action: np.ndarray, dt_s: float,
+                     rotation_axis_offset_m: float = 0.0) -> CameraPose:
     """The camera pose after holding the action-frame command `action` ([4] or [6]) for dt_s:
-    T <- T exp(twist dt), the twist in the camera frame (`point_cloud_camera.camera_twist`)."""
+    T <- T exp(twist dt), the twist in the camera frame (`point_cloud_camera.camera_twist`).
+
+    rotation_axis_offset_m: 0 rotates about the camera centre (the controller's model). Else
+    the command's rotation is executed about the point (0, offset, 0) of the camera frame, as
+    an arm turns its flange with the wrist camera beside it (the sim robot's camera is 0.055 m
+    off its yaw axis): the camera then also moves by -w x r."""
     v, w = camera_twist(action)
+    if rotation_axis_offset_m:
+        v = v - np.cross(w, np.array([0.0, rotation_axis_offset_m, 0.0]))
     rot = np.asarray(pose.rotation)
     return CameraPose(np.asarray(pose.position) + rot @ (v * dt_s),
                       rot @ rotation_matrix(w * dt_s))
@@ -324,7 +335,7 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
             no_command = 0
         command = clamp_velocity(res.velocity, previous, config.dt_s, config.limits).velocity
         previous = command
-        pose = integrate_camera(pose, command, config.dt_s)
+        pose = integrate_camera(pose, command, config.dt_s, config.rotation_axis_offset_m)
         distance = float(np.linalg.norm(pose.position - centre))
         if not (0.03 < distance < 2.0) or pose.position[2] < 0.01:
             outcome = "left_workspace"
