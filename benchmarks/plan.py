@@ -1,12 +1,16 @@
 """Plan-building steps on generated data: segmentation, clustering (time and ARI), selection.
 
-`robotap-bench plan [--settings K,N,T ...] [--seeds S ...] [--steps-per-phase 200]`
+`robotap-bench plan [--settings K,N,T ...] [--seeds S ...] [--steps-per-phase 100]
+    [--restarts 2] [--refine-steps 300] [--track-config configs/sim_pick_place.toml]`
 Clustering runs on synthetic rigid scenes (body 0 = static world under a moving camera,
 K-1 moving objects, 0.5 px noise, occlusions), split up to K + extra clusters, then deleted
-down to K (over-segmenting then deleting is markedly more reliable than splitting to K).
+down to K (over-segmenting then deleting is markedly more reliable than splitting to K),
+then refitted; the best of `--restarts` fits is kept (`ClusterParams.restarts`).
+Tracking: 1000 query points through 6 demos x 300 frames with the config's tracker backend
+(the recorded sim demos, each played forwards then backwards to make 300 frames; no cache).
 Segmentation: 6 demos x 300 frames (gripper + force events, alignment of every segment).
 Selection: one servo segment of 6 demos x 1000 points x 100 aligned samples, lego_stack
-preset and auto. Tracking is not timed until the tracker backends exist (track_s null).
+preset and auto.
 """
 
 from __future__ import annotations
@@ -72,20 +76,76 @@ def bench_selection() -> tuple[float, float, float]:
             float(np.mean(demos.labels[auto.indices] == TARGET_BODY)))
 
 
+def bench_tracking(config: str, points: int = 1000, frames: int = 300, num_demos: int = 6
+                   ) -> tuple[float | None, str]:
+    """Seconds to track `points` queries through `num_demos` x `frames` frames of the sim
+    demos of `config` with its tracker backend, and what was tracked (or why not)."""
+    from pathlib import Path
+
+    from robotap.config import RuntimeConfig
+    from robotap.config_loader import load_config
+    from robotap.demo_format import list_demos, read_demo
+    from robotap.planning.dense_tracking import DenseTrackingParams, sample_queries
+    from robotap.tracking.factory import make_tracker
+    from robotap.tracking.protocol import concat_features, subset_features
+
+    cfg = load_config(config, RuntimeConfig, [])
+    folder = Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
+    paths = list_demos(folder)[:num_demos] if folder.exists() else []
+    if len(paths) < num_demos:
+        return None, f"{len(paths)} demos in {folder} (need {num_demos}; robotap-record)"
+    demos = [read_demo(p) for p in paths]
+    world = None
+    if cfg.tracker.backend == "oracle":
+        from robotap.drivers.sim.devices import SimWorld
+
+        world = SimWorld.create(cfg.sim)
+    tracker = make_tracker(cfg.tracker, world)
+    if hasattr(tracker, "register_demo"):
+        for demo in demos:
+            tracker.register_demo(demo)
+    queries = sample_queries(demos, DenseTrackingParams(points=points, query_frames=8))
+    start = time.perf_counter()
+    features = concat_features([
+        tracker.query_features(demo.frames, queries[queries[:, 0] == d][:, 1:4])
+        for d, demo in enumerate(demos)])
+    chunk = getattr(tracker, "max_queries", None) or features.count
+    for demo in demos:
+        # Forwards then backwards until `frames` frames: a continuous 300-frame video.
+        cycle = np.r_[np.arange(len(demo.frames)), np.arange(len(demo.frames) - 2, 0, -1)]
+        order = np.resize(cycle, frames)
+        for lo in range(0, features.count, chunk):
+            idx = np.arange(lo, min(lo + chunk, features.count))
+            tracker.set_queries(features if chunk >= features.count
+                                else subset_features(features, idx))
+            for t in order:
+                tracker.step(demo.frames[t])
+    elapsed = time.perf_counter() - start
+    return elapsed, (f"{cfg.tracker.backend} tracker, {features.count} points, {num_demos} x "
+                     f"{frames} frames of {demos[0].frames.shape[2]}x{demos[0].frames.shape[1]}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="robotap-bench plan", description=__doc__.splitlines()[0])
     parser.add_argument("--settings", nargs="+", default=["3,256,150", "4,512,200", "5,1024,300"],
                         help="clustering problems K,N,T")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--steps-per-phase", type=int, default=200)
+    parser.add_argument("--steps-per-phase", type=int, default=100)
     parser.add_argument("--loss-frames", type=int, default=64)
     parser.add_argument("--extra-clusters", type=int, default=2)
+    parser.add_argument("--restarts", type=int, default=2)
+    parser.add_argument("--refine-steps", type=int, default=300)
+    parser.add_argument("--track-config", default="configs/sim_pick_place.toml",
+                        help="whose demos and tracker backend to time ('' to skip)")
     args = parser.parse_args(argv)
 
+    track_s, tracked = bench_tracking(args.track_config) if args.track_config else (None, "skipped")
+    print(f"tracking: {'-' if track_s is None else f'{track_s:.1f} s'} ({tracked})", flush=True)
     segment_s, num_segments = bench_segmentation()
     select_s, preset_share, auto_share = bench_selection()
     params = ClusterParams(steps_per_phase=args.steps_per_phase, loss_frames=args.loss_frames,
-                           train_centroids=False)
+                           train_centroids=False, restarts=args.restarts,
+                           refine_steps=args.refine_steps)
     rows = []
     for setting in args.settings:
         k, n, t = (int(v) for v in setting.split(","))
@@ -112,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{k:>2} {n:>5} {t:>4} {seed:>4} {elapsed:>8.1f} {ari:>6.3f}")
     print(json.dumps({
         "bench": "plan",
-        "track_s": None,
+        "track_s": None if track_s is None else round(track_s, 2),
+        "tracked": tracked,
         "segment_s": round(segment_s, 5),
         "cluster_s": round(float(np.mean([r[4] for r in rows])), 2) if rows else None,
         "select_s": round(select_s, 4),

@@ -113,6 +113,30 @@ def otsu_threshold(values: np.ndarray, log: bool = False) -> float:
     return float(10**split if log else split)
 
 
+def outlier_cut(values: np.ndarray, side: str, log: bool = False, spread: float = 3.0) -> float:
+    """The edge of the bulk of a 1-D sample: median +- `spread` robust standard deviations.
+
+    values: [M] float; side: "upper" (values above are outliers) or "lower"; log: on
+    log10(values) (for scale-like quantities, > 0). The robust standard deviation is
+    1.4826 x the median absolute deviation (the std for normal data), or the plain std where
+    that is 0. For a clean-up filter
+    that should drop only what does not belong to the bulk (Otsu would split the bulk itself
+    when there is no second mode). NaN for an empty sample.
+    """
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x)]
+    if log:
+        x = np.log10(x[x > 0])
+    if x.size == 0:
+        return float("nan")
+    med = float(np.median(x))
+    sigma = 1.4826 * float(np.median(np.abs(x - med)))
+    if sigma == 0.0:  # more than half the sample is one value (e.g. visibility 1.0)
+        sigma = float(np.std(x))
+    edge = med + spread * sigma if side == "upper" else med - spread * sigma
+    return float(10**edge if log else edge)
+
+
 def _picked(name: str, value: float, method: str, quantity: str, sample: np.ndarray) -> PickedThreshold:
     s = np.asarray(sample, dtype=np.float64).ravel()
     s = s[np.isfinite(s)]
@@ -141,8 +165,11 @@ class SegmentQuantities(msgspec.Struct, frozen=True):
     """The per-point quantities the selection thresholds, for one segment ([N] each).
 
     end_visible_fraction: fraction of demos with the point visible at the last sample.
-    motion: mean over demos of the path length over the segment (through at most 11 evenly
-        spaced samples), pixels.
+    motion: median over demos of the path length over the segment (through at most 11 evenly
+        spaced samples), pixels. The median, not the mean: one tracker outlier (a point
+        reported somewhere random for a frame) adds two jumps across the image to one demo's
+        path, and with a mean a point fixed in the wrist camera (the fingers, a grasped
+        object) then "moves" as much as the scene does.
     motion_p90: the 90th percentile of `motion` over points.
     final_spread: std of the final location across the demos where it is visible at the end
         (sqrt of the summed x and y variances), pixels; inf with fewer than 2 such demos.
@@ -176,7 +203,7 @@ def segment_quantities(tracks: np.ndarray, visible: np.ndarray) -> SegmentQuanti
     coarse = np.unique(np.linspace(0, tracks.shape[2] - 1, MOTION_SAMPLES + 1).astype(int))
     step = np.linalg.norm(np.diff(tracks[:, :, coarse], axis=2), axis=-1)
     both = visible[:, :, coarse][:, :, 1:] & visible[:, :, coarse][:, :, :-1]
-    motion = (step * both).sum(2).mean(0)
+    motion = np.median((step * both).sum(2), axis=0)
     final = tracks[:, :, -1]  # [D, N, 2]
     count = end_vis.sum(0)
     w = end_vis[..., None].astype(np.float64)
@@ -220,10 +247,14 @@ def auto_thresholds(
 ) -> tuple[PlanThresholds, list[PickedThreshold]]:
     """Pick the segment's thresholds from the distributions of what they threshold.
 
-    Each picked value is the Otsu split of its quantity over the points (on a log scale for
-    the scale-like ones: motion ratio, final spread, errors); `closest_k`, `dist`, `multi_cluster`,
-    `gripper_open`, `max_force` and `max_points` come from `base`. The report says what
-    each pick saw.
+    The first-pass thresholds separate two kinds of points, so each is the Otsu split of its
+    quantity over the points (on a log scale for the scale-like ones: motion ratio, final
+    spread): `saliency`, `is_gripper`, `cross_demo_var`. `avg_err_removal` is a clean-up, so
+    it is the upper edge of the bulk of the errors (`outlier_cut`). `second_pass_saliency`
+    and `dist` are clean-ups of the bank, picked in `select_active_points` from the bank
+    (`auto_second_pass_saliency`, `auto_dist`). `closest_k`, `multi_cluster`,
+    `gripper_open`, `max_force` and `max_points` come from `base`. The report says what each
+    pick saw.
     """
     base = base or PlanThresholds()
     q = quantities
@@ -236,26 +267,49 @@ def auto_thresholds(
     saliency = pick("saliency", float(np.clip(otsu_threshold(q.end_visible_fraction), 0.05, 1.0)),
                     "otsu", "fraction of demos visible at the end", q.end_visible_fraction)
     ratio = q.motion / max(q.motion_p90, 1e-9)
-    is_gripper = pick("is_gripper", float(np.clip(otsu_threshold(ratio + 1e-3, log=True), 0.02,
-                                                   1.0)),
-                      "otsu on log10", "motion / p90 motion", ratio)
+    # Over the salient points only, the ones this filter acts on, and on a linear scale:
+    # on log10, points with ~0 motion (hardly ever seen twice in a row, or fixed in the
+    # camera up to the tracker's noise) make a mode of their own far below the rest, and
+    # Otsu split it off at 0.02 of p90, keeping the fingers and a grasped object (measured
+    # on the sim pick_place demos), which move 0.1-0.3 of p90 with tracker noise.
+    seen = ratio[q.end_visible_fraction >= saliency]
+    is_gripper = pick("is_gripper", float(np.clip(otsu_threshold(seen), 0.02, 1.0))
+                      if seen.size else base.is_gripper,
+                      "otsu", "motion / p90 motion (salient points)", seen)
     salient = (q.end_visible_fraction >= saliency) & (ratio >= is_gripper)
     spread = q.final_spread[salient & np.isfinite(q.final_spread)]
     cross = pick("cross_demo_var", otsu_threshold(spread + 1e-3, log=True) if spread.size else
                  base.cross_demo_var, "otsu on log10", "final-location std across demos, px",
                  spread)
     err = np.asarray(errors, dtype=np.float64)[np.asarray(labels) >= 0]
-    avg_err = pick("avg_err_removal", otsu_threshold(err + 1e-12, log=True) if err.size else
-                   base.avg_err_removal, "otsu on log10", "mean squared reprojection error",
-                   err)
-    second = pick("second_pass_saliency", float(np.clip(otsu_threshold(q.mean_visibility), 0.0,
-                                                         1.0)),
-                  "otsu", "mean visibility over the segment", q.mean_visibility)
+    avg_err = pick("avg_err_removal", outlier_cut(err + 1e-12, "upper", log=True) if err.size
+                   else base.avg_err_removal, "median + 3 robust std of log10",
+                   "mean squared reprojection error", err)
     thresholds = msgspec.structs.replace(
         base, saliency=saliency, is_gripper=is_gripper, cross_demo_var=max(cross, 1e-3),
-        avg_err_removal=max(avg_err, 1e-12), second_pass_saliency=second,
+        avg_err_removal=max(avg_err, 1e-12),
     )
     return thresholds, picked
+
+
+def auto_second_pass_saliency(mean_visibility: np.ndarray) -> PickedThreshold:
+    """`second_pass_saliency` from the mean visibility [M] of the bank's points: the lower
+    edge of their bulk (a clean-up: drops the points seen much less than the rest)."""
+    value = float(np.clip(outlier_cut(mean_visibility, "lower"), 0.0, 1.0)) if len(
+        mean_visibility) else 0.0
+    return _picked("second_pass_saliency", value, "median - 3 robust std",
+                   "mean visibility over the segment (bank points)", mean_visibility)
+
+
+def auto_dist(distance: np.ndarray) -> PickedThreshold:
+    """`dist` from the bank's mean K-th nearest neighbour distances [M], pixels: the upper
+    edge of their bulk on a log scale (drops isolated points; the scale of the point
+    spacing depends on the image size and the point count, so no fixed pixel value fits)."""
+    finite = np.asarray(distance, dtype=np.float64)
+    finite = finite[np.isfinite(finite)]
+    value = outlier_cut(finite, "upper", log=True) if finite.size else np.inf
+    return _picked("dist", value, "median + 3 robust std of log10",
+                   "mean K-th nearest neighbour distance, px (bank points)", finite)
 
 
 def closest_k_distance(
@@ -310,7 +364,8 @@ def select_active_points(
             f"labels [{n}] and errors {errors.shape} must match the tracks' N = {q.motion.shape[0]}"
         )
     picked: list[PickedThreshold] = []
-    if isinstance(thresholds, str):
+    auto = isinstance(thresholds, str)
+    if auto:
         if thresholds != "auto":
             raise ValueError(f"thresholds must be a PlanThresholds or 'auto'; got {thresholds!r}")
         thresholds, picked = auto_thresholds(q, labels, errors)
@@ -339,6 +394,9 @@ def select_active_points(
                     clusters.append(int(cid))
     bank = clean & np.isin(labels, clusters)
     counts["multi_cluster"] = int(bank.sum())
+    if auto:
+        picked.append(auto_second_pass_saliency(q.mean_visibility[bank]))
+        t = msgspec.structs.replace(t, second_pass_saliency=picked[-1].value)
     bank &= q.mean_visibility >= t.second_pass_saliency
     counts["second_pass_saliency"] = int(bank.sum())
     members = np.flatnonzero(bank)
@@ -346,6 +404,9 @@ def select_active_points(
         near = closest_k_distance(
             np.asarray(tracks)[:, members], np.asarray(visible)[:, members], t.closest_k
         )
+        if auto:
+            picked.append(auto_dist(near))
+            t = msgspec.structs.replace(t, dist=max(picked[-1].value, 1e-3))
         members = members[near <= t.dist]
     counts["dist"] = int(members.size)
     if members.size > t.max_points:

@@ -84,7 +84,11 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # paper selection: the clustering and the thresholds (None: picked automatically from
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
-    cluster: ClusterParams = ClusterParams()
+    # Sized for minutes, not hours, on a CPU (docs/planning.md has the measurements): every
+    # 4th frame of ~1300, 100 steps a phase, a 300-step refit, the better of 2 restarts.
+    cluster: ClusterParams = ClusterParams(
+        steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
+        restarts=2, frame_stride=4)
     thresholds: PlanThresholds | None = None
     # Extra queries inside the active object's region where its points are scarce
     # (`densify_queries`); 0 disables.

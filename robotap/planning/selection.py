@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from robotap.algorithms.active_points import ActivePointSelection
 from robotap.demo_format import Demo
 from robotap.planning.build import PlanningSection, Selector
 from robotap.planning.dense_tracking import DenseTracks
@@ -51,6 +52,16 @@ def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSectio
         # [D, L, N, ...] blocks -> the [D, N, L, ...] layout of select_active_points.
         result = select_active_points(tracks.transpose(0, 2, 1, 3), visible.transpose(0, 2, 1) > 0.5,
                                       labels, errors, thresholds, seed=params.seed + s)
+        select.report[s] = selection_note(result)
         return np.asarray(result.indices, dtype=np.int64)
 
+    # What each stage's selection kept and (auto) picked, for the plan's notes.
+    select.report = {}
     return select
+
+
+def selection_note(result: ActivePointSelection) -> str:
+    """One line: the points left after each filter, and the thresholds `auto` picked."""
+    counts = " ".join(f"{k}={v}" for k, v in result.counts.items())
+    picked = ", ".join(f"{p.name}={p.value:.4g}" for p in result.picked)
+    return f"{counts}; clusters {result.clusters}" + (f"; auto: {picked}" if picked else "")

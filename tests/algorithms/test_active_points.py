@@ -11,6 +11,7 @@ from robotap.algorithms.active_points import (
     PlanThresholds,
     closest_k_distance,
     otsu_threshold,
+    outlier_cut,
     segment_quantities,
     select_active_points,
 )
@@ -106,6 +107,50 @@ def test_otsu_and_validation():
         msgspec.convert({"saliencyy": 0.5}, PlanThresholds)
     assert PRESETS["juggling_stack"].avg_err_removal == 0.0005
     assert PRESETS["pass_butter"].cross_demo_var == 60
+
+
+def test_outlier_cut_marks_the_edge_of_the_bulk():
+    rng = np.random.default_rng(0)
+    values = np.r_[rng.normal(5.0, 1.0, 2000), np.full(40, 30.0)]
+    # median +- 3 robust std of N(5, 1): 2 and 8, whatever the 2 % of outliers at 30.
+    assert outlier_cut(values, "upper") == pytest.approx(8.0, abs=0.2)
+    assert outlier_cut(values, "lower") == pytest.approx(2.0, abs=0.2)
+    scale = np.r_[10 ** rng.normal(-4, 0.1, 500), np.full(10, 0.05)]
+    assert outlier_cut(scale, "upper", log=True) == pytest.approx(10**-3.7, rel=0.15)
+    assert np.isnan(outlier_cut(np.array([]), "upper"))
+    # Most points always visible (no spread about the median): the std sets the width, so a
+    # point visible 90 % of the time is not cut.
+    visibility = np.r_[np.ones(80), np.full(20, 0.9)]
+    assert 0.8 < outlier_cut(visibility, "lower") < 0.9
+
+
+def test_motion_is_not_made_by_one_outlier_demo():
+    # A point fixed in the camera in 5 demos; in one demo the tracker puts it 300 px away
+    # for one sample. The median over demos keeps its motion at 0 (a mean gives 100 px).
+    tracks = np.full((5, 2, 11, 2), 100.0)
+    tracks[:, 1, :, 0] += np.linspace(0, 200, 11)  # a second point that moves 200 px
+    tracks[2, 0, 5] = [400.0, 100.0]
+    q = segment_quantities(tracks, np.ones((5, 2, 11), bool))
+    np.testing.assert_allclose(q.motion, [0.0, 200.0])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_auto_drops_points_fixed_in_the_camera_despite_tracker_outliers(seed):
+    # As the oracle tracker does: 1 % of observations somewhere random. The gripper's points
+    # then have motion 0.1-0.3 of p90 in some demos; auto must still split them off.
+    demos = make_servo_demos(6, 600, 60, seed)
+    rng = np.random.default_rng(seed)
+    tracks = demos.tracks.copy()
+    out = rng.random(tracks.shape[:3]) < 0.01
+    tracks[out] = rng.uniform(0, 256, (int(out.sum()), 2))
+    labels, errors = _cluster_output(demos.labels, seed)
+    result = select_active_points(tracks, demos.visible, labels, errors, "auto", seed=0)
+    assert np.mean(demos.labels[result.indices] == TARGET_BODY) >= 0.9
+    assert result.indices.size >= 100
+    picked = {p.name: p for p in result.picked}
+    assert picked["is_gripper"].quantity.endswith("(salient points)")
+    assert {"second_pass_saliency", "dist"} <= set(picked)
+    assert result.thresholds.dist == picked["dist"].value
 
 
 def test_auto_segmentation_thresholds_split_the_modes():

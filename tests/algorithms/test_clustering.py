@@ -100,6 +100,46 @@ def test_validation_names_the_problem():
                        episode_starts=np.array([0, 7]))
 
 
+def test_frame_stride_keeps_every_episodes_first_frame(monkeypatch):
+    # Two episodes of 7 and 6 frames, every 3rd frame: 0 3 6 | 7 10 -> 5 frames, episodes
+    # starting at 0 and 3 of the kept frames.
+    seen = {}
+
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+        seen["padded"] = padded
+        return np.zeros((num_kept, k_fin))
+
+    monkeypatch.setattr(fit, "_fit_once", fake_fit)
+    tracks = np.tile(np.arange(13, dtype=np.float32)[None, :, None], (3, 1, 2))
+    cluster_tracks(tracks, np.ones((3, 13), bool), (100, 100), 2,
+                   ClusterParams(frame_stride=3), episode_starts=np.array([0, 7]))
+    points, vis, layout, _, frame_mask = seen["padded"]
+    np.testing.assert_allclose(points[0, :5, 0] * 100, [0, 3, 6, 7, 10], atol=1e-4)
+    assert frame_mask.sum() == 5 and vis[:3, :5].all() and not vis[:, 5:].any()
+    np.testing.assert_array_equal(layout[0, :3], [0, 1, 2])
+    np.testing.assert_array_equal(layout[1, :2], [3, 4])
+    assert (layout[0, 3:] == -1).all() and (layout[1, 2:] == -1).all()
+
+
+def test_restarts_keep_the_fit_with_the_lowest_error(monkeypatch):
+    # Restart seeds 5, 6, 7; seed 6's clusters explain the points best.
+    good = np.array([[1.0, 50.0], [40.0, 2.0], [30.0, 1.0]])
+    bad = np.array([[20.0, 25.0], [20.0, 25.0], [30.0, 9.0]])
+    seeds = []
+
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+        seeds.append(seed)
+        return good if seed == 6 else bad
+
+    monkeypatch.setattr(fit, "_fit_once", fake_fit)
+    result = cluster_tracks(np.zeros((3, 4, 2)), np.ones((3, 4), bool), (8, 8), 2,
+                            ClusterParams(restarts=3), seed=5)
+    assert seeds == [5, 6, 7]
+    np.testing.assert_array_equal(result.labels, [0, 1, 1])
+    np.testing.assert_allclose(result.errors, [1 / 4, 2 / 4, 1 / 4])
+    assert result.final_loss == pytest.approx(4.0 / 12)
+
+
 @pytest.mark.slow
 def test_recovers_rigid_bodies_on_a_generated_scene():
     # 3 bodies (static world + 2 objects), moving camera, 0.5 px noise, occlusions.

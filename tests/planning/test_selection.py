@@ -35,5 +35,7 @@ def test_paper_selection_picks_the_target_body(tmp_path):
     # 30% of the points are on the target. With this short clustering (150 steps a phase)
     # the votes keep the target's cluster and one neighbour: about 0.7 on target, measured.
     assert len(chosen) >= 40 and on_target >= 0.6, (len(chosen), on_target)
+    # What the stage kept after each filter goes to the plan's notes (build_plan).
+    assert select.report[0].startswith("points=256 ") and f"selected={len(chosen)}" in select.report[0]
     # The clustering is cached: a second selector over the same tracks does not refit.
     assert len(list(tmp_path.glob("clusters_*.npz"))) == 1

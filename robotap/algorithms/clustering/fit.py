@@ -62,6 +62,15 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     train_centroids: also optimise the centroid bank and its time weights (the reference
         does); False freezes the bank at its data initialisation, so the encoder output is
         computed once (about 2x faster per step on CPU).
+    restarts: independent fits (seeds seed, seed + 1, ...); the one whose final clusters
+        explain the tracks best (lowest mean squared reprojection error per visible
+        observation) is returned. All restarts share one compiled program. The fit falls
+        into a local minimum (a body split in two, two bodies merged) on some seeds; its
+        error then stays several times that of a correct segmentation, so the lowest error
+        picks a good restart when one exists.
+    frame_stride: cluster on every `frame_stride`-th frame of each episode only (1 = all).
+        Rigid motion is smooth, so long demos lose little; cost per step and memory scale
+        with the frames kept. Errors are then per visible kept frame.
     """
 
     steps_per_phase: Annotated[int, msgspec.Meta(ge=1, le=100_000)] = 500
@@ -78,6 +87,8 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     fit_first: bool = True
     depth_penalty: Literal["reference", "clamp"] = "clamp"
     point_fit: Annotated[float, msgspec.Meta(ge=0.0)] = 1.0
+    restarts: Annotated[int, msgspec.Meta(ge=1, le=64)] = 1
+    frame_stride: Annotated[int, msgspec.Meta(ge=1, le=64)] = 1
 
 
 class ClusterResult(msgspec.Struct, frozen=True):
@@ -90,7 +101,8 @@ class ClusterResult(msgspec.Struct, frozen=True):
     sum_errors: [N, num_clusters] float, summed squared error under every cluster (NaN rows
         for -1); labels = argmin over the last axis.
     num_clusters: K_fin.
-    final_loss: the training loss of the last step (mean squared error per visible point).
+    final_loss: mean squared reprojection error per visible observation under each point's
+        best final cluster (x/W, y/H units; of the restart kept, see `restarts`).
     """
 
     labels: np.ndarray
@@ -280,7 +292,20 @@ def cluster_tracks(
     k_fin = k_max if final_clusters is None else int(final_clusters)
     if not 1 <= k_fin <= k_max:
         raise ValueError(f"need 1 <= final_clusters <= max_clusters; got {k_fin}, {k_max}")
-    n_in, t_in = visible.shape
+    n_in, t_all = visible.shape
+    starts = np.array([0] if episode_starts is None else episode_starts, dtype=np.int64)
+    if starts.size == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= t_all:
+        raise ValueError(f"episode_starts must increase from 0 and stay below T={t_all}; got {starts}")
+    # Frame subsampling within each episode (every episode keeps its first frame).
+    ends = np.r_[starts[1:], t_all]
+    frame_index = np.concatenate(
+        [np.arange(a, b, params.frame_stride) for a, b in zip(starts, ends, strict=True)]
+    )
+    lengths = np.array([len(range(a, b, params.frame_stride)) for a, b in zip(starts, ends, strict=True)])
+    starts = np.r_[0, np.cumsum(lengths)[:-1]]
+    tracks, visible = tracks[:, frame_index], visible[:, frame_index]
+    t_in = frame_index.size
+
     keep = visible.mean(1) > params.low_visibility
     kept = np.flatnonzero(keep)
     if kept.size == 0:
@@ -288,31 +313,59 @@ def cluster_tracks(
             f"no point is visible in more than {params.low_visibility:.0%} of the {t_in} frames"
         )
     height, width = image_size
-    n, t, slots = _bucket_points(kept.size), _bucket_frames(t_in), _bucket_slots(k_max)
+    n, t = _bucket_points(kept.size), _bucket_frames(t_in)
 
     points = np.zeros((n, t, 2), np.float32)
     vis = np.zeros((n, t), np.float32)
     points[: kept.size, :t_in] = tracks[kept] / np.array([width, height], np.float32)
     vis[: kept.size, :t_in] = visible[kept]
     points *= vis[..., None]  # positions where invisible never matter
-    starts = np.array([0] if episode_starts is None else episode_starts, dtype=np.int64)
-    if starts.size == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= t_in:
-        raise ValueError(f"episode_starts must increase from 0 and stay below T={t_in}; got {starts}")
-    ends = np.r_[starts[1:], t_in]
-    layout = np.full((starts.size, _bucket_frames(int((ends - starts).max()))), -1, np.int32)
-    for row, (a, b) in enumerate(zip(starts, ends, strict=True)):
-        layout[row, : b - a] = np.arange(a, b)
+    layout = np.full((starts.size, _bucket_frames(int(lengths.max()))), -1, np.int32)
+    for row, (a, length) in enumerate(zip(starts, lengths, strict=True)):
+        layout[row, :length] = np.arange(a, a + length)
     point_mask = (np.arange(n) < kept.size).astype(np.float32)
     frame_mask = (np.arange(t) < t_in).astype(np.float32)
+    padded = (points, vis, layout, point_mask, frame_mask)
 
+    best = None
+    for r in range(params.restarts):
+        errors_all = _fit_once(padded, kept.size, k_max, k_fin, params, seed + r)
+        # Mean squared error per visible observation under the points' best clusters.
+        score = float(errors_all.min(axis=1).sum() / max(vis.sum(), 1.0))
+        if best is None or score < best[0]:
+            best = (score, errors_all)
+    fit_error, errors_all = best
+    labels_kept = np.argmin(errors_all, axis=1)
+    counts = np.maximum(visible[kept].sum(1), 1)
+    labels = np.full(n_in, -1, np.int64)
+    labels[kept] = labels_kept
+    errors = np.full(n_in, np.nan)
+    errors[kept] = errors_all[np.arange(kept.size), labels_kept] / counts
+    sum_errors = np.full((n_in, k_fin), np.nan)
+    sum_errors[kept] = errors_all
+    return ClusterResult(
+        labels=labels, errors=errors, sum_errors=sum_errors, num_clusters=k_fin,
+        final_loss=fit_error,
+    )
+
+
+def _fit_once(
+    padded: tuple, num_kept: int, k_max: int, k_fin: int, params: ClusterParams, seed: int
+) -> np.ndarray:
+    """One fit from `seed`: split to k_max, delete to k_fin; summed errors [num_kept, k_fin].
+
+    padded: (points [N, T, 2], vis [N, T], layout [E, L], point_mask [N], frame_mask [T]).
+    """
+    points, vis, layout, point_mask, frame_mask = padded
+    slots = _bucket_slots(k_max)
     rng = np.random.default_rng(seed)
-    centroid_index = rng.integers(0, kept.size, size=model.NUM_CENTROIDS)
+    centroid_index = rng.integers(0, num_kept, size=model.NUM_CENTROIDS)
     key = jax.random.PRNGKey(seed)
     key, init_key = jax.random.split(key)
     net = model.init_params(init_key, points, vis, centroid_index, slots)
     encoding = None
     if not params.train_centroids:
-        encoding = jax.jit(model.encode_points)(net, jnp.asarray(points), jnp.asarray(vis))
+        encoding = _encode(net, jnp.asarray(points), jnp.asarray(vis))
     data = (
         jnp.asarray(points), jnp.asarray(vis), encoding, jnp.asarray(layout),
         jnp.asarray(point_mask), jnp.asarray(frame_mask),
@@ -332,7 +385,6 @@ def cluster_tracks(
         focal=params.focal_length, train_centroids=params.train_centroids,
         loss_frames=params.loss_frames, penalty_range=penalty, point_fit=params.point_fit,
     )
-    last_loss = float("nan")
 
     def heads_to_numpy(p):
         return np.array(p["point_head"]), np.array(p["transform_head"])
@@ -345,7 +397,7 @@ def cluster_tracks(
                       "transform_head": jnp.asarray(transform_head)}
 
     if params.fit_first:
-        state, _, losses = _run_phase(
+        state, _, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **static,
         )
@@ -353,11 +405,10 @@ def cluster_tracks(
         state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
 
     for _ in range(k_max - 1):  # split phases: K -> K + 1 at the end of each
-        state, ema, losses = _run_phase(
+        state, ema, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_SPLIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **static,
         )
-        last_loss = float(losses[-1])
         ema = np.where(active, np.asarray(ema), np.inf)
         j = int(np.argmin(ema))
         new = int(np.flatnonzero(~active)[0])
@@ -375,11 +426,10 @@ def cluster_tracks(
     while active.sum() > k_fin:  # delete phases: K -> K - 1 at the end of each
         k = int(active.sum())
         keep_best = min(k, k - k_fin + 3)
-        state, ema, losses = _run_phase(
+        state, ema, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_DELETE), jnp.float32(keep_best),
             jnp.float32(max(total, 1)), **static,
         )
-        last_loss = float(losses[-1])
         ema = np.where(active, np.asarray(ema), np.inf)
         active[int(np.argmin(ema))] = False
         # Adam keeps its moments after a deletion (the deleted slot's are simply unused).
@@ -389,27 +439,18 @@ def cluster_tracks(
         # Plain fit of the final clusters (not in the reference, whose last deletion lands on
         # its last step): lets the survivors absorb the deleted clusters' points.
         state = (state[0], opt.init(state[0]), *state[2:5], jnp.float32(0.0))
-        state, _, losses = _run_phase(
+        state, _, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **(static | {"steps": params.refine_steps or params.steps_per_phase}),
         )
-        last_loss = float(losses[-1])
 
     errors_all = np.asarray(
         _evaluate(
             state[0], state[2], data, focal=params.focal_length,
             train_centroids=params.train_centroids, penalty_range=penalty,
         )
-    )[: kept.size][:, active]
-    labels_kept = np.argmin(errors_all, axis=1)
-    counts = np.maximum(visible[kept].sum(1), 1)
-    labels = np.full(n_in, -1, np.int64)
-    labels[kept] = labels_kept
-    errors = np.full(n_in, np.nan)
-    errors[kept] = errors_all[np.arange(kept.size), labels_kept] / counts
-    sum_errors = np.full((n_in, k_fin), np.nan)
-    sum_errors[kept] = errors_all
-    return ClusterResult(
-        labels=labels, errors=errors, sum_errors=sum_errors, num_clusters=k_fin,
-        final_loss=last_loss,
-    )
+    )[:num_kept][:, active]
+    return errors_all
+
+
+_encode = jax.jit(model.encode_points)
