@@ -85,6 +85,7 @@ def test_candidate_losses_split_and_delete():
 
 def test_buckets():
     assert fit._bucket_points(200) == 256 and fit._bucket_points(257) == 512
+    assert fit._bucket_points(1536) == 1536 and fit._bucket_points(1537) == 1792
     assert fit._bucket_frames(150) == 192 and fit._bucket_frames(300) == 320
 
 

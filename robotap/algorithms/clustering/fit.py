@@ -113,7 +113,9 @@ class ClusterResult(msgspec.Struct, frozen=True):
 
 
 def _bucket_points(n: int) -> int:
-    return max(256, 1 << math.ceil(math.log2(max(n, 1))))
+    # Multiples of 256, not powers of 2: a step costs about N, and 1536 tracked points (the
+    # sim configs) would pay for 2048. One problem compiles once whatever its bucket.
+    return max(256, 256 * math.ceil(n / 256))
 
 
 def _bucket_frames(t: int) -> int:
