@@ -47,6 +47,7 @@ from robotap.algorithms.targets import (
     final_threshold_px,
     follow_threshold_px,
     percentile_error_px,
+    registered_final_target,
 )
 from robotap.motion_plan import (
     ConstantMotionStage,
@@ -256,13 +257,13 @@ def stage_kind(stage: object) -> str:
 class _Segment:
     """A servo segment's arrays decoded once (float64) and its final-phase target."""
 
-    def __init__(self, stage: ServoStage | ForceStage) -> None:
+    def __init__(self, stage: ServoStage | ForceStage, final_target: str = "mean") -> None:
         _, tracks, vis = stage.segment.arrays()
         self.tracks = np.asarray(tracks, dtype=np.float64)  # [D, T, N, 2]
         self.visibility = np.asarray(vis, dtype=np.float64)  # [D, T, N]
-        self.final_points, self.final_visibility = final_phase_target(
-            self.tracks[:, -1], self.visibility[:, -1]
-        )
+        target = registered_final_target if final_target == "registered" else final_phase_target
+        self.final_points, self.final_visibility = target(self.tracks[:, -1],
+                                                          self.visibility[:, -1])
         self.image_size = stage.segment.image_size
         self.num_demos, self.num_frames, self.num_points = self.visibility.shape
 
@@ -283,7 +284,8 @@ class StageMachine:
         self.params = params
         self.dof = plan.dof
         self._segments: dict[int, _Segment] = {
-            i: _Segment(s) for i, s in enumerate(plan.stages) if isinstance(s, (ServoStage, ForceStage))
+            i: _Segment(s, self.params.targets.final_target)
+            for i, s in enumerate(plan.stages) if isinstance(s, (ServoStage, ForceStage))
         }
 
     # ----------------------------------------------------------------------------- helpers

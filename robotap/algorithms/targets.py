@@ -11,7 +11,7 @@ step so that noise cannot keep a stage from ending.
 from __future__ import annotations
 
 import math
-from typing import Annotated, NamedTuple
+from typing import Annotated, Literal, NamedTuple
 
 import msgspec
 import numpy as np
@@ -21,6 +21,7 @@ __all__ = [
     "DemoChoice",
     "choose_nearest_demo",
     "final_phase_target",
+    "registered_final_target",
     "percentile_error_px",
     "final_threshold_px",
     "follow_should_advance",
@@ -44,6 +45,13 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         (paper: 1.0, a fixed 12 px). Above 1 it does for the follow phase what the paper's
         growth does for the final one: a frame whose error a noisy tracker cannot bring
         under 12 px is passed after a while instead of stalling the stage until its timeout.
+    final_target: "mean" (the paper): each point's visibility-weighted mean over demos;
+        "registered": the same average taken after aligning the demos' last frames by image
+        similarities (`registered_final_target`). The paper's mean assumes a funnel: every
+        demo ends with the object in the same place in the image. Demos that end at
+        different camera yaws (a grasped object held at another angle) break it, and their
+        plain mean is a shrunken, smeared pattern: the servo then stops high (a smaller
+        pattern is a farther camera) and releases above the target.
     """
 
     follow_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 12.0
@@ -54,6 +62,7 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     visibility_threshold: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.5
     min_common_points: Annotated[int, msgspec.Meta(ge=1)] = 8
     follow_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.0
+    final_target: Literal["mean", "registered"] = "mean"
 
 
 _DEFAULT_TARGETS = TargetParams()  # frozen: safe to share as a default
@@ -117,6 +126,67 @@ def final_phase_target(
     mean = (np.where(w[..., None] > 0, pts, 0.0) * w[..., None]).sum(axis=0) / safe[:, None]
     mean[total <= 0] = np.nan
     return mean, w.mean(axis=0)
+
+
+def registered_final_target(
+    demo_last_points: np.ndarray, demo_last_visibility: np.ndarray, min_common: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """The final-phase goal as one consistent configuration: the demos' last frames aligned to
+    each other by image similarities, averaged, and put at the demos' mean pose.
+
+    demo_last_points: [D, N, 2] px; demo_last_visibility: [D, N] in [0, 1].
+    The demo seeing most points is the reference; every demo sharing at least `min_common`
+    visible points with it is mapped onto it by the least-squares similarity of the shared
+    points; the visibility-weighted mean of the mapped points is the shape; the shape is
+    mapped back by the mean of the inverse similarities (log-scale, angle and translation
+    averaged). With identical poses this is the plain mean. Demos sharing too few points are
+    left out. Returns (points [N, 2], visibility [N]) like `final_phase_target`.
+    """
+    pts = np.asarray(demo_last_points, dtype=np.float64)
+    w = np.asarray(demo_last_visibility, dtype=np.float64)
+    w = np.where(np.isfinite(w) & np.isfinite(pts).all(axis=2), np.clip(w, 0.0, 1.0), 0.0)
+    seen = w >= 0.5
+    ref = int(np.argmax(seen.sum(axis=1)))
+    if seen[ref].sum() < min_common:
+        return final_phase_target(pts, w)
+    centre = pts[ref, seen[ref]].mean(axis=0)
+    mapped = np.zeros_like(pts)
+    weights = np.zeros_like(w)
+    inverse_k, inverse_centre = [], []
+    for d in range(pts.shape[0]):
+        common = seen[d] & seen[ref]
+        if common.sum() < min_common:
+            continue
+        # demo d -> ref: y = k (x - ca) + cb
+        k, ca, cb = _similarity(pts[d, common], pts[ref, common])
+        z = (pts[d] - ca) @ np.array([1.0, 1j]) * k
+        mapped[d] = np.stack([z.real, z.imag], axis=1) + cb
+        weights[d] = w[d]
+        # ref -> demo d: x = (y - centre) / k + t, t = where demo d has ref's centre.
+        inverse_k.append(1.0 / k)
+        inverse_centre.append(_to_xy((centre - cb) @ np.array([1.0, 1j]) / k) + ca)
+    shape, _ = final_phase_target(mapped, weights)
+    inv = np.array(inverse_k)
+    k_mean = math.exp(float(np.mean(np.log(np.abs(inv))))) * np.exp(
+        1j * float(np.angle(np.mean(np.exp(1j * np.angle(inv))))))
+    goal = _to_xy((shape - centre) @ np.array([1.0, 1j]) * k_mean) + np.mean(inverse_centre, axis=0)
+    return goal, w.mean(axis=0)
+
+
+def _to_xy(z: np.ndarray | complex) -> np.ndarray:
+    z = np.asarray(z)
+    return np.stack([z.real, z.imag], axis=-1)
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[complex, np.ndarray, np.ndarray]:
+    """Least-squares similarity src -> dst ([M, 2] each) as dst ~ k (src - ca) + cb with k
+    complex (scale and angle): returns (k, ca, cb)."""
+    ca, cb = src.mean(axis=0), dst.mean(axis=0)
+    za = (src - ca) @ np.array([1.0, 1j])
+    zb = (dst - cb) @ np.array([1.0, 1j])
+    denom = float(np.vdot(za, za).real)
+    k = complex(np.vdot(za, zb) / denom) if denom > 1e-12 else 1.0 + 0j
+    return k, ca, cb
 
 
 def percentile_error_px(

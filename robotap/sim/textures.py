@@ -43,22 +43,35 @@ def object_texture(seed: int, base_rgb: tuple[float, float, float], size: int = 
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def target_texture(seed: int, size: int = 128) -> np.ndarray:
-    """A target pad: concentric rings, a cross and noise, bright and unlike any object."""
+def target_texture(seed: int, size: int = 512) -> np.ndarray:
+    """A target pad: rings and a cross under multi-scale colour noise and marks of many sizes.
+
+    The rings make it read as a target; alone they are self-similar (a patch matches itself
+    along its ring and at its mirror), which a tracker cannot tell apart. The noise octaves
+    down to a few texels and ~600 marks from 2 to 12 texels give every patch its own look at
+    any distance a wrist camera sees the pad from (0.5 m to a few cm: 512 texels over the
+    pad keep detail under magnification).
+    """
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:size, 0:size]
     r = np.hypot(xx - size / 2 + 0.5, yy - size / 2 + 0.5) / (size / 2)
     rings = (np.floor(r * 5) % 2).astype(float)
-    noise = value_noise(rng, size, 8)
-    img = np.stack([0.95 - 0.5 * rings, 0.85 - 0.1 * noise, 0.2 + 0.6 * rings * noise], axis=-1)
+    noise = (0.4 * value_noise(rng, size, 6) + 0.3 * value_noise(rng, size, 24)
+             + 0.2 * value_noise(rng, size, 96) + 0.1 * rng.random((size, size)))
+    img = np.stack([0.95 - 0.45 * rings, 0.45 + 0.5 * noise, 0.15 + 0.55 * rings * noise],
+                   axis=-1) * (0.7 + 0.5 * noise[..., None])
     cross = (np.abs(xx - size / 2) < size / 40) | (np.abs(yy - size / 2) < size / 40)
-    img[cross] = (0.1, 0.1, 0.6)
-    # Small marks everywhere: corners for a tracker inside the otherwise smooth rings.
-    for _ in range(40):
+    img[cross] = np.array([0.1, 0.1, 0.6]) * (0.6 + 0.8 * noise[cross][:, None])
+    for _ in range(600):
         cx, cy = rng.integers(0, size, 2)
-        rad = rng.integers(size // 64 + 1, size // 28 + 2)
-        mask = (np.abs(xx - cx) < rad) & (np.abs(yy - cy) < rad)
-        img[mask] = (0.05, 0.05, 0.05) if rng.random() < 0.5 else (1.0, 1.0, 1.0)
+        rad = int(rng.integers(2, 13))
+        y0, y1, x0, x1 = max(0, cy - rad), min(size, cy + rad), max(0, cx - rad), min(size, cx + rad)
+        wy, wx = yy[y0:y1, x0:x1] - cy, xx[y0:y1, x0:x1] - cx
+        if rng.random() < 0.5:
+            mask = wx**2 + wy**2 < rad * rad
+        else:
+            mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
+        img[y0:y1, x0:x1][mask] = rng.choice([0.05, 1.0]) * (0.5 + 0.5 * rng.random(3))
     img[r > 0.97] = (0.05, 0.05, 0.05)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 

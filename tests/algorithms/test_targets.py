@@ -85,3 +85,44 @@ def test_follow_threshold_is_fixed_by_default_and_grows_per_step_when_asked():
     grown = TargetParams(follow_threshold_growth=1.01)
     assert follow_threshold_px(0, grown) == 12.0
     assert abs(follow_threshold_px(22, grown) - 12.0 * 1.01 ** 22) < 1e-9  # 14.96 px
+
+
+def _rotated_demos(seed: int, demos: int = 6, n: int = 40, yaw_deg: float = 15.0):
+    """The same pattern ending at a different image rotation, scale and shift in each demo."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-120, 120, (n, 2))
+    ang = np.radians(rng.uniform(-yaw_deg, yaw_deg, demos))
+    scale = np.exp(rng.uniform(-0.05, 0.05, demos))
+    shift = rng.uniform(-10, 10, (demos, 2))
+    pts = np.zeros((demos, n, 2))
+    for d in range(demos):
+        c, s = math.cos(ang[d]), math.sin(ang[d])
+        pts[d] = base @ np.array([[c, -s], [s, c]]).T * scale[d] + [320, 240] + shift[d]
+    c, s = math.cos(ang.mean()), math.sin(ang.mean())
+    mean_pose = (base @ np.array([[c, -s], [s, c]]).T * np.exp(np.log(scale).mean())
+                 + [320, 240] + shift.mean(axis=0))
+    vis = (rng.random((demos, n)) > 0.3).astype(float)
+    return pts, vis, mean_pose
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_registered_final_target_is_the_pattern_at_the_demos_mean_pose(seed):
+    from robotap.algorithms.targets import registered_final_target
+
+    pts, vis, mean_pose = _rotated_demos(seed)
+    goal, goal_vis = registered_final_target(pts, vis)
+    np.testing.assert_allclose(goal, mean_pose, atol=0.5)
+    np.testing.assert_allclose(goal_vis, vis.mean(axis=0))
+    # The plain mean of rotated copies, each point over other demos, is no consistent pose.
+    plain, _ = final_phase_target(pts, vis)
+    assert np.abs(plain - mean_pose).max() > 5.0
+
+
+def test_registered_final_target_equals_the_mean_when_demos_agree():
+    from robotap.algorithms.targets import registered_final_target
+
+    pts, vis, _ = _rotated_demos(0, yaw_deg=0.0)
+    pts = np.repeat(pts[:1], 6, axis=0) + np.random.default_rng(1).normal(0, 0.5, pts.shape)
+    goal, _ = registered_final_target(pts, vis)
+    plain, _ = final_phase_target(pts, vis)
+    np.testing.assert_allclose(goal, plain, atol=0.3)
