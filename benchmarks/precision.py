@@ -168,7 +168,7 @@ async def run_protocol(cfg, args) -> dict:
                 outcome = await run_one_episode(cfg, actors, world, tracker, plan, seed,
                                                 run_root)
                 x, y = world.task.placement_offset_mm(world.physics)
-                placed = bool(world.task.on_target(world.physics)
+                placed = bool(on_pad_footprint(x, y) and world.task.on_target(world.physics)
                               and world.task.released(world.physics, "cube"))
                 runs.append({"seed": seed, "x_mm": x, "y_mm": y, "placed": placed,
                              "success": outcome.success, "plan_outcome": outcome.plan_outcome,
@@ -198,6 +198,14 @@ def save_results(out: Path, cfg, args, results: dict, wall_s: float) -> None:
     write_atomic(out, json.dumps(payload, indent=1).encode())
 
 
+def on_pad_footprint(x_mm: float, y_mm: float) -> bool:
+    """The cube's centre is over the pad: the task's height test alone also passes for a cube
+    lying on the table, 4 mm below the pad's top (within its 4 mm tolerance)."""
+    from robotap.sim.tasks.pick_place import PAD_HALF
+
+    return abs(x_mm) <= 1000 * PAD_HALF[0] and abs(y_mm) <= 1000 * PAD_HALF[1]
+
+
 def condition_stats(results: dict):
     import numpy as np
 
@@ -206,7 +214,8 @@ def condition_stats(results: dict):
     stats = {"demos": placement_stats(np.array([[d["x_mm"], d["y_mm"]]
                                                 for d in results["demos"]]))}
     for name, runs in results["runs"].items():
-        placed = [[r["x_mm"], r["y_mm"]] for r in runs if r["placed"]]
+        placed = [[r["x_mm"], r["y_mm"]] for r in runs
+                  if r["placed"] and on_pad_footprint(r["x_mm"], r["y_mm"])]
         stats[name] = placement_stats(np.array(placed))
     return stats
 
@@ -238,7 +247,8 @@ def print_table(results: dict, args) -> None:
     print("bias = |(mean x, mean y)|, spread = sqrt((sd(x)^2 + sd(y)^2) / 2); success = the "
           "task's test (< 15 mm, resting on the pad, released)")
     for name, runs in results["runs"].items():
-        missed = [r for r in runs if not r["placed"]]
+        missed = [r for r in runs
+                  if not (r["placed"] and on_pad_footprint(r["x_mm"], r["y_mm"]))]
         if missed:
             why = ", ".join(f"seed {r['seed']}: {r['plan_outcome']} ({r['reason']})"
                             for r in missed[:5])
@@ -258,7 +268,8 @@ def scatter_png(results: dict, title: str, size: int = 640) -> bytes:
 
     points = {"demos": [(d["x_mm"], d["y_mm"]) for d in results["demos"]]}
     for name, runs in results["runs"].items():
-        points[name] = [(r["x_mm"], r["y_mm"]) for r in runs if r["placed"]]
+        points[name] = [(r["x_mm"], r["y_mm"]) for r in runs
+                        if r["placed"] and on_pad_footprint(r["x_mm"], r["y_mm"])]
     every = np.array([p for v in points.values() for p in v] or [(0.0, 0.0)])
     half = max(10.0, 5.0 * math.ceil(float(np.abs(every).max()) * 1.1 / 5.0))
     img = np.full((size, size, 3), 255, np.uint8)

@@ -147,6 +147,9 @@ def test_bench_table_counts_only_placed_runs_and_draws_them():
                "runs": {"near": [{"x_mm": 2.0, "y_mm": 2.0, "placed": True, "success": True},
                                  {"x_mm": 4.0, "y_mm": 2.0, "placed": True, "success": True},
                                  {"x_mm": 90.0, "y_mm": 9.0, "placed": False,
+                                  "success": False},
+                                 # resting on the table beside the pad passes the height test
+                                 {"x_mm": 190.0, "y_mm": 4.0, "placed": True,
                                   "success": False}]}}
     stats = bench["condition_stats"](results)
     assert stats["near"].n == 2 and stats["near"].mean_x == pytest.approx(3.0)
