@@ -3,6 +3,7 @@ in simulation: placement error of `pick_place` at three new pad placements.
 
     robotap-bench precision [--runs R] [--tracker oracle|classical|tapir] [--out results.json]
                             [--png placements.png] [--conditions near,far,rotated] [--record]
+                            [--from-results results.json]
 
 6 demos from 3 pad/cube configurations (2 each; `robotap/sim/precision.py`), recorded by the
 scripted demonstrator into `demos/precision_pick_place/` (once), one plan built from them
@@ -333,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the monitor actor (a Rerun recording per run)")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                     help="override a value of configs/sim_pick_place.toml (repeatable)")
+    ap.add_argument("--from-results", type=Path, default=None, metavar="JSON",
+                    help="run nothing: print the table, plot and JSON line of an earlier "
+                         "--out file")
     args = ap.parse_args(argv)
     args.conditions = [c for c in args.conditions.split(",") if c]
     unknown = [c for c in args.conditions if c not in CONDITIONS]
@@ -341,14 +345,21 @@ def main(argv: list[str] | None = None) -> int:
               if unknown else f"precision: --runs must be >= 1, got {args.runs}",
               file=sys.stderr)
         return 2
-    try:
-        cfg = load_cfg(args)
-    except ConfigError as exc:
-        print(f"precision: {exc}", file=sys.stderr)
-        return 2
-
-    results = asyncio.run(run_protocol(cfg, args))
-    save_results(args.out, cfg, args, results, results["wall_s"])
+    if args.from_results is not None:
+        try:
+            results = json.loads(args.from_results.read_text())
+            args.tracker, args.runs = results["tracker"], results["runs_per_condition"]
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"precision: --from-results {args.from_results}: {exc}", file=sys.stderr)
+            return 2
+    else:
+        try:
+            cfg = load_cfg(args)
+        except ConfigError as exc:
+            print(f"precision: {exc}", file=sys.stderr)
+            return 2
+        results = asyncio.run(run_protocol(cfg, args))
+        save_results(args.out, cfg, args, results, results["wall_s"])
     print_table(results, args)
     from robotap.atomic import write_atomic
 
@@ -356,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         results, f"pick_place placements, tracker {args.tracker}, {args.runs} runs/condition"))
     n_runs = sum(len(v) for v in results["runs"].values())
     print(f"wall time: {results['wall_s']:.0f} s ({results['wall_s'] / max(n_runs, 1):.1f} s "
-          f"per run); results: {args.out}; scatter plot: {args.png}")
+          f"per run); results: {args.from_results or args.out}; scatter plot: {args.png}")
 
     stats = condition_stats(results)
     line: dict[str, object] = {"bench": "precision", "tracker": args.tracker, "runs": args.runs}

@@ -161,3 +161,29 @@ def test_bench_table_counts_only_placed_runs_and_draws_them():
     assert img.shape == (200, 200, 3)
     # Near's colour is on the plot (its two placed runs).
     assert (np.abs(img.astype(int) - bench["COLOURS"]["near"]).sum(axis=-1) < 30).any()
+
+
+def test_bench_reprints_an_earlier_results_file(tmp_path, capsys):
+    import json
+
+    bench = runpy.run_path(str(BENCH), run_name="robotap_bench_test")
+    runs = [{"seed": 1000 + i, "x_mm": x, "y_mm": y, "placed": True, "success": True,
+             "plan_outcome": "succeeded", "reason": ""}
+            for i, (x, y) in enumerate([(1.0, 2.0), (3.0, 2.0), (2.0, 5.0)])]
+    runs.append({"seed": 1003, "x_mm": 0.0, "y_mm": 0.0, "placed": False, "success": False,
+                 "plan_outcome": "running", "reason": "duration 60 s reached"})
+    saved = {"bench": "precision", "tracker": "oracle", "runs_per_condition": 4, "wall_s": 8.0,
+             "demos": [{"x_mm": 0.0, "y_mm": 0.0}], "runs": {"near": runs}}
+    path = tmp_path / "res.json"
+    path.write_text(json.dumps(saved))
+    png = tmp_path / "p.png"
+    assert bench["main"](["--from-results", str(path), "--png", str(png)]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    last = json.loads(out[-1])
+    assert (last["bench"], last["tracker"], last["runs"]) == ("precision", "oracle", 4)
+    # mean (2, 3): bias sqrt(13); sd x 1, sd y sqrt(3): spread sqrt(2)
+    assert last["near_bias_mm"] == pytest.approx(math.sqrt(13), abs=0.01)
+    assert last["near_spread_mm"] == pytest.approx(math.sqrt(2), abs=0.01)
+    assert last["far_bias_mm"] is None and last["success_rate"] == 0.75
+    assert png.stat().st_size > 1000
+    assert any(line.startswith("Near") and "3/4" in line for line in out)
