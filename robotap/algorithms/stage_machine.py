@@ -62,6 +62,7 @@ __all__ = [
     "GripperParams",
     "StageTimeouts",
     "StageMachineParams",
+    "RetryParams",
     "Observation",
     "MachineState",
     "ServoTargetOut",
@@ -107,6 +108,18 @@ class StageTimeouts(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     constant_motion_margin_s: _Seconds = 2.0
 
 
+class RetryParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An extension (the paper: "no re-planning"; a failed stage ends the run).
+
+    max_retries: this many times per run, a servo or force stage that fails (its points never
+        come into view, or it times out) sends the run back to the servo stage before it
+        instead of failing; if that stage's points are not in view either, it fails in turn
+        and the run goes back further, while retries last. 0 (default): the paper's behaviour.
+    """
+
+    max_retries: Annotated[int, msgspec.Meta(ge=0, le=20)] = 0
+
+
 class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Everything the stage machine needs besides the plan.
 
@@ -121,6 +134,7 @@ class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True
     gripper: GripperParams = GripperParams()
     timeouts: StageTimeouts = StageTimeouts()
     max_track_age_s: _Seconds = 0.5
+    retry: RetryParams = RetryParams()
 
 
 class Observation(msgspec.Struct, frozen=True, kw_only=True):
@@ -159,6 +173,8 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     still_since_s: since when the gripper has reported not moving (gripper stages).
     last_velocity, last_frame, last_time_s: the last command sent (for the rate limiter).
     outcome, reason: running / succeeded / failed, and why.
+    retries: how many failed stages were retried (`RetryParams`); last_failure: the latest
+        of those failures.
     """
 
     stage_index: int = 0
@@ -174,6 +190,8 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     last_time_s: float | None = None
     outcome: Outcome = "running"
     reason: str = ""
+    retries: int = 0
+    last_failure: str = ""
 
 
 class ServoTargetOut(msgspec.Struct, frozen=True, kw_only=True):
@@ -415,13 +433,28 @@ class StageMachine:
             )
             if i in self._segments:
                 reason += f", demo {state.demo_index} frame {state.frame_index}"
-            state = msgspec.structs.replace(state, outcome="failed", reason=reason)
+            state = self._fail(state, reason)
             return self._finish(state, now, None, "camera", reason, self._status(state, now))
         if isinstance(stage, (ServoStage, ForceStage)):
             return self._servo_step(state, obs, now, stage)
         if isinstance(stage, GripperStage):
             return self._gripper_step(state, obs, now, stage)
         return self._motion_step(state, now, stage)
+
+    def _fail(self, state: MachineState, reason: str) -> MachineState:
+        """A failed stage: the run fails, or (`RetryParams`) goes back to the servo stage
+        before a failed servo/force stage while retries last."""
+        i = state.stage_index
+        back = [j for j in self._segments if j < i]
+        if i in self._segments and back and state.retries < self.params.retry.max_retries:
+            state = self._enter_stage(state, max(back))
+            return msgspec.structs.replace(
+                state, retries=state.retries + 1,
+                last_failure=f"{reason}; retry {state.retries + 1} of "
+                             f"{self.params.retry.max_retries} from stage {max(back)}")
+        if state.retries:
+            reason += f" (after {state.retries} retries; last: {state.last_failure})"
+        return msgspec.structs.replace(state, outcome="failed", reason=reason)
 
     def _advance(self, state: MachineState) -> MachineState:
         return self._enter_stage(state, state.stage_index + 1)
@@ -461,7 +494,7 @@ class StageMachine:
                 if waited > p.timeouts.select_s:
                     reason = (f"stage {i} ({stage.name!r}): {reason} for {waited:.1f} s "
                               "(its points are hidden or out of view)")
-                    state = msgspec.structs.replace(state, outcome="failed", reason=reason)
+                    state = self._fail(state, reason)
                 return self._finish(state, now, None, "camera", reason, self._status(state, now))
             phase = "follow" if seg.num_frames > 1 else "final"
             state = msgspec.structs.replace(state, phase=phase, demo_index=choice.index,

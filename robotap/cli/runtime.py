@@ -228,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         for line in exc.problems:
             print(line, file=sys.stderr)
         return EXIT_CONFIG
+    sys.setswitchinterval(cfg.runtime.gil_switch_interval_s)
     logging.basicConfig(level=cfg.runtime.log_level.upper(),
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
     if not actors:

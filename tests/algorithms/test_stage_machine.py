@@ -427,3 +427,53 @@ def test_a_stage_whose_points_are_never_in_view_fails_after_select_s():
             break
     assert out.outcome == "failed" and "hidden or out of view" in out.reason
     assert 2.0 < 0.1 * k <= 2.3  # failed at the first step after 2 s, long before servo_s
+
+
+def test_a_failed_stage_is_retried_from_the_servo_stage_before_it():
+    from robotap.algorithms.stage_machine import RetryParams, StageTimeouts
+
+    tracks, _ = _follow_plan()
+    first = ServoStage(name="reach", segment=_segment(tracks))
+    second = ServoStage(name="place", segment=_segment(tracks))
+    plan = _plan(first, second)
+    params = StageMachineParams(timeouts=StageTimeouts(select_s=1.0),
+                                retry=RetryParams(max_retries=1))
+    machine = StageMachine(plan, params)
+    state = machine.initial_state()
+    start = tracks[0, 0]
+    t, stages_seen = 0.0, []
+    # Stage 0 sees its points (at its demo's start: it converges); stage 1's never come into
+    # view, so it fails, goes back to stage 0 once, and then fails the run.
+    for _ in range(2000):
+        t += 0.1
+        visible = state.stage_index == 0
+        obs = _obs(t, start if visible else _grid(), stage=state.stage_index,
+                   visibility=np.ones(10) if visible else np.zeros(10))
+        state, out = machine.step(state, obs)
+        if state.phase != "done":
+            stages_seen.append(state.stage_index)
+        if out.outcome != "running":
+            break
+        if visible and state.stage_index == 0 and out.velocity is not None:
+            start = start + 0.5 * (tracks[0, min(state.frame_index, 3)] - start)
+    assert out.outcome == "failed"
+    assert state.retries == 1
+    assert "after 1 retries" in out.reason and "retry 1 of 1 from stage 0" in out.reason
+    # 0 ... 1 ... back to 0 ... 1: the retry re-ran stage 0.
+    changes = [s for k, s in enumerate(stages_seen) if k == 0 or s != stages_seen[k - 1]]
+    assert changes == [0, 1, 0, 1]
+
+
+def test_without_retries_a_failed_stage_fails_the_run_as_in_the_paper():
+    from robotap.algorithms.stage_machine import StageTimeouts
+
+    tracks, _ = _follow_plan()
+    plan = _plan(ServoStage(name="reach", segment=_segment(tracks)),
+                 ServoStage(name="place", segment=_segment(tracks)))
+    machine = StageMachine(plan, StageMachineParams(timeouts=StageTimeouts(select_s=1.0)))
+    state = msgspec.structs.replace(machine.initial_state(), stage_index=1)
+    for k in range(30):
+        state, out = machine.step(state, _obs(0.1 * k, _grid(), stage=1, visibility=np.zeros(10)))
+        if out.outcome != "running":
+            break
+    assert out.outcome == "failed" and state.retries == 0 and "retries" not in out.reason
