@@ -125,22 +125,25 @@ def similarity_inliers(src: np.ndarray, dst: np.ndarray, min_px: float, mads: fl
     m = src.shape[0]
     if m < 3:
         return np.ones(m, dtype=bool)
-    residual = np.linalg.norm(dst - src - np.median(dst - src, axis=0), axis=1)
+    d = dst - src
+    residual = np.hypot(*(d - np.median(d, axis=0)).T)
     inliers = residual <= _threshold(residual, min_px, mads)
     for _ in range(iterations):
         if np.count_nonzero(inliers) < 3:
             break
         a, b = src[inliers], dst[inliers]
         ca, cb = a.mean(axis=0), b.mean(axis=0)
-        za = (a - ca) @ np.array([1.0, 1j])
-        zb = (b - cb) @ np.array([1.0, 1j])
-        denom = float(np.vdot(za, za).real)
+        ax, ay = (a - ca).T
+        bx, by = (b - cb).T
+        denom = float(ax @ ax + ay @ ay)
         if denom <= 1e-12:
             break
-        k = np.vdot(za, zb) / denom  # scale * e^{i angle}
-        pred = ((src - ca) @ np.array([1.0, 1j])) * k
-        fit = np.stack([pred.real, pred.imag], axis=1) + cb
-        residual = np.linalg.norm(dst - fit, axis=1)
+        # dst - cb ~ [[p, -q], [q, p]] (src - ca): scale * rotation, least squares.
+        p = float(ax @ bx + ay @ by) / denom
+        q = float(ax @ by - ay @ bx) / denom
+        sx, sy = (src - ca).T
+        residual = np.hypot(dst[:, 0] - cb[0] - (p * sx - q * sy),
+                            dst[:, 1] - cb[1] - (q * sx + p * sy))
         inliers = residual <= _threshold(residual[inliers], min_px, mads)
     return inliers
 
