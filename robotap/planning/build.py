@@ -85,10 +85,11 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
     # Sized for minutes, not hours, on a CPU (docs/planning.md has the measurements): every
-    # 4th frame of ~1300, 100 steps a phase, a 300-step refit, the better of 2 restarts.
+    # 4th frame of ~1300, the network fitted to 768 points (the rest assigned to its
+    # motions), 100 steps a phase, a 300-step refit, the better of 2 restarts.
     cluster: ClusterParams = ClusterParams(
         steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
-        restarts=2, frame_stride=4)
+        restarts=2, frame_stride=4, max_points=768)
     thresholds: PlanThresholds | None = None
     # Extra queries inside the active object's region where its points are scarce
     # (`densify_queries`); 0 disables.

@@ -108,7 +108,7 @@ def test_frame_stride_keeps_every_episodes_first_frame(monkeypatch):
 
     def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
         seen["padded"] = padded
-        return np.zeros((num_kept, k_fin))
+        return np.zeros((num_kept, k_fin)), None
 
     monkeypatch.setattr(fit, "_fit_once", fake_fit)
     tracks = np.tile(np.arange(13, dtype=np.float32)[None, :, None], (3, 1, 2))
@@ -130,7 +130,7 @@ def test_restarts_keep_the_fit_with_the_lowest_error(monkeypatch):
 
     def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
         seeds.append(seed)
-        return good if seed == 6 else bad
+        return (good if seed == 6 else bad), None
 
     monkeypatch.setattr(fit, "_fit_once", fake_fit)
     result = cluster_tracks(np.zeros((3, 4, 2)), np.ones((3, 4), bool), (8, 8), 2,
@@ -139,6 +139,45 @@ def test_restarts_keep_the_fit_with_the_lowest_error(monkeypatch):
     np.testing.assert_array_equal(result.labels, [0, 1, 1])
     np.testing.assert_allclose(result.errors, [1 / 4, 2 / 4, 1 / 4])
     assert result.final_loss == pytest.approx(4.0 / 12)
+
+
+def test_points_beyond_max_points_join_the_motion_that_explains_them(monkeypatch):
+    # Two known motions: cluster 0 slides right, cluster 1 turns about the image centre and
+    # recedes. The network "fits" 4 points; 40 others are assigned by fitting a 3D point
+    # per (point, cluster) to the fixed motions.
+    t = 30
+    s = np.linspace(0, 1, t)
+    angle = np.stack([np.zeros(t), 0.6 * s], 1)  # [T, K]
+    trans = np.zeros((t, 2, 3))
+    trans[:, 0, 0] = 0.3 * s
+    trans[:, 1, 2] = 0.4 * s  # depth 1 -> 1.4: the points shrink towards the centre
+    motions = (jnp.cos(angle), jnp.sin(angle), jnp.asarray(trans, jnp.float32))
+    rng = np.random.default_rng(0)
+    truth = np.arange(44) % 2
+    p3 = np.c_[rng.uniform(-0.3, 0.3, (44, 2)), np.zeros(44)]
+    x = np.cos(angle[:, truth]).T * p3[:, :1] - np.sin(angle[:, truth]).T * p3[:, 1:2]
+    y = np.sin(angle[:, truth]).T * p3[:, :1] + np.cos(angle[:, truth]).T * p3[:, 1:2]
+    depth = 1.0 + trans[:, truth, 2].T
+    x, y = (x + trans[:, truth, 0].T) / depth, (y + trans[:, truth, 1].T) / depth
+    tracks = 100 * np.stack([x, y], -1) + 50 + rng.normal(0, 0.2, (44, t, 2))
+
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+        # The motions in [0, 1] image units (x / 100 + 0.5 = (X + tx + 0.5 depth) / depth),
+        # padded to the frame bucket as the network's are.
+        cos, sin, tr = motions
+        tr = tr.at[..., :2].add(0.5 * (1 + tr[..., 2:]))
+        pad = padded[4].shape[0] - t
+        return np.zeros((num_kept, k_fin)), tuple(
+            jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) for a in (cos, sin, tr))
+
+    monkeypatch.setattr(fit, "_fit_once", fake_fit)
+    result = cluster_tracks(tracks.astype(np.float32), np.ones((44, t), bool), (100, 100), 2,
+                            ClusterParams(max_points=4, assign_steps=400), seed=0)
+    assigned = np.ones(44, bool)
+    assigned[np.sort(np.random.default_rng(0).permutation(44)[:4])] = False
+    np.testing.assert_array_equal(result.labels[assigned], truth[assigned])
+    # Under their own motion they fit to the noise (0.2 px -> (0.2/100)^2 * 2 per frame).
+    assert np.median(result.errors[assigned]) < 4 * 2 * (0.2 / 100) ** 2
 
 
 @pytest.mark.slow

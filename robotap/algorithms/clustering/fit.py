@@ -71,6 +71,11 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     frame_stride: cluster on every `frame_stride`-th frame of each episode only (1 = all).
         Rigid motion is smooth, so long demos lose little; cost per step and memory scale
         with the frames kept. Errors are then per visible kept frame.
+    max_points: fit the network to at most this many of the points (drawn with `seed`; 0 =
+        all). A step costs about the number of points, so this bounds the time of large
+        problems. Every other point then gets, for each final cluster, the 3D point that
+        best explains its track under that cluster's fitted motion (`assign_steps` Adam
+        steps), and joins the cluster that explains it best, as the fitted points do.
     """
 
     steps_per_phase: Annotated[int, msgspec.Meta(ge=1, le=100_000)] = 500
@@ -89,6 +94,8 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     point_fit: Annotated[float, msgspec.Meta(ge=0.0)] = 1.0
     restarts: Annotated[int, msgspec.Meta(ge=1, le=64)] = 1
     frame_stride: Annotated[int, msgspec.Meta(ge=1, le=64)] = 1
+    max_points: Annotated[int, msgspec.Meta(ge=0)] = 0
+    assign_steps: Annotated[int, msgspec.Meta(ge=1)] = 300
 
 
 class ClusterResult(msgspec.Struct, frozen=True):
@@ -315,36 +322,54 @@ def cluster_tracks(
             f"no point is visible in more than {params.low_visibility:.0%} of the {t_in} frames"
         )
     height, width = image_size
-    n, t = _bucket_points(kept.size), _bucket_frames(t_in)
+    # The network is fitted to at most `max_points` of the kept points; the others are
+    # assigned afterwards by fitting their 3D points to the clusters' motions.
+    order = kept
+    num_fit = kept.size
+    if 0 < params.max_points < kept.size:
+        pick = np.random.default_rng(seed).permutation(kept.size)
+        order = np.r_[np.sort(kept[pick[: params.max_points]]), np.sort(kept[pick[params.max_points :]])]
+        num_fit = params.max_points
+    n, t = _bucket_points(num_fit), _bucket_frames(t_in)
 
+    normalised = np.zeros((kept.size, t, 2), np.float32)
+    normalised[:, :t_in] = tracks[order] / np.array([width, height], np.float32)
+    seen = np.zeros((kept.size, t), np.float32)
+    seen[:, :t_in] = visible[order]
+    normalised *= seen[..., None]  # positions where invisible never matter
     points = np.zeros((n, t, 2), np.float32)
     vis = np.zeros((n, t), np.float32)
-    points[: kept.size, :t_in] = tracks[kept] / np.array([width, height], np.float32)
-    vis[: kept.size, :t_in] = visible[kept]
-    points *= vis[..., None]  # positions where invisible never matter
+    points[:num_fit], vis[:num_fit] = normalised[:num_fit], seen[:num_fit]
     layout = np.full((starts.size, _bucket_frames(int(lengths.max()))), -1, np.int32)
     for row, (a, length) in enumerate(zip(starts, lengths, strict=True)):
         layout[row, :length] = np.arange(a, a + length)
-    point_mask = (np.arange(n) < kept.size).astype(np.float32)
+    point_mask = (np.arange(n) < num_fit).astype(np.float32)
     frame_mask = (np.arange(t) < t_in).astype(np.float32)
     padded = (points, vis, layout, point_mask, frame_mask)
 
     best = None
     for r in range(params.restarts):
-        errors_all = _fit_once(padded, kept.size, k_max, k_fin, params, seed + r)
+        errors_all, motions = _fit_once(padded, num_fit, k_max, k_fin, params, seed + r)
+        if num_fit < kept.size:
+            rest = _fit_points_to_motions(
+                jnp.asarray(normalised[num_fit:]), jnp.asarray(seen[num_fit:]), *motions,
+                steps=params.assign_steps, focal=params.focal_length,
+                penalty_range=_PENALTY_RANGES[params.depth_penalty],
+            )
+            errors_all = np.concatenate([errors_all, np.asarray(rest)])
         # Mean squared error per visible observation under the points' best clusters.
-        score = float(errors_all.min(axis=1).sum() / max(vis.sum(), 1.0))
+        score = float(errors_all.min(axis=1).sum() / max(seen.sum(), 1.0))
         if best is None or score < best[0]:
             best = (score, errors_all)
     fit_error, errors_all = best
     labels_kept = np.argmin(errors_all, axis=1)
-    counts = np.maximum(visible[kept].sum(1), 1)
+    counts = np.maximum(visible[order].sum(1), 1)
     labels = np.full(n_in, -1, np.int64)
-    labels[kept] = labels_kept
+    labels[order] = labels_kept
     errors = np.full(n_in, np.nan)
-    errors[kept] = errors_all[np.arange(kept.size), labels_kept] / counts
+    errors[order] = errors_all[np.arange(kept.size), labels_kept] / counts
     sum_errors = np.full((n_in, k_fin), np.nan)
-    sum_errors[kept] = errors_all
+    sum_errors[order] = errors_all
     return ClusterResult(
         labels=labels, errors=errors, sum_errors=sum_errors, num_clusters=k_fin,
         final_loss=fit_error,
@@ -353,10 +378,12 @@ def cluster_tracks(
 
 def _fit_once(
     padded: tuple, num_kept: int, k_max: int, k_fin: int, params: ClusterParams, seed: int
-) -> np.ndarray:
-    """One fit from `seed`: split to k_max, delete to k_fin; summed errors [num_kept, k_fin].
+) -> tuple[np.ndarray, tuple[jax.Array, jax.Array, jax.Array]]:
+    """One fit from `seed`: split to k_max, delete to k_fin.
 
     padded: (points [N, T, 2], vis [N, T], layout [E, L], point_mask [N], frame_mask [T]).
+    Returns the summed errors [num_kept, k_fin] and the final clusters' motions
+    (cos, sin [T, k_fin], translation [T, k_fin, 3]; see `model.in_plane_transforms`).
     """
     points, vis, layout, point_mask, frame_mask = padded
     slots = _bucket_slots(k_max)
@@ -452,7 +479,49 @@ def _fit_once(
             train_centroids=params.train_centroids, penalty_range=penalty,
         )
     )[:num_kept][:, active]
-    return errors_all
+    cos, sin, trans = _motions(state[0], state[2], data[3], data[5])
+    keep = jnp.asarray(np.flatnonzero(active))
+    return errors_all, (cos[:, keep], sin[:, keep], trans[:, keep])
 
 
 _encode = jax.jit(model.encode_points)
+
+
+@jax.jit
+def _motions(params, bn, layout, frame_mask) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Every slot's per-frame transform under the base head, with moving-average BN:
+    cos, sin [T, K], translation [T, K, 3]."""
+    u, _ = model.frame_features(params, layout, frame_mask, bn, False)
+    return model.in_plane_transforms(jnp.einsum("tf,fkj->tkj", u, params["transform_head"][0]))
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "focal", "penalty_range"))
+def _fit_points_to_motions(
+    points: jax.Array, vis: jax.Array, cos: jax.Array, sin: jax.Array, trans: jax.Array, *,
+    steps: int, focal: float, penalty_range: tuple[float, float],
+) -> jax.Array:
+    """Summed squared errors [M, K] of tracks under fixed cluster motions, each (point,
+    cluster) with its best 3D point: a free 3D point per pair, fitted by Adam.
+
+    points: [M, T, 2] in [0, 1] units (0 where invisible); vis: [M, T] 0/1;
+    cos, sin: [T, K]; trans: [T, K, 3] (`_motions`). The fitted network's own points come
+    from its point head instead; this stands in for it for points it was not fitted to.
+    """
+    m, k = points.shape[0], cos.shape[1]
+
+    def errors(p3):
+        x, y, oob = model.project(p3, cos, sin, trans, focal, penalty_range)
+        sq = (points[:, :, None, 0] - x) ** 2 + (points[:, :, None, 1] - y) ** 2
+        return ((sq + model.OOB_PENALTY * oob * oob) * vis[..., None]).sum(1)
+
+    opt = optax.adam(optax.cosine_decay_schedule(0.05, steps))
+    p3 = jnp.zeros((m, k, 3), jnp.float32)
+
+    def step(carry, _):
+        p3, opt_state = carry
+        grads = jax.grad(lambda p: errors(p).sum())(p3)
+        updates, opt_state = opt.update(grads, opt_state, p3)
+        return (optax.apply_updates(p3, updates), opt_state), None
+
+    (p3, _), _ = jax.lax.scan(step, (p3, opt.init(p3)), None, length=steps)
+    return errors(p3)
