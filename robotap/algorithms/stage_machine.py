@@ -63,6 +63,8 @@ __all__ = [
     "StageTimeouts",
     "StageMachineParams",
     "RetryParams",
+    "SearchParams",
+    "search_yaw_rate",
     "Observation",
     "MachineState",
     "ServoTargetOut",
@@ -108,6 +110,35 @@ class StageTimeouts(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     constant_motion_margin_s: _Seconds = 2.0
 
 
+class SearchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An extension: look around for a stage's points instead of waiting for them.
+
+    A wrist camera's view is partly covered by the gripper and what it holds; after a grasp
+    the next target can lie right behind them. When no demo can be chosen for `after_s`, the
+    camera turns about its optical axis at `yaw_rate` rad/s (which moves the covered part of
+    the view over the scene), sweeping +-`sweep_rad` (first one way, then the other, then
+    back), until the points are in view or `StageTimeouts.select_s` runs out. yaw_rate 0
+    (default): stand still, as the paper's controller does.
+    """
+
+    yaw_rate: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    after_s: _NonNegSeconds = 1.0
+    sweep_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi)] = math.pi / 2
+
+
+def search_yaw_rate(waited_s: float, params: SearchParams) -> float:
+    """The yaw rate (rad/s) of the look-around after `waited_s` without a choice: 0 before
+    `after_s`, then +rate for one sweep, -rate for two (to the other side), +rate for two..."""
+    if params.yaw_rate <= 0.0 or waited_s < params.after_s:
+        return 0.0
+    sweep_s = params.sweep_rad / params.yaw_rate
+    t = waited_s - params.after_s
+    if t < sweep_s:
+        return params.yaw_rate
+    leg = int((t - sweep_s) // (2 * sweep_s))
+    return -params.yaw_rate if leg % 2 == 0 else params.yaw_rate
+
+
 class RetryParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """An extension (the paper: "no re-planning"; a failed stage ends the run).
 
@@ -135,6 +166,7 @@ class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True
     timeouts: StageTimeouts = StageTimeouts()
     max_track_age_s: _Seconds = 0.5
     retry: RetryParams = RetryParams()
+    search: SearchParams = SearchParams()
 
 
 class Observation(msgspec.Struct, frozen=True, kw_only=True):
@@ -495,7 +527,16 @@ class StageMachine:
                     reason = (f"stage {i} ({stage.name!r}): {reason} for {waited:.1f} s "
                               "(its points are hidden or out of view)")
                     state = self._fail(state, reason)
-                return self._finish(state, now, None, "camera", reason, self._status(state, now))
+                    return self._finish(state, now, None, "camera", reason,
+                                        self._status(state, now))
+                yaw = search_yaw_rate(waited, p.search)
+                if yaw == 0.0:
+                    return self._finish(state, now, None, "camera", reason,
+                                        self._status(state, now))
+                look = np.zeros(self.dof)
+                look[-1] = yaw  # about the optical axis: the last entry, 4- or 6-DoF
+                return self._finish(state, now, look, "camera", "",
+                                    self._status(state, now))
             phase = "follow" if seg.num_frames > 1 else "final"
             state = msgspec.structs.replace(state, phase=phase, demo_index=choice.index,
                                             frame_index=0, final_steps=0, frame_steps=0)

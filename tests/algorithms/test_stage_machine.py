@@ -477,3 +477,30 @@ def test_without_retries_a_failed_stage_fails_the_run_as_in_the_paper():
         if out.outcome != "running":
             break
     assert out.outcome == "failed" and state.retries == 0 and "retries" not in out.reason
+
+
+def test_search_turns_the_camera_one_way_then_the_other_while_no_demo_can_be_chosen():
+    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts, search_yaw_rate
+
+    sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0)  # a 2 s sweep
+    rates = [search_yaw_rate(t, sp) for t in (0.5, 1.5, 2.9, 3.1, 6.9, 7.1, 10.9, 11.1)]
+    assert rates == [0.0, 0.5, 0.5, -0.5, -0.5, 0.5, 0.5, -0.5]
+    assert search_yaw_rate(5.0, SearchParams()) == 0.0  # off by default
+    _, plan = _follow_plan()
+    machine = StageMachine(plan, StageMachineParams(timeouts=StageTimeouts(select_s=30.0),
+                                                    search=sp))
+    state = machine.initial_state()
+    yaws = []
+    for k in range(40):
+        obs = _obs(0.1 * k, _grid(), visibility=np.zeros(10))
+        state, out = machine.step(state, obs)
+        yaws.append(None if out.velocity is None else out.velocity)
+    assert all(v is None for v in yaws[:10])  # waits after_s first
+    one_way = [v for v in yaws[11:30] if v is not None]
+    other_way = [v for v in yaws[32:] if v is not None]
+    assert one_way and all(v[:3] == (0.0, 0.0, 0.0) and v[3] > 0 for v in one_way)
+    assert other_way and all(v[3] < 0 for v in other_way)  # rate-limited, not instantly
+    # Once the points are in view the stage proceeds as usual.
+    tracks, _ = _follow_plan()
+    state, out = machine.step(state, _obs(4.1, tracks[0, 0]))
+    assert state.phase == "follow" and out.servo_target is not None
