@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--extra-clusters", type=int, default=2)
     parser.add_argument("--restarts", type=int, default=2)
     parser.add_argument("--refine-steps", type=int, default=300)
+    parser.add_argument("--max-points", type=int, default=0,
+                        help="fit the network to this many points, assign the rest (0 = all)")
     parser.add_argument("--track-config", default="configs/sim_pick_place.toml",
                         help="whose demos and tracker backend to time ('' to skip)")
     args = parser.parse_args(argv)
@@ -145,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     select_s, preset_share, auto_share = bench_selection()
     params = ClusterParams(steps_per_phase=args.steps_per_phase, loss_frames=args.loss_frames,
                            train_centroids=False, restarts=args.restarts,
-                           refine_steps=args.refine_steps)
+                           refine_steps=args.refine_steps, max_points=args.max_points)
     rows = []
     for setting in args.settings:
         k, n, t = (int(v) for v in setting.split(","))
