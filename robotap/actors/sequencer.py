@@ -10,6 +10,7 @@ stage timeouts fire even if the tracker is dead. When the plan ends it publishes
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
 import msgspec
@@ -68,6 +69,10 @@ class SequencerActor(Actor):
                 got = await sel.wait(self.now_ns() + period_ns)
                 if "tracks" in got:
                     last_tracks_ns = self.now_ns()
+                    # The servo woke on the same tracks and its command is on its way to the
+                    # arm: let that run first, the stage machine's step is not on the
+                    # capture-to-command path (its target is for the next frame).
+                    await asyncio.sleep(0)
                 elif self._needs_tracks() and (
                         self.now_ns() - last_tracks_ns > self.cfg.tracks_timeout_s * 1e9):
                     self._fail(f"tracker silent: no tracks for {self.cfg.tracks_timeout_s:g} s "
