@@ -209,6 +209,14 @@ def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: 
           f"({100.0 * k / max(n, 1):.0f}%)")
     if median_err is not None:
         print(f"placement error: median {median_err:.1f} mm over {len(finite)} episodes")
+    # Every task's own scores too (stack offset, insertion depth, path and force errors).
+    score_medians = {}
+    for key in sorted({key for o in outcomes for key in o.score}):
+        values = [o.score[key] for o in outcomes if math.isfinite(o.score.get(key, math.nan))]
+        if values:
+            score_medians[key] = round(float(np.median(values)), 2)
+            if key != "placement_error_mm":
+                print(f"{key}: median {score_medians[key]} over {len(values)} episodes")
     if p99 is not None:
         print(f"latency frame -> arm command (tracker compute excluded): "
               f"p50 {np.percentile(lat_ms, 50):.2f} ms, p99 {p99:.2f} ms over {lat_ms.size} commands")
@@ -220,6 +228,7 @@ def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: 
         "success_rate": round(k / n, 4) if n else None,
         "placement_error_mm_median": None if median_err is None else round(median_err, 2),
         "latency_ms_p99": None if p99 is None else round(p99, 3),
+        "score_medians": score_medians,
     }))
     return 0
 

@@ -79,6 +79,7 @@ def test_pick_place_episode_end_to_end(world):
     assert "plan succeeded (all" in out, out[-3000:]
     assert summary["placement_error_mm_median"] < 40.0, out[-3000:]
     assert summary["latency_ms_p99"] is not None
+    assert summary["score_medians"]["placement_error_mm"] == summary["placement_error_mm_median"]
     assert (root / "pick_place.plan").exists()
     assert len(list((root / "demos").glob("*.npz"))) == 2
     [rrd] = list((root / "runs").rglob("episode_01000.rrd"))
@@ -127,6 +128,7 @@ def test_two_processes_on_loopback_run_an_episode(world):
     assert "plan succeeded" in brain_out, brain_out[-3000:]
     # The robot side measured latency across the process boundary from message stamps.
     assert summary["latency_ms_p99"] is not None
+    assert summary["score_medians"]["placement_error_mm"] == summary["placement_error_mm_median"]
 
 
 def test_killing_the_brain_stops_the_arm_and_ends_the_run_clearly(world):
