@@ -30,6 +30,10 @@ class ControlLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         servo that much short of the goal).
     max_dt_s: the rate limiter never uses a dt longer than this (after a pause the command
         ramps up again rather than jumping).
+    preserve_direction: a command over a speed limit is scaled down as a whole (by the
+        largest factor that brings every axis within its limit) instead of clipped axis by
+        axis. Clipping saturates the translation while the rotation passes, so a servo turns
+        before it moves: a target at the image's edge is swept out of view. Off by default.
     """
 
     max_linear_speed: _Positive = 0.1
@@ -40,6 +44,7 @@ class ControlLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     linear_deadband: _NonNegative = 0.0
     angular_deadband: _NonNegative = 0.0
     max_dt_s: _Positive = 0.2
+    preserve_direction: bool = False
 
 
 class ClampReport(NamedTuple):
@@ -129,6 +134,9 @@ def clamp_velocity(
     deadbanded = (np.abs(v) < deadband) & (v != 0.0)
     out = np.where(deadbanded, 0.0, v)
     speed_limited = np.abs(out) > speed
+    if limits.preserve_direction and speed_limited.any():
+        out = out * float(np.min(np.where(out != 0.0, speed / np.maximum(np.abs(out), 1e-300),
+                                          np.inf)))
     out = np.minimum(np.maximum(out, -speed), speed)
     # inf * 0 is NaN: an axis without an acceleration limit gets an infinite step at any dt.
     step = accel * dt if dt > 0.0 else np.where(np.isinf(accel), np.inf, 0.0)

@@ -90,3 +90,17 @@ def test_output_never_exceeds_limits_and_is_never_nan(v, prev_scale, dt, lin, an
         limited = np.isfinite(accel)
         step = accel[limited] * used_dt
         assert (np.abs(out - prev)[limited] <= step + 1e-12).all()
+
+
+def test_preserve_direction_scales_the_whole_command_into_the_limits():
+    limits = ControlLimits(preserve_direction=True, max_linear_accel=None, max_angular_accel=None)
+    v = np.array([0.3, -0.05, 0.02, 0.4])
+    out = clamp_velocity(v, v, 0.1, limits).velocity
+    np.testing.assert_allclose(out, v / 3.0)  # x at its 0.1 m/s; the rest in proportion
+    assert np.all(np.abs(out[:3]) <= 0.1) and abs(out[3]) <= 0.5
+    clipped = clamp_velocity(v, v, 0.1, ControlLimits(max_linear_accel=None,
+                                                      max_angular_accel=None)).velocity
+    np.testing.assert_allclose(clipped, [0.1, -0.05, 0.02, 0.4])  # the default: axis by axis
+    # Within the limits nothing changes.
+    small = np.array([0.05, 0.01, 0.0, 0.1])
+    np.testing.assert_allclose(clamp_velocity(small, small, 0.1, limits).velocity, small)
