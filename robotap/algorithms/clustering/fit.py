@@ -10,6 +10,9 @@ Where we depart from the reference (each switchable in `ClusterParams` unless no
 * `fit_first`, `point_fit`, `depth_penalty="clamp"`: fixes for dead clusters, for points that
   cannot move to a better cluster, and for depths stuck at the clamp (see the fields); with
   the reference's settings, synthetic 3-body scenes mostly ended at ARI 0.4-0.8.
+* `restarts`, `frame_stride`, `max_points` (not in the reference): the best of several fits,
+  frame subsampling, and fitting the network to a subset of the points and assigning the
+  others to its motions; measured in docs/planning.md.
 * The random out-of-range depth noise is replaced by its expected cost (`model.project`).
 * Rotations are proper (det +1) rather than the reference's reflection (`model`).
 * A phase's EMA of candidate losses starts from 0 as in the reference; the last deletion is
