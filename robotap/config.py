@@ -37,11 +37,11 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     log_level: str = "INFO"
     # Folder for run artefacts (recordings, summaries); one subfolder per run.
     runs_dir: str = "runs"
-    # Python's GIL switch interval, s (sys.setswitchinterval; Python's default is 0.005). The
-    # control path shares the interpreter with worker threads (the Rerun logger, a tracker in
-    # a thread): a thread that holds the GIL keeps the event loop waiting up to this long,
-    # which is the tail of the capture-to-command latency.
-    gil_switch_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.0005
+    # Python's GIL switch interval, s (sys.setswitchinterval). The control path shares the
+    # interpreter with worker threads (the Rerun logger, a tracker in a thread). Measured on
+    # the sim (320x240, 2 episodes): 0.005 (Python's default) p50 1.96 ms, p99 4.51 ms;
+    # 0.0005 p50 1.96, p99 4.91 ms (more switches interleave the monitor into the chain).
+    gil_switch_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.005
 
     def __post_init__(self) -> None:
         if len(set(self.actors)) != len(self.actors):

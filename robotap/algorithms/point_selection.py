@@ -126,7 +126,7 @@ def similarity_inliers(src: np.ndarray, dst: np.ndarray, min_px: float, mads: fl
     if m < 3:
         return np.ones(m, dtype=bool)
     d = dst - src
-    residual = np.hypot(*(d - np.median(d, axis=0)).T)
+    residual = np.hypot(d[:, 0] - _median(d[:, 0]), d[:, 1] - _median(d[:, 1]))
     inliers = residual <= _threshold(residual, min_px, mads)
     for _ in range(iterations):
         if np.count_nonzero(inliers) < 3:
@@ -149,6 +149,16 @@ def similarity_inliers(src: np.ndarray, dst: np.ndarray, min_px: float, mads: fl
 
 
 def _threshold(residual: np.ndarray, min_px: float, mads: float) -> float:
-    med = float(np.median(residual))
-    mad = float(np.median(np.abs(residual - med)))
+    med = _median(residual)
+    mad = _median(np.abs(residual - med))
     return max(min_px, med + mads * 1.4826 * mad)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array without its overhead (it runs several times a control step)."""
+    n = x.shape[0]
+    k = n // 2
+    part = np.partition(x, k - 1 if n % 2 == 0 else k)
+    if n % 2:
+        return float(part[k])
+    return 0.5 * float(part[k - 1] + np.min(part[k:]))

@@ -50,8 +50,15 @@ class SimClock:
         self.physics.step_until(t_ns - self.offset_ns)
 
     async def _drain(self) -> None:
-        for _ in range(20):  # let woken tasks run to their next await
+        """Let every woken task run to its next await before physics moves on: a chain of
+        wake-ups (frame -> tracker -> servo -> arm) stepped over by 9 ms of physics midway is
+        latency the robot would not have. Done when the loop's ready queue is empty (CPython's
+        event loops keep it in `_ready`); elsewhere a fixed number of passes."""
+        ready = getattr(asyncio.get_running_loop(), "_ready", None)
+        for i in range(1000 if ready is not None else 20):
             await asyncio.sleep(0)
+            if ready is not None and i >= 1 and not ready:
+                return
 
     async def run(self, until_ns: int | None = None) -> None:
         """Drive time: wake sleepers in deadline order, stepping physics in between. Returns at
