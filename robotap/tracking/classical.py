@@ -248,14 +248,7 @@ class ClassicalTracker:
         tracks = np.zeros((n, num_frames, 2), np.float32)
         visibility = np.zeros((n, num_frames), np.float32)
         grays = [_gray(f) for f in frames]
-        detections: dict[int, tuple[np.ndarray, ...]] = {}
-
-        def detect_cached(t: int):
-            def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):
-                if t not in detections:
-                    detections[t] = self._detect(grays[t])
-                return _keypoints_in(detections[t], roi)
-            return detect
+        detect_cached = self._frame_detectors(grays)
 
         for direction in (1, -1):
             order = range(num_frames) if direction == 1 else range(num_frames - 1, -1, -1)
@@ -301,14 +294,7 @@ class ClassicalTracker:
         tracks = np.zeros((features.count, t_count, 2), np.float32)
         visibility = np.zeros((features.count, t_count), np.float32)
         grays = [_gray(f) for f in frames]
-        detections: dict[int, tuple[np.ndarray, ...]] = {}
-
-        def detect_at(t: int):
-            def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):
-                if t not in detections:
-                    detections[t] = self._detect(grays[t])
-                return _keypoints_in(detections[t], roi)
-            return detect
+        detect_at = self._frame_detectors(grays)
 
         for direction in (1, -1):
             order = range(t_count) if direction == 1 else range(t_count - 1, -1, -1)
@@ -332,6 +318,19 @@ class ClassicalTracker:
         return tracks, visibility
 
     # -- Internals -----------------------------------------------------------------------------
+
+    def _frame_detectors(self, grays: list[np.ndarray]):
+        """For a recorded video: `detectors(t)` is frame t's detector, its SIFT run once and
+        kept (both directions of a pass, and every search in the frame, share it)."""
+        detections: dict[int, tuple[np.ndarray, ...]] = {}
+
+        def detectors(t: int):
+            def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):
+                if t not in detections:
+                    detections[t] = self._detect(grays[t])
+                return _keypoints_in(detections[t], roi)
+            return detect
+        return detectors
 
     def _detect(self, gray: np.ndarray, roi: tuple[int, int, int, int] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -64,18 +64,24 @@ def test_offline_tracks_a_moving_plane_through_an_occluder(plane_video):
     assert not predicted_occluded[np.arange(len(q)), t0].any()
 
 
-def test_online_cross_video_queries_are_found_in_another_video():
-    # The same plane filmed twice: the demo (other motion, darker, noisy) gives the queries, the
-    # live video is tracked frame by frame from its first frame on.
-    texture = plane_texture(384, np.random.default_rng(7))
-    demo = synthetic_plane_video(12, 192, 192, 24, seed=11, texture=texture, gain=0.8,
-                                 noise_std=3.0, occluder=False)
-    live = synthetic_plane_video(12, 192, 192, seed=12, texture=texture, occluder=False,
-                                 plane_points=demo.plane_points, motion=1.5)
-    t_demo = 6
+def _two_recordings(frames, texture_seed, seed, gain, noise, t_demo):
+    """The same plane filmed twice: a demo (other motion, darker, noisy) and a second video;
+    the demo's visible points at frame t_demo as (t, y, x) queries."""
+    texture = plane_texture(384, np.random.default_rng(texture_seed))
+    demo = synthetic_plane_video(frames, 192, 192, 24, seed=seed, texture=texture, gain=gain,
+                                 noise_std=noise, occluder=False)
+    other = synthetic_plane_video(frames, 192, 192, seed=seed + 1, texture=texture,
+                                  occluder=False, plane_points=demo.plane_points, motion=1.5)
     keep = ~demo.occluded[:, t_demo]
     q = np.stack([np.full(keep.sum(), t_demo), demo.tracks[keep, t_demo, 1],
                   demo.tracks[keep, t_demo, 0]], axis=-1).astype(np.float32)
+    return demo, other, keep, q
+
+
+def test_online_cross_video_queries_are_found_in_another_video():
+    # The same plane filmed twice: the demo (other motion, darker, noisy) gives the queries, the
+    # live video is tracked frame by frame from its first frame on.
+    demo, live, keep, q = _two_recordings(12, 7, 11, 0.8, 3.0, t_demo=6)
     tracker = ClassicalTracker()
     features = tracker.query_features(demo.frames, q)
     tracker.set_queries(features)
@@ -177,15 +183,8 @@ def test_track_video_starts_each_point_where_asked_in_both_directions():
     # Queries from a demo video, tracked through another recording of the same plane from a
     # start frame per point (the dense demo tracking of a plan): exact starts for the points of
     # this video's own queries, a search for the others.
-    texture = plane_texture(384, np.random.default_rng(5))
-    demo = synthetic_plane_video(14, 192, 192, 24, seed=21, texture=texture, gain=0.85,
-                                 noise_std=2.0, occluder=False)
-    other = synthetic_plane_video(14, 192, 192, seed=22, texture=texture, occluder=False,
-                                  plane_points=demo.plane_points, motion=1.5)
     t_demo = 7
-    keep = ~demo.occluded[:, t_demo]
-    q = np.stack([np.full(keep.sum(), t_demo), demo.tracks[keep, t_demo, 1],
-                  demo.tracks[keep, t_demo, 0]], axis=-1).astype(np.float32)
+    demo, other, keep, q = _two_recordings(14, 5, 21, 0.85, 2.0, t_demo)
     tracker = ClassicalTracker()
     features = tracker.query_features(demo.frames, q)
     n = int(keep.sum())
