@@ -137,22 +137,14 @@ def ensure_precision_demos(cfg) -> tuple[list[Path], list[tuple[float, float]], 
 async def run_protocol(cfg, args) -> dict:
     import msgspec
 
-    from robotap.drivers.sim.devices import SimWorld
-    from robotap.episodes import ensure_plan, run_one_episode
+    from robotap.episodes import open_world_and_plan, run_one_episode
     from robotap.sim.precision import CONDITIONS
-    from robotap.tracking.factory import make_tracker
 
     demo_paths, demo_xy, recorded = ensure_precision_demos(cfg)
     if recorded:  # a plan from other demos would be stale
         cfg = msgspec.structs.replace(
             cfg, episodes=msgspec.structs.replace(cfg.episodes, rebuild_plan=True))
-    world = SimWorld.create(cfg.sim)
-    world.physics.render(cfg.sim.camera_width, cfg.sim.camera_height)
-    world.physics.render_depth(cfg.sim.camera_width, cfg.sim.camera_height)
-    tracker = make_tracker(cfg.tracker, world)
-    plan, path, built = ensure_plan(cfg, demo_paths, tracker)
-    print(f"plan {path} ({'built now' if built else 'cached'}): {len(plan.stages)} stages, "
-          f"tracker {plan.tracker_backend}", flush=True)
+    world, tracker, plan = open_world_and_plan(cfg, demo_paths)
     actors = [a for a in cfg.runtime.actors if args.record or a != "monitor"]
     run_root = Path(cfg.runtime.runs_dir) / "precision_pick_place"
     results: dict = {"demos": [{"path": str(p), "x_mm": x, "y_mm": y}

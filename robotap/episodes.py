@@ -126,11 +126,12 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     return plan, path, True
 
 
-async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
+def open_world_and_plan(cfg: RuntimeConfig, demo_paths: list[Path]):
+    """The sim world, its tracker and the plan (built if needed, and said so): (world,
+    tracker, plan)."""
     from robotap.drivers.sim.devices import SimWorld
     from robotap.tracking.factory import make_tracker
 
-    demo_paths = ensure_demos(cfg)
     world = SimWorld.create(cfg.sim)
     # The first colour and depth renders create GL contexts (a second or more on a loaded
     # CPU): do it now, not in the middle of an episode that other processes follow live.
@@ -140,6 +141,13 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     plan, path, built = ensure_plan(cfg, demo_paths, tracker)
     print(f"plan {path} ({'built now' if built else 'cached'}): {len(plan.stages)} stages, "
           f"tracker {plan.tracker_backend}", flush=True)
+    return world, tracker, plan
+
+
+async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
+
+    demo_paths = ensure_demos(cfg)
+    world, tracker, plan = open_world_and_plan(cfg, demo_paths)
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
     outcomes: list[EpisodeOutcome] = []
     latencies: list[int] = []
