@@ -28,6 +28,10 @@ from robotap.algorithms.stage_machine import (
 from robotap.arrays import pack
 from robotap.motion_plan import ForceStage, MotionPlan
 
+# Loop passes the sequencer gives the servo -> arm chain before stepping the stage machine
+# (measured in the sim at 320x240: 1 pass p99 6.0-7.0 ms, 4 passes 3.7-3.8 ms).
+YIELDS_BEFORE_STEP = 4
+
 
 class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """period_s: step this often when tracks stop coming.
@@ -71,8 +75,10 @@ class SequencerActor(Actor):
                     last_tracks_ns = self.now_ns()
                     # The servo woke on the same tracks and its command is on its way to the
                     # arm: let that run first, the stage machine's step is not on the
-                    # capture-to-command path (its target is for the next frame).
-                    await asyncio.sleep(0)
+                    # capture-to-command path (its target is for the next frame). A wake-up
+                    # through a Select takes two hops of the loop, so yield a few times.
+                    for _ in range(YIELDS_BEFORE_STEP):
+                        await asyncio.sleep(0)
                 elif self._needs_tracks() and (
                         self.now_ns() - last_tracks_ns > self.cfg.tracks_timeout_s * 1e9):
                     self._fail(f"tracker silent: no tracks for {self.cfg.tracks_timeout_s:g} s "
