@@ -242,27 +242,11 @@ class ClassicalTracker:
         frames = _check_frames(frames)
         queries = _check_queries(queries, frames.shape[0])
         features = self._check_features(self.query_features(frames, queries))
-        num_frames = frames.shape[0]
-        n = queries.shape[0]
         t_query = np.round(queries[:, 0]).astype(np.int64)
-        tracks = np.zeros((n, num_frames, 2), np.float32)
-        visibility = np.zeros((n, num_frames), np.float32)
-        grays = [_gray(f) for f in frames]
-        detect_cached = self._frame_detectors(grays)
-
-        for direction in (1, -1):
-            order = range(num_frames) if direction == 1 else range(num_frames - 1, -1, -1)
-            state = _PointSet.from_features(features, self.config, frames.shape[1:3], None)
-            state.active[:] = False
-            state.windowed = False
-            for t in order:
-                state.detect = detect_cached(t)
-                starting = t_query == t
-                state.advance(grays[t], start=starting)
-                later = (t > t_query) if direction == 1 else (t < t_query)
-                take = later | starting
-                tracks[take, t] = state.raster_points()[take]
-                visibility[take, t] = state.visibility()[take]
+        # Every point starts at its query; lost points are searched in the whole frame (its
+        # keypoints are computed once per frame anyway).
+        tracks, visibility = self._track_both_ways(
+            frames, features, t_query, np.ones(len(t_query), bool), windowed=False)
         occlusion, expected_dist = logits_from_visibility(visibility)
         return tracks, occlusion, expected_dist
 
@@ -291,6 +275,14 @@ class ClassicalTracker:
         if start.shape != (features.count,) or exact.shape != (features.count,):
             raise ValueError(f"start_frames {start.shape} and exact {exact.shape} must both be "
                              f"({features.count},)")
+        return self._track_both_ways(frames, features, start, exact, acquire_frames)
+
+    def _track_both_ways(self, frames: np.ndarray, features: QueryFeatures, start: np.ndarray,
+                         exact: np.ndarray, acquire_frames: int = 6, windowed: bool = True
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """`track_video` without the checks; `windowed` False searches lost points in the
+        whole frame every frame (offline mode) instead of one window at a time."""
+        t_count = frames.shape[0]
         tracks = np.zeros((features.count, t_count, 2), np.float32)
         visibility = np.zeros((features.count, t_count), np.float32)
         grays = [_gray(f) for f in frames]
@@ -300,6 +292,7 @@ class ClassicalTracker:
             order = range(t_count) if direction == 1 else range(t_count - 1, -1, -1)
             state = _PointSet.from_features(features, self.config, frames.shape[1:3], None)
             state.active[:] = False
+            state.windowed = windowed
             for t in order:
                 state.detect = detect_at(t)
                 born = start == t
