@@ -53,6 +53,9 @@ class DemoMetadata(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     wrench: [T, 6] float32, N and N m in the sensor frame (see robotap/drivers/protocols.py).
     commanded_velocity: [T, D] float64 or None, the EE velocity command sent after each step
         (sim demos and teleop; None for kinesthetic teaching).
+    generator: what produced the demo, for re-recording when that changes (sim: a digest of
+        the compiled scene, the sim config and the demonstrator's script revision; "" for
+        recordings from a robot).
     sim_qpos: [T, nq] float64 or None, the simulator's full state per step (sim only; lets
         the oracle tracker and ground truth recover 3D points from demo frames).
     """
@@ -72,6 +75,7 @@ class DemoMetadata(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     sim_qpos: NDArray | None = None
     success: bool | None = None
     score: dict[str, float] = msgspec.field(default_factory=dict)
+    generator: str = ""
     format_version: int = FORMAT_VERSION
 
 
@@ -172,6 +176,19 @@ def read_demo(path: str | Path) -> Demo:
     demo = Demo(meta, frames)
     validate(demo, f"demo file {path}")
     return demo
+
+
+def read_demo_metadata(path: str | Path) -> DemoMetadata:
+    """A demo's metadata without decoding its frames; DemoFormatError (naming `path`)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta_bytes = z["metadata"].tobytes()
+        return msgspec.msgpack.decode(meta_bytes, type=DemoMetadata)
+    except FileNotFoundError:
+        raise DemoFormatError(f"demo file {path}: no such file") from None
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, msgspec.DecodeError) as e:
+        raise DemoFormatError(f"demo file {path}: truncated or not a robotap demo ({e})") from None
 
 
 def list_demos(folder: str | Path) -> list[Path]:

@@ -68,20 +68,40 @@ def plan_path(cfg: RuntimeConfig) -> Path:
 
 
 def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
-    """The demo files, recording the missing ones with the scripted demonstrator."""
+    """The demo files, recording the missing ones with the scripted demonstrator.
+
+    A demo recorded from another scene, sim config or script revision (its metadata's
+    `generator`) is moved to `<demos_dir>/stale/<its digest>/` and recorded again: a plan built from it
+    would teach the robot a scene that no longer exists."""
     from tqdm import tqdm
 
-    from robotap.demo_format import list_demos, write_demo
-    from robotap.sim.demonstrator import episode_to_demo, run_episode
+    from robotap.demo_format import DemoFormatError, list_demos, read_demo_metadata, write_demo
+    from robotap.sim.demonstrator import episode_to_demo, generator_signature, run_episode
     from robotap.sim.physics import build_world
     from robotap.sim.tasks import make_task
 
     folder = demos_dir(cfg)
-    have = list_demos(folder) if folder.exists() else []
-    if len(have) >= cfg.episodes.demos:
-        return have[: cfg.episodes.demos]
     task = make_task(cfg.sim.task)
     physics = build_world(cfg.sim, task.add_objects)
+    signature = generator_signature(physics, task.name)
+    have = []
+    for path in list_demos(folder) if folder.exists() else []:
+        try:
+            generator = read_demo_metadata(path).generator
+        except DemoFormatError as exc:
+            generator = f"unreadable ({exc})"
+        if generator == signature:
+            have.append(path)
+            continue
+        stale = folder / "stale" / (generator.split(":")[-1] if generator.startswith("sim:")
+                                    else "unknown") / path.name
+        stale.parent.mkdir(parents=True, exist_ok=True)
+        path.replace(stale)
+        print(f"{path}: recorded by {generator or 'an older robotap'}, this scene is "
+              f"{signature}; moved to {stale}", flush=True)
+    if len(have) >= cfg.episodes.demos:
+        physics.close()
+        return have[: cfg.episodes.demos]
     seed = cfg.episodes.demo_seed
     written = list(have)
     bar = tqdm(total=cfg.episodes.demos, initial=len(have), desc=f"recording {cfg.sim.task} demos",
@@ -106,12 +126,16 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
 
 def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     """The plan at `plan_path(cfg)`, built anew if missing, asked for, or made with another
-    tracker than the one configured now (a plan's query features are the tracker's own)."""
+    tracker than the one configured now (a plan's query features are the tracker's own), or
+    older than one of its demos."""
     from robotap.motion_plan import PlanFileError, load_plan, save_plan
     from robotap.planning.build import build_plan_from_files
 
     path = plan_path(cfg)
-    if path.exists() and not cfg.episodes.rebuild_plan:
+    newer = [p for p in demo_paths if path.exists() and p.stat().st_mtime > path.stat().st_mtime]
+    if newer:
+        print(f"rebuilding {path}: {newer[0]} was recorded after it", flush=True)
+    if path.exists() and not cfg.episodes.rebuild_plan and not newer:
         try:
             plan = load_plan(path)
         except PlanFileError as exc:

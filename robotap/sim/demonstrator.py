@@ -10,10 +10,12 @@ A script is a generator of `Action`s, one per control tick; it reads the world t
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
+import msgspec
 import numpy as np
 
 from robotap.demo_format import CameraIntrinsics, Demo, make_metadata
@@ -337,6 +339,21 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
         raise ValueError(f"no scripted demonstrator for task {task.name!r}")
 
 
+# Bump when a script changes what a demo shows; demos recorded under another revision are
+# recorded again (`robotap.episodes.ensure_demos`). 2: pick_place releases square to the pad.
+SCRIPT_REVISION = 2
+
+
+def generator_signature(physics: Physics, task: str) -> str:
+    """What a recorded demo of task `task` in `physics` depends on besides its seed: the
+    compiled scene, the sim config (seed and pacing aside) and the script revision."""
+    config = msgspec.structs.replace(physics.config, seed=0, realtime=False)
+    h = hashlib.sha256(physics.model_digest().encode())
+    h.update(msgspec.json.encode(config))
+    h.update(f"{task}:{SCRIPT_REVISION}".encode())
+    return f"sim:{task}:{h.hexdigest()[:16]}"
+
+
 def episode_to_demo(result: EpisodeResult, physics: Physics) -> Demo:
     """Pack a rendered episode into robotap's demo format (robotap/demo_format.py)."""
     steps = result.steps
@@ -357,5 +374,6 @@ def episode_to_demo(result: EpisodeResult, physics: Physics) -> Demo:
         source="sim", seed=result.seed, success=bool(result.success),
         score={k: float(v) for k, v in result.score.items()},
         camera_intrinsics=CameraIntrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height),
+        generator=generator_signature(physics, result.task),
     )
     return Demo(meta, frames)

@@ -10,6 +10,7 @@ if no GL context can be made, rendering raises a RuntimeError saying what to ins
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -123,6 +124,13 @@ class Physics:
         self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
         # Sensor noise; tasks reseed it on reset so episodes stay deterministic per seed.
         self.noise_rng = np.random.default_rng(0)
+
+    def model_digest(self) -> str:
+        """sha256 of the compiled model (geometry, textures, cameras, physics options): what
+        a recorded frame depends on besides the state."""
+        buf = np.empty(mujoco.mj_sizeModel(self.model), np.uint8)
+        mujoco.mj_saveModel(self.model, None, buf)
+        return hashlib.sha256(buf.tobytes()).hexdigest()
 
     # --- time -------------------------------------------------------------------------------
     @property

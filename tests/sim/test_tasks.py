@@ -7,6 +7,7 @@ from robotap.sim.config import SimConfig
 from robotap.sim.demonstrator import run_episode
 from robotap.sim.physics import build_world
 from robotap.sim.tasks import TASKS, make_task
+from robotap.sim.tasks.base import wrap_angle
 
 
 def _world(name: str):
@@ -64,3 +65,17 @@ def test_episode_is_deterministic_and_style_varies_by_seed():
     assert abs(speed(a) - speed(c)) > 0.005 or len(a.steps) != len(c.steps)
     # 10 Hz records, exactly 100 ms apart
     assert set(np.diff([s.t_ns for s in a.steps])) == {100_000_000}
+
+
+def test_pick_place_demonstrator_releases_square_to_the_pad():
+    # The paper's point selection needs the target to end where it ended in the other demos:
+    # the release yaw is the pad's, whatever yaw the grasp had (cube and pad drawn +-45 deg).
+    task, ph = _world("pick_place")
+    for seed in range(3):
+        result = run_episode(ph, task, seed, record=False)
+        assert result.success, result.score
+        pad = ph.body_yaw("pad")
+        gripper = wrap_angle(ph.ee_yaw() - pad)
+        cube = wrap_angle(ph.body_yaw("cube") - pad, np.pi / 2)
+        assert abs(np.degrees(gripper)) < 2.0, (seed, np.degrees(gripper))
+        assert abs(np.degrees(cube)) < 5.0, (seed, np.degrees(cube))
