@@ -6,7 +6,8 @@ Densely tracks the config's demos with its tracker (`[planning.dense]`, cached),
 points over all demos (`[planning.cluster]`, cached), then selects each servo stage's active
 points with `auto` thresholds and with the named presets of the paper's table. For each stage
 and each threshold set it prints how many points are selected and the fraction of them on the
-body the stage moves (`reference_selection.stage_body`: the object, then its target), and
+body the stage moves (`reference_selection.stage_bodies`: the object, then its target, then
+both once the object rests on the target), and
 the thresholds `auto` picked. The demos must exist (`robotap-record`, see the config).
 """
 
@@ -27,7 +28,7 @@ from robotap.drivers.sim.devices import SimWorld
 from robotap.planning.build import plan_segments, segment_blocks
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import cluster_dense
-from robotap.sim.reference_selection import query_bodies, stage_body
+from robotap.sim.reference_selection import query_bodies, stage_bodies
 from robotap.tracking.factory import make_tracker
 
 
@@ -76,15 +77,17 @@ def main(argv: list[str] | None = None) -> int:
     for s in range(len(segments.segments)):
         tracks, visible = segment_blocks(segments, dense, s)
         tracks, visible = tracks.transpose(0, 2, 1, 3), visible.transpose(0, 2, 1) > 0.5
-        body = world.physics.model.body(stage_body(world, s)).id
+        wanted = [world.physics.model.body(name).id for name in stage_bodies(world, s)]
         for set_name, thresholds in sets.items():
             result = select_active_points(tracks, visible, labels, errors, thresholds,
-                                          seed=cfg.planning.seed + s)
-            on = bodies[result.indices] == body
+                                          seed=cfg.planning.seed + s,
+                                          consistent_bank=cfg.planning.consistent_bank)
+            on = np.isin(bodies[result.indices], wanted)
             picked = {p.name: round(p.value, 6) for p in result.picked}
             others = np.unique(bodies[result.indices][~on], return_counts=True)
             rows.append({
-                "stage": s, "body": body_names.get(body, str(body)), "thresholds": set_name,
+                "stage": s, "body": "+".join(body_names.get(b, str(b)) for b in wanted),
+                "thresholds": set_name,
                 "selected": int(result.indices.size),
                 "on_object": round(float(on.mean()), 4) if on.size else None,
                 "counts": result.counts, "picked": picked,

@@ -113,6 +113,25 @@ def otsu_threshold(values: np.ndarray, log: bool = False) -> float:
     return float(10**split if log else split)
 
 
+def otsu_effectiveness(values: np.ndarray, split: float) -> float:
+    """Otsu's effectiveness measure: between-class over total variance of `values` [M] split
+    at `split`, in [0, 1]. 2/pi (0.64) for one normal mode, 0.75 for a uniform sample, near
+    1 for two well separated modes; 0 when one side is empty."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x)]
+    lo, hi = x[x < split], x[x >= split]
+    if lo.size == 0 or hi.size == 0 or x.var() == 0:
+        return 0.0
+    return float(lo.size * hi.size / x.size**2 * (lo.mean() - hi.mean()) ** 2 / x.var())
+
+
+# Above this Otsu effectiveness a sample is taken as two kinds of points (split it), below
+# as one bulk with stragglers (cut the stragglers): between a uniform sample (0.75) and two
+# clear modes. Measured on the sim pick_place banks: 0.87 where table points seen in a
+# quarter of the frames joined the pad's cluster (mean visibility 0.24 against 0.86).
+BIMODAL_EFFECTIVENESS = 0.8
+
+
 def outlier_cut(values: np.ndarray, side: str, log: bool = False, spread: float = 3.0) -> float:
     """The edge of the bulk of a 1-D sample: median +- `spread` robust standard deviations.
 
@@ -293,12 +312,21 @@ def auto_thresholds(
 
 
 def auto_second_pass_saliency(mean_visibility: np.ndarray) -> PickedThreshold:
-    """`second_pass_saliency` from the mean visibility [M] of the bank's points: the lower
-    edge of their bulk (a clean-up: drops the points seen much less than the rest)."""
-    value = float(np.clip(outlier_cut(mean_visibility, "lower"), 0.0, 1.0)) if len(
-        mean_visibility) else 0.0
-    return _picked("second_pass_saliency", value, "median - 3 robust std",
-                   "mean visibility over the segment (bank points)", mean_visibility)
+    """`second_pass_saliency` from the mean visibility [M] of the bank's points. A clean-up:
+    the lower edge of their bulk (drops the points seen much less than the rest), or, where
+    the sample is clearly two kinds of points (`BIMODAL_EFFECTIVENESS`), the Otsu split
+    between them (a cluster that also took in points of another body seen far less)."""
+    x = np.asarray(mean_visibility, dtype=np.float64)
+    if not x.size:
+        return _picked("second_pass_saliency", 0.0, "empty bank",
+                       "mean visibility over the segment (bank points)", x)
+    split = otsu_threshold(x)
+    if otsu_effectiveness(x, split) >= BIMODAL_EFFECTIVENESS:
+        value, method = split, f"otsu (effectiveness >= {BIMODAL_EFFECTIVENESS})"
+    else:
+        value, method = outlier_cut(x, "lower"), "median - 3 robust std"
+    return _picked("second_pass_saliency", float(np.clip(value, 0.0, 1.0)), method,
+                   "mean visibility over the segment (bank points)", x)
 
 
 def auto_dist(distance: np.ndarray) -> PickedThreshold:
@@ -345,6 +373,7 @@ def select_active_points(
     errors: np.ndarray,
     thresholds: PlanThresholds | str = "auto",
     seed: int = 0,
+    consistent_bank: bool = False,
 ) -> ActivePointSelection:
     """The active points of one servo segment.
 
@@ -354,6 +383,14 @@ def select_active_points(
         squared reprojection error under its cluster (`ClusterResult.errors`).
     thresholds: a `PlanThresholds` (e.g. a `PRESETS` row) or "auto".
     seed: for the final random subsampling (the same seed gives the same points).
+    consistent_bank: an extension. Drop bank points that the first pass measured and
+        contradicted: visible at the end in `saliency` of the demos but not moving (the
+        gripper, a held object), or seen at the end in two or more demos at places further
+        apart than `cross_demo_var` (the table around a target that moves between demos).
+        The bank is there to add the points the first pass could not judge (unseen at the
+        end, far-away views); a cluster that also holds part of the gripper or of the table,
+        as motion clustering gives when they share the object's motion for much of the demos,
+        otherwise brings those along.
     """
     labels = np.asarray(labels)
     errors = np.asarray(errors, dtype=np.float64)
@@ -386,14 +423,23 @@ def select_active_points(
     if voters.any():
         ids, votes = np.unique(labels[voters], return_counts=True)
         score = votes / votes.max()
-        # Clusters that do not move on average are the gripper / grasped objects (main text).
+        # Clusters that do not move are the gripper / grasped objects (main text). Judged on
+        # the members seen for most of the segment: a point seen in few frames has a path
+        # length near 0 whether or not it moves.
+        measured = q.mean_visibility >= 0.5
         for cid, sc in zip(ids, score, strict=True):
             members = clean & (labels == cid)
             if (sc > t.multi_cluster or sc == 1.0) and members.any():
-                if q.motion[members].mean() >= t.is_gripper * q.motion_p90:
+                judged = members & measured if (members & measured).any() else members
+                if np.median(q.motion[judged]) >= t.is_gripper * q.motion_p90:
                     clusters.append(int(cid))
     bank = clean & np.isin(labels, clusters)
     counts["multi_cluster"] = int(bank.sum())
+    if consistent_bank:
+        still = salient & ~moving
+        scattered = np.isfinite(q.final_spread) & ~converging
+        bank &= ~(still | scattered)
+        counts["consistent_bank"] = int(bank.sum())
     if auto:
         picked.append(auto_second_pass_saliency(q.mean_visibility[bank]))
         t = msgspec.structs.replace(t, second_pass_saliency=picked[-1].value)

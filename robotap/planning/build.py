@@ -91,6 +91,10 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
         restarts=2, frame_stride=4, max_points=768)
     thresholds: PlanThresholds | None = None
+    # An extension (`select_active_points(consistent_bank=...)`): drop the voted clusters'
+    # points that the first pass saw contradict the stage (still while visible, or ending
+    # at scattered places across demos).
+    consistent_bank: bool = False
     # Extra queries inside the active object's region where its points are scarce
     # (`densify_queries`); 0 disables.
     densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384

@@ -47,6 +47,14 @@ def stage_body(world, s: int) -> str:
     return bodies[min(s, len(bodies) - 1)]
 
 
+def stage_bodies(world, s: int) -> tuple[str, ...]:
+    """The bodies whose points count as on-object for servo stage s when scoring a selection:
+    `stage_body`, and from the third stage on (after the release, when the object rests on
+    its target and the gripper backs away from both) the object too."""
+    bodies = world.task.tracked_bodies[:2]
+    return (stage_body(world, s),) if s < 2 else tuple(bodies)
+
+
 def ground_truth_selector(world, demos: list[Demo], dense: DenseTracks,
                           params: PlanningSection) -> Selector:
     bodies = query_bodies(world, demos, dense)

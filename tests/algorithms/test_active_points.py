@@ -7,9 +7,12 @@ import numpy as np
 import pytest
 
 from robotap.algorithms.active_points import (
+    BIMODAL_EFFECTIVENESS,
     PRESETS,
     PlanThresholds,
+    auto_second_pass_saliency,
     closest_k_distance,
+    otsu_effectiveness,
     otsu_threshold,
     outlier_cut,
     segment_quantities,
@@ -168,3 +171,43 @@ def test_auto_segmentation_thresholds_split_the_modes():
     smooth = gaussian_filter1d(np.abs(force), 47)
     max_force = auto_max_force(smooth).value
     assert 2.0 < max_force < 11.0  # above free-motion noise, below the contact plateau
+
+
+def test_consistent_bank_drops_what_the_first_pass_contradicts():
+    # Clustering that put the gripper (still in the image) and a third of the table (ends
+    # elsewhere in every demo) into the target's cluster, as motion clustering does when
+    # they share its motion for much of the demos.
+    demos = make_servo_demos(4, 600, 60, 1)
+    labels, errors = _cluster_output(demos.labels, 1)
+    table = np.flatnonzero(demos.labels == 2)
+    merged = (demos.labels == 0) | np.isin(np.arange(labels.size), table[: table.size // 3])
+    labels[merged] = TARGET_BODY
+    base = msgspec.structs.replace(PRESETS["lego_stack"], second_pass_saliency=0.0,
+                                   dist=1e9, max_points=600)
+    plain = select_active_points(demos.tracks, demos.visible, labels, errors, base)
+    kept = select_active_points(demos.tracks, demos.visible, labels, errors, base,
+                                consistent_bank=True)
+    assert np.mean(demos.labels[plain.indices] == TARGET_BODY) < 0.8
+    assert np.mean(demos.labels[kept.indices] == TARGET_BODY) >= 0.95
+    assert not np.isin(kept.indices, np.flatnonzero(demos.labels == 0)).any()
+    # It only removes: every target point the plain bank had is still there.
+    target = plain.indices[demos.labels[plain.indices] == TARGET_BODY]
+    assert np.isin(target, kept.indices).mean() >= 0.95
+    assert kept.counts["consistent_bank"] < kept.counts["multi_cluster"]
+
+
+def test_otsu_effectiveness_tells_two_kinds_from_one_bulk():
+    rng = np.random.default_rng(0)
+    normal = rng.normal(0, 1, 4000)
+    uniform = rng.uniform(0, 1, 4000)
+    two = np.r_[rng.normal(0.24, 0.05, 60), rng.normal(0.86, 0.05, 90)]
+    assert otsu_effectiveness(normal, otsu_threshold(normal)) == pytest.approx(2 / np.pi, abs=0.03)
+    assert otsu_effectiveness(uniform, otsu_threshold(uniform)) == pytest.approx(0.75, abs=0.02)
+    assert otsu_effectiveness(two, otsu_threshold(two)) > BIMODAL_EFFECTIVENESS
+    assert otsu_effectiveness(two, 2.0) == 0.0  # one side empty
+    # The second pass splits two kinds of points and only trims the stragglers of one.
+    split = auto_second_pass_saliency(two)
+    assert 0.4 < split.value < 0.7 and split.method.startswith("otsu")
+    bulk = np.clip(rng.normal(0.85, 0.04, 150), 0, 1)
+    trimmed = auto_second_pass_saliency(bulk)
+    assert trimmed.method.startswith("median") and trimmed.value < np.percentile(bulk, 1)
