@@ -421,7 +421,10 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
             return ground_truth_selector(world, demos, tracks, cfg.planning)
         from robotap.planning.selection import paper_selector
 
-        return paper_selector(tracks, demos, cfg.planning)
+        # The extra queries join the first clustering's clusters rather than refit it.
+        return paper_selector(tracks, demos, cfg.planning, clustered_points)
+
+    clustered_points = len(dense.queries)
 
     select = selector(dense)
     extra = densify_queries(demos, segments, dense, select, cfg.planning)

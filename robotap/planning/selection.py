@@ -10,42 +10,71 @@ from pathlib import Path
 import numpy as np
 
 from robotap.algorithms.active_points import ActivePointSelection
+from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
 from robotap.planning.build import PlanningSection, Selector
 from robotap.planning.dense_tracking import DenseTracks
 
 
 def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: PlanningSection,
-                  cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  cache_dir: Path | None = None, clustered_points: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """labels [N] int (-1 = unassigned) and errors [N] of every tracked point, clustering the
-    demos as one long sequence (the paper: "t indexes both time and demos"). Cached."""
-    from robotap.algorithms.clustering.fit import cluster_tracks
+    demos as one long sequence (the paper: "t indexes both time and demos"). Cached.
+
+    clustered_points: cluster only the first this many points (those of an earlier call, whose
+    clustering the cache then holds) and assign the others to those clusters' motions
+    (`assign_to_clusters`): the plan builder's extra queries do not pay for a second fit, and
+    the first points keep their labels."""
+    from robotap.algorithms.clustering import assign_to_clusters
 
     tracks = np.concatenate(dense.tracks, axis=1)
     visible = np.concatenate(dense.visible, axis=1) > 0.5
+    n = len(tracks) if clustered_points is None else min(int(clustered_points), len(tracks))
+    labels, errors, motions = _cluster_cached(tracks[:n], visible[:n], dense, image_size, params,
+                                              cache_dir)
+    if n == len(tracks):
+        return labels, errors
+    rest = assign_to_clusters(motions, tracks[n:], visible[n:], params.cluster)
+    return np.r_[labels, rest.labels], np.r_[errors, rest.errors]
+
+
+def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
+                    image_size: tuple[int, int], params: PlanningSection,
+                    cache_dir: Path | None):
+    from robotap.algorithms.clustering import ClusterMotions
+    from robotap.algorithms.clustering.fit import cluster_tracks
+
     starts = np.cumsum([0] + [t.shape[1] for t in dense.tracks[:-1]])
     key = hashlib.sha256(tracks.tobytes() + visible.tobytes() + repr(
         (params.max_clusters, params.cluster, params.seed)).encode()).hexdigest()[:24]
     cached = cache_dir / f"clusters_{key}.npz" if cache_dir is not None else None
     if cached is not None and cached.exists():
         with np.load(cached) as z:
-            return z["labels"], z["errors"]
+            if "cos" in z.files:  # older caches lack the motions
+                motions = ClusterMotions(z["cos"], z["sin"], z["trans"], z["frame_index"],
+                                         int(z["num_frames"]), tuple(int(v) for v in z["image_size"]))
+                return z["labels"], z["errors"], motions
     result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
                             params.seed, episode_starts=starts)
-    labels, errors = np.asarray(result.labels), np.asarray(result.errors)
+    labels, errors, m = np.asarray(result.labels), np.asarray(result.errors), result.motions
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cached.with_suffix(".tmp.npz")
-        np.savez(tmp, labels=labels, errors=errors)
-        tmp.replace(cached)
-    return labels, errors
+        with atomic_path(cached) as tmp, open(tmp, "wb") as f:
+            np.savez(f, labels=labels, errors=errors, cos=m.cos, sin=m.sin, trans=m.trans,
+                     frame_index=m.frame_index, num_frames=m.num_frames,
+                     image_size=np.asarray(m.image_size))
+    return labels, errors, m
 
 
-def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection) -> Selector:
+def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection,
+                   clustered_points: int | None = None) -> Selector:
+    """The paper's selection over `dense`; clustered_points: see `cluster_dense`."""
     from robotap.algorithms.active_points import select_active_points
 
     h, w = demos[0].frames.shape[1:3]
-    labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir))
+    labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir),
+                                   clustered_points)
     thresholds = params.thresholds if params.thresholds is not None else "auto"
 
     def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:

@@ -6,7 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from robotap.algorithms.clustering import ClusterParams, cluster_tracks, fit, model
+from robotap.algorithms.clustering import (
+    ClusterParams,
+    assign_to_clusters,
+    cluster_tracks,
+    fit,
+    model,
+)
 from robotap.algorithms.synthetic_scenes import adjusted_rand_index, make_rigid_scene
 
 
@@ -178,6 +184,19 @@ def test_points_beyond_max_points_join_the_motion_that_explains_them(monkeypatch
     np.testing.assert_array_equal(result.labels[assigned], truth[assigned])
     # Under their own motion they fit to the noise (0.2 px -> (0.2/100)^2 * 2 per frame).
     assert np.median(result.errors[assigned]) < 4 * 2 * (0.2 / 100) ** 2
+
+    # The kept motions assign points added later the same way (the plan builder's extras);
+    # a point seen in too few frames stays unassigned.
+    later = assign_to_clusters(result.motions, tracks.astype(np.float32),
+                               np.ones((44, t), bool), ClusterParams(assign_steps=400))
+    np.testing.assert_array_equal(later.labels, truth)
+    assert np.median(later.errors) < 4 * 2 * (0.2 / 100) ** 2
+    rare = np.zeros((1, t), bool)
+    rare[0, :2] = True
+    assert assign_to_clusters(result.motions, tracks[:1].astype(np.float32), rare).labels[0] == -1
+    with pytest.raises(ValueError, match="frames"):
+        assign_to_clusters(result.motions, tracks[:, :-1].astype(np.float32),
+                           np.ones((44, t - 1), bool))
 
 
 @pytest.mark.slow

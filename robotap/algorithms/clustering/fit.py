@@ -101,6 +101,23 @@ class ClusterParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     assign_steps: Annotated[int, msgspec.Meta(ge=1)] = 300
 
 
+class ClusterMotions(msgspec.Struct, frozen=True):
+    """The fitted clusters' motions, to assign points that were not clustered
+    (`assign_to_clusters`).
+
+    cos, sin: [T', K] float32, in-plane rotation per clustered frame and cluster;
+    trans: [T', K, 3] float32; frame_index: [t] int, the input frames that were clustered
+    (T' >= t, padded); num_frames: T of the input tracks; image_size: (H, W).
+    """
+
+    cos: np.ndarray
+    sin: np.ndarray
+    trans: np.ndarray
+    frame_index: np.ndarray
+    num_frames: int
+    image_size: tuple[int, int]
+
+
 class ClusterResult(msgspec.Struct, frozen=True):
     """Output of `cluster_tracks` for the N input points, in input order.
 
@@ -113,6 +130,7 @@ class ClusterResult(msgspec.Struct, frozen=True):
     num_clusters: K_fin.
     final_loss: mean squared reprojection error per visible observation under each point's
         best final cluster (x/W, y/H units; of the restart kept, see `restarts`).
+    motions: the kept restart's cluster motions (`assign_to_clusters`).
     """
 
     labels: np.ndarray
@@ -120,6 +138,7 @@ class ClusterResult(msgspec.Struct, frozen=True):
     sum_errors: np.ndarray
     num_clusters: int
     final_loss: float
+    motions: ClusterMotions | None = None
 
 
 def _bucket_points(n: int) -> int:
@@ -363,8 +382,8 @@ def cluster_tracks(
         # Mean squared error per visible observation under the points' best clusters.
         score = float(errors_all.min(axis=1).sum() / max(seen.sum(), 1.0))
         if best is None or score < best[0]:
-            best = (score, errors_all)
-    fit_error, errors_all = best
+            best = (score, errors_all, motions)
+    fit_error, errors_all, motions = best
     labels_kept = np.argmin(errors_all, axis=1)
     counts = np.maximum(visible[order].sum(1), 1)
     labels = np.full(n_in, -1, np.int64)
@@ -376,7 +395,67 @@ def cluster_tracks(
     return ClusterResult(
         labels=labels, errors=errors, sum_errors=sum_errors, num_clusters=k_fin,
         final_loss=fit_error,
+        motions=None if motions is None else ClusterMotions(
+            cos=np.asarray(motions[0]), sin=np.asarray(motions[1]), trans=np.asarray(motions[2]),
+            frame_index=frame_index, num_frames=t_all, image_size=(int(height), int(width))),
     )
+
+
+def assign_to_clusters(
+    motions: ClusterMotions,
+    tracks: np.ndarray,
+    visible: np.ndarray,
+    params: ClusterParams | None = None,
+) -> ClusterResult:
+    """Labels and errors of points that were not clustered, under clusters already fitted:
+    each point joins the cluster whose motion best explains its track with its own best 3D
+    point (as `cluster_tracks` does for the points beyond `max_points`). For points added
+    after a clustering (the plan builder's extra queries), without fitting again.
+
+    tracks: [M, T, 2] pixels (x, y) over the same T frames as the clustered tracks;
+    visible: [M, T] bool; params: the clustering's (`assign_steps`, `focal_length`,
+    `depth_penalty`, `low_visibility`). Returns a `ClusterResult` for the M points
+    (`motions` None, `final_loss` over the assigned points).
+    """
+    params = params or ClusterParams()
+    tracks = np.asarray(tracks, dtype=np.float32)
+    visible = np.asarray(visible, dtype=bool)
+    _validate(tracks, visible, motions.image_size)
+    if tracks.shape[1] != motions.num_frames:
+        raise ValueError(f"tracks have {tracks.shape[1]} frames, the clusters were fitted on "
+                         f"{motions.num_frames}")
+    m = tracks.shape[0]
+    k = motions.cos.shape[1]
+    t_pad = motions.cos.shape[0]
+    tracks, visible = tracks[:, motions.frame_index], visible[:, motions.frame_index]
+    kept = np.flatnonzero(visible.mean(1) > params.low_visibility)
+    height, width = motions.image_size
+    labels = np.full(m, -1, np.int64)
+    errors = np.full(m, np.nan)
+    sum_errors = np.full((m, k), np.nan)
+    if kept.size == 0:
+        return ClusterResult(labels, errors, sum_errors, k, float("nan"))
+    seen = np.zeros((kept.size, t_pad), np.float32)
+    seen[:, : visible.shape[1]] = visible[kept]
+    points = np.zeros((kept.size, t_pad, 2), np.float32)
+    points[:, : visible.shape[1]] = tracks[kept] / np.array([width, height], np.float32)
+    points *= seen[..., None]
+    # Padded to the point buckets so that repeated calls share one compiled program.
+    n = _bucket_points(kept.size)
+    padded_points = np.zeros((n, t_pad, 2), np.float32)
+    padded_seen = np.zeros((n, t_pad), np.float32)
+    padded_points[: kept.size], padded_seen[: kept.size] = points, seen
+    errors_all = np.asarray(_fit_points_to_motions(
+        jnp.asarray(padded_points), jnp.asarray(padded_seen), jnp.asarray(motions.cos),
+        jnp.asarray(motions.sin), jnp.asarray(motions.trans), steps=params.assign_steps,
+        focal=params.focal_length, penalty_range=_PENALTY_RANGES[params.depth_penalty],
+    ))[: kept.size]
+    best = np.argmin(errors_all, axis=1)
+    labels[kept] = best
+    errors[kept] = errors_all[np.arange(kept.size), best] / np.maximum(seen.sum(1), 1)
+    sum_errors[kept] = errors_all
+    loss = float(errors_all.min(axis=1).sum() / max(seen.sum(), 1.0))
+    return ClusterResult(labels, errors, sum_errors, k, loss)
 
 
 def _fit_once(
