@@ -126,10 +126,10 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
 
 def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     """The plan at `plan_path(cfg)`, built anew if missing, asked for, or made with another
-    tracker than the one configured now (a plan's query features are the tracker's own), or
-    older than one of its demos."""
+    tracker than the one configured now (a plan's query features are the tracker's own), with
+    other `[planning]` settings, or older than one of its demos."""
     from robotap.motion_plan import PlanFileError, load_plan, save_plan
-    from robotap.planning.build import build_plan_from_files
+    from robotap.planning.build import build_plan_from_files, planning_settings
 
     path = plan_path(cfg)
     newer = [p for p in demo_paths if path.exists() and p.stat().st_mtime > path.stat().st_mtime]
@@ -141,10 +141,17 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
         except PlanFileError as exc:
             print(f"rebuilding the plan: {exc}", flush=True)
         else:
-            if (plan.tracker_backend, plan.tracker_fingerprint) == (tracker.name, tracker.fingerprint()):
+            wanted = planning_settings(cfg.planning)
+            built = plan.task_config.get("planning")
+            if (plan.tracker_backend, plan.tracker_fingerprint) != (tracker.name, tracker.fingerprint()):
+                print(f"rebuilding {path}: it was made with tracker {plan.tracker_backend} "
+                      f"({plan.tracker_fingerprint}), the config runs {tracker.name}", flush=True)
+            elif built != wanted:
+                changed = sorted(k for k in wanted if (built or {}).get(k) != wanted[k])
+                print(f"rebuilding {path}: made with other [planning] settings "
+                      f"({', '.join(f'planning.{k}' for k in changed)})", flush=True)
+            else:
                 return plan, path, False
-            print(f"rebuilding {path}: it was made with tracker {plan.tracker_backend} "
-                  f"({plan.tracker_fingerprint}), the config runs {tracker.name}", flush=True)
     plan = build_plan_from_files(demo_paths, cfg)
     save_plan(path, plan)
     return plan, path, True

@@ -436,4 +436,13 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
         select = selector(dense)
     bar.close()
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
-                      {"gripper_open": cfg.planning.gripper_open}, segments)
+                      {"gripper_open": cfg.planning.gripper_open,
+                       "planning": planning_settings(cfg.planning)}, segments)
+
+
+def planning_settings(params: PlanningSection) -> dict:
+    """The `[planning]` settings that shape a plan, as plain values (a plan keeps them in
+    `task_config["planning"]`; the sim runtime rebuilds a plan made with others)."""
+    settings = msgspec.to_builtins(params)
+    settings.pop("cache_dir", None)  # where the caches live does not change the plan
+    return settings
