@@ -23,6 +23,7 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from robotap.algorithms.clustering import ClusterParams, cluster_tracks
@@ -71,7 +72,9 @@ def _save_npz(path: Path, **arrays: np.ndarray) -> None:
 
 def cmd_cluster(args: argparse.Namespace) -> int:
     tracks, visible, image_size, starts = _load_tracks(Path(args.tracks))
-    params = ClusterParams(steps_per_phase=args.steps_per_phase)
+    params = _planner_cluster_params() if args.preset == "planner" else ClusterParams()
+    chosen = {name: getattr(args, name) for name in _CLUSTER_FLAGS if getattr(args, name) is not None}
+    params = msgspec.structs.replace(params, **chosen)
     started = time.perf_counter()
     try:
         result = cluster_tracks(
@@ -155,11 +158,38 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0; got {value}")
+    return value
+
+
+def _planner_cluster_params() -> ClusterParams:
+    from robotap.planning.build import PlanningSection
+
+    return PlanningSection().cluster
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
     return value
+
+
+# ClusterParams fields with a command-line flag: (name, type, help).
+_CLUSTER_FLAGS = {
+    name: (name, kind, what) for name, kind, what in (
+        ("steps_per_phase", _positive_int, "optimiser steps between split/delete events"),
+        ("restarts", _positive_int, "independent fits; the lowest error is kept"),
+        ("refine_steps", _non_negative_int, "steps of a plain fit after the last deletion"),
+        ("frame_stride", _positive_int, "cluster every s-th frame of each episode"),
+        ("max_points", _non_negative_int, "fit the network to at most this many points and "
+                                          "assign the others (0 = all)"),
+        ("loss_frames", _positive_int, "frames drawn at random for each step's loss"),
+    )
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -184,9 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
     cluster.add_argument("--final-clusters", type=_positive_int, default=None,
                          help="clusters left after deleting over-segmented ones (default K_max)")
     cluster.add_argument("--out", required=True, help="output .npz (labels, errors, sum_errors)")
-    cluster.add_argument("--steps-per-phase", type=_positive_int,
-                         default=ClusterParams().steps_per_phase,
-                         help="optimiser steps between split/delete events")
+    cluster.add_argument("--preset", choices=("reference", "planner"), default="reference",
+                         help="starting settings: the reference implementation's, or the plan "
+                              "builder's (minutes, not hours, on a CPU; docs/planning.md)")
+    planner = _planner_cluster_params()
+    for name, kind, what in _CLUSTER_FLAGS.values():
+        cluster.add_argument(f"--{name.replace('_', '-')}", dest=name, type=kind, default=None,
+                             help=f"{what} (reference {getattr(ClusterParams(), name)}, "
+                                  f"planner {getattr(planner, name)})")
     cluster.add_argument("--seed", type=int, default=0)
     cluster.set_defaults(run=cmd_cluster)
     return parser

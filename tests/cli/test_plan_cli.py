@@ -70,3 +70,29 @@ def test_cluster_missing_file_and_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["cluster", "--tracks", "x.npz", "--max-clusters", "2", "--final-clusters", "3",
               "--out", "o.npz"])
+
+
+def test_cluster_settings_come_from_the_preset_and_the_flags(tmp_path, monkeypatch):
+    import robotap.cli.plan as plan_cli
+    from robotap.algorithms.clustering import ClusterParams
+    from robotap.planning.build import PlanningSection
+
+    used = []
+
+    def fake(tracks, visible, image_size, max_clusters, params, **kw):
+        used.append(params)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(plan_cli, "cluster_tracks", fake)
+    scene = make_rigid_scene(2, 16, 8, seed=0)
+    src = _write(tmp_path / "t.npz", tracks=scene.tracks, visible=scene.visible,
+                 image_size=np.array(scene.image_size))
+    args = ["cluster", "--tracks", src, "--max-clusters", "2", "--out", str(tmp_path / "o.npz")]
+    assert main(args) == 2
+    assert main([*args, "--preset", "planner", "--restarts", "1", "--max-points", "0"]) == 2
+    assert used[0] == ClusterParams()
+    planner = PlanningSection().cluster
+    assert used[1].restarts == 1 and used[1].max_points == 0
+    assert used[1].frame_stride == planner.frame_stride and not used[1].train_centroids
+    with pytest.raises(SystemExit):
+        main([*args, "--refine-steps", "-1"])
