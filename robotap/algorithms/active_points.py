@@ -292,7 +292,10 @@ def auto_thresholds(
     # Otsu split it off at 0.02 of p90, keeping the fingers and a grasped object (measured
     # on the sim pick_place demos), which move 0.1-0.3 of p90 with tracker noise.
     seen = ratio[q.end_visible_fraction >= saliency]
-    is_gripper = pick("is_gripper", float(np.clip(otsu_threshold(seen), 0.02, 1.0))
+    # Up to the field's limit, not 1: the 90th percentile is over all points, and where many
+    # are tracked in few frames (short paths) the moving object's paths are 2-3x it
+    # (measured: the classical tracker on the sim pick_place demos, split at 1.2-1.5).
+    is_gripper = pick("is_gripper", float(np.clip(otsu_threshold(seen), 0.02, 10.0))
                       if seen.size else base.is_gripper,
                       "otsu", "motion / p90 motion (salient points)", seen)
     salient = (q.end_visible_fraction >= saliency) & (ratio >= is_gripper)
@@ -384,8 +387,8 @@ def select_active_points(
     thresholds: a `PlanThresholds` (e.g. a `PRESETS` row) or "auto".
     seed: for the final random subsampling (the same seed gives the same points).
     consistent_bank: an extension. Drop bank points that the first pass measured and
-        contradicted: visible at the end in `saliency` of the demos but not moving (the
-        gripper, a held object), or seen at the end in two or more demos at places further
+        contradicted: visible at the end in `saliency` of the demos, or in most of the
+        segment, but not moving (the gripper, a held object), or seen at the end in two or more demos at places further
         apart than `cross_demo_var` (the table around a target that moves between demos).
         The bank is there to add the points the first pass could not judge (unseen at the
         end, far-away views); a cluster that also holds part of the gripper or of the table,
@@ -436,7 +439,10 @@ def select_active_points(
     bank = clean & np.isin(labels, clusters)
     counts["multi_cluster"] = int(bank.sum())
     if consistent_bank:
-        still = salient & ~moving
+        # "Still" where the path was measured: visible at the end, or for most of the segment
+        # (a finger point the tracker loses as the jaws close at the grasp is still for all
+        # the frames before).
+        still = (salient | (q.mean_visibility >= 0.5)) & ~moving
         scattered = np.isfinite(q.final_spread) & ~converging
         bank &= ~(still | scattered)
         counts["consistent_bank"] = int(bank.sum())

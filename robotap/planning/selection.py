@@ -32,7 +32,7 @@ def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: Plann
     visible = np.concatenate(dense.visible, axis=1) > 0.5
     n = len(tracks) if clustered_points is None else min(int(clustered_points), len(tracks))
     labels, errors, motions = _cluster_cached(tracks[:n], visible[:n], dense, image_size, params,
-                                              cache_dir)
+                                              cache_dir, need_motions=n < len(tracks))
     if n == len(tracks):
         return labels, errors
     rest = assign_to_clusters(motions, tracks[n:], visible[n:], params.cluster)
@@ -41,7 +41,7 @@ def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: Plann
 
 def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
                     image_size: tuple[int, int], params: PlanningSection,
-                    cache_dir: Path | None):
+                    cache_dir: Path | None, need_motions: bool = True):
     from robotap.algorithms.clustering import ClusterMotions
     from robotap.algorithms.clustering.fit import cluster_tracks
 
@@ -51,10 +51,12 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
     cached = cache_dir / f"clusters_{key}.npz" if cache_dir is not None else None
     if cached is not None and cached.exists():
         with np.load(cached) as z:
-            if "cos" in z.files:  # older caches lack the motions
+            if "cos" in z.files:
                 motions = ClusterMotions(z["cos"], z["sin"], z["trans"], z["frame_index"],
                                          int(z["num_frames"]), tuple(int(v) for v in z["image_size"]))
                 return z["labels"], z["errors"], motions
+            if not need_motions:  # a cache from before the motions were kept
+                return z["labels"], z["errors"], None
     result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
                             params.seed, episode_starts=starts)
     labels, errors, m = np.asarray(result.labels), np.asarray(result.errors), result.motions
