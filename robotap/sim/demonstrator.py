@@ -306,17 +306,18 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
         yield from demo.pick("cube", grasp_z=pick_place.CUBE_HALF, symmetry=math.pi / 2)
         pad = ph.body_position("pad")
         yield from demo.place("cube", pad[:2], pad[2] + pick_place.PAD_HALF[2]
-                              + pick_place.CUBE_HALF, target_yaw=task.place_tcp_yaw(ph))
+                              + pick_place.CUBE_HALF, target_yaw=task.release_tcp_yaw(ph))
     elif isinstance(task, stack.Stack):
         yield from demo.pick("block_top", grasp_z=stack.TOP_HALF, symmetry=math.pi / 2)
         base = ph.body_position("block_base")
-        yield from demo.place("block_top", base[:2], base[2] + stack.BASE_HALF + stack.TOP_HALF)
+        yield from demo.place("block_top", base[:2], base[2] + stack.BASE_HALF + stack.TOP_HALF,
+                              target_yaw=task.release_tcp_yaw(ph))
     elif isinstance(task, insert.Insert):
         yield from demo.pick("peg", grasp_z=2 * insert.PEG_HALF_HEIGHT - 0.02,
                              symmetry=math.pi / 2)
         hole = ph.body_position("fixture")
         yield from demo.place("peg", hole[:2], insert.PEG_HALF_HEIGHT + insert.INSERT_BOTTOM,
-                              final_speed=0.3)
+                              target_yaw=task.release_tcp_yaw(ph), final_speed=0.3)
     elif isinstance(task, press_slide.PressSlide):
         yield from demo.pick("tool", grasp_z=2 * press_slide.TOOL_HALF[2] - 0.015,
                              symmetry=math.pi / 2)
@@ -340,8 +341,9 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
 
 
 # Bump when a script changes what a demo shows; demos recorded under another revision are
-# recorded again (`robotap.episodes.ensure_demos`). 2: pick_place releases square to the pad.
-SCRIPT_REVISION = 2
+# recorded again (`robotap.episodes.ensure_demos`). 2: pick_place releases square to the pad;
+# 3: so do stack and insert (to the base block, the fixture).
+SCRIPT_REVISION = 3
 
 
 def generator_signature(physics: Physics, task: str) -> str:

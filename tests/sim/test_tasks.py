@@ -67,15 +67,21 @@ def test_episode_is_deterministic_and_style_varies_by_seed():
     assert set(np.diff([s.t_ns for s in a.steps])) == {100_000_000}
 
 
-def test_pick_place_demonstrator_releases_square_to_the_pad():
+@pytest.mark.parametrize(("name", "target", "held", "symmetry"), [
+    ("pick_place", "pad", "cube", np.pi / 2),
+    ("stack", "block_base", "block_top", np.pi / 2),
+    ("insert", "fixture", None, None),  # a round peg: only the gripper's yaw matters
+])
+def test_demonstrator_releases_square_to_the_target(name, target, held, symmetry):
     # The paper's point selection needs the target to end where it ended in the other demos:
-    # the release yaw is the pad's, whatever yaw the grasp had (cube and pad drawn +-45 deg).
-    task, ph = _world("pick_place")
+    # the release yaw is the target's, whatever yaw the grasp had (objects drawn +-45 deg).
+    task, ph = _world(name)
     for seed in range(3):
         result = run_episode(ph, task, seed, record=False)
         assert result.success, result.score
-        pad = ph.body_yaw("pad")
-        gripper = wrap_angle(ph.ee_yaw() - pad)
-        cube = wrap_angle(ph.body_yaw("cube") - pad, np.pi / 2)
+        base = ph.body_yaw(target)
+        gripper = wrap_angle(ph.ee_yaw() - base)
         assert abs(np.degrees(gripper)) < 2.0, (seed, np.degrees(gripper))
-        assert abs(np.degrees(cube)) < 5.0, (seed, np.degrees(cube))
+        if held is not None:
+            placed = wrap_angle(ph.body_yaw(held) - base, symmetry)
+            assert abs(np.degrees(placed)) < 5.0, (seed, np.degrees(placed))

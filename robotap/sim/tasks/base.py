@@ -87,6 +87,14 @@ class Task(ABC):
     name: str = ""
     tracked_bodies: tuple[str, ...] = ()
     max_seconds: float = 40.0
+    # The scripted demonstrator sets the held object down with the gripper at `release_yaw`
+    # (rad) relative to the body `release_target` (None: at whatever yaw the grasp left). A
+    # person lines a part up with what it goes on; the paper's point selection relies on it
+    # (the target's points "end up at the same place across all demos"). Measured on
+    # pick_place: with the grasp's yaw the demos' final views of the pad disagreed by up to
+    # 73 deg and two thirds of its points failed `cross_demo_var`.
+    release_target: str | None = None
+    release_yaw: float | None = 0.0
 
     @abstractmethod
     def add_objects(self, spec: mujoco.MjSpec) -> None:
@@ -95,6 +103,12 @@ class Task(ABC):
     @abstractmethod
     def place_objects(self, physics: Physics, rng: np.random.Generator) -> None:
         """Set object poses for a new episode."""
+
+    def release_tcp_yaw(self, physics: Physics) -> float | None:
+        """The world yaw the scripted demonstrator releases at (None: the grasp's)."""
+        if self.release_target is None or self.release_yaw is None:
+            return None
+        return physics.body_yaw(self.release_target) + self.release_yaw
 
     def reset(self, physics: Physics, seed: int) -> None:
         """Same seed -> same initial state, bit for bit."""

@@ -24,6 +24,7 @@ SUCCESS_DEPTH = 0.015
 class Insert(Task):
     name = "insert"
     tracked_bodies = ("peg", "fixture", "distractor_0", "distractor_1")
+    release_target = "fixture"
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         add_cylinder(spec, "peg", PEG_RADIUS, PEG_HALF_HEIGHT, 0.03, texture_seed=31,

@@ -57,13 +57,7 @@ class PickPlace(Task):
     target_body = "pad"
     # None: every reset draws a random layout from its seed. Set to fix pad and cube.
     placement: Placement | None = None
-    # The scripted demonstrator's gripper yaw relative to the pad at the release, for the
-    # random layouts (None: the grasp's). A person placing a cube on a square pad lines
-    # its edges up with the pad's. The paper's point selection relies on it: the target's
-    # points "end up at the same place across all demos"; with the grasp's yaw the demos' last
-    # frames saw the pad turned by up to 46 degrees against each other (median final-location
-    # std of the pad's points 42 px) and only a third of them passed `cross_demo_var`.
-    release_yaw: float | None = 0.0
+    release_target = "pad"  # the random layouts release square to the pad (Task)
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         add_box(spec, "cube", (CUBE_HALF,) * 3, 0.08, texture_seed=11, color_index=0)
@@ -110,9 +104,11 @@ class PickPlace(Task):
         physics.set_free_body_pose("distractor_0", np.array([*p[2], 0.02]), yaw[0])
         physics.set_free_body_pose("distractor_1", np.array([*p[3], 0.016]), yaw[1])
 
-    def place_tcp_yaw(self, physics: Physics) -> float | None:
-        """The world yaw the scripted demonstrator releases the cube at (None: its own)."""
-        relative = self.release_yaw if self.placement is None else self.placement.place_tcp_yaw
+    def release_tcp_yaw(self, physics: Physics) -> float | None:
+        """As `Task.release_tcp_yaw`; a fixed placement says its own (`place_tcp_yaw`)."""
+        if self.placement is None:
+            return super().release_tcp_yaw(physics)
+        relative = self.placement.place_tcp_yaw
         return None if relative is None else physics.body_yaw("pad") + relative
 
     def placement_offset_mm(self, physics: Physics) -> tuple[float, float]:

@@ -18,6 +18,7 @@ SUCCESS_MM = 12.0
 class Stack(Task):
     name = "stack"
     tracked_bodies = ("block_top", "block_base", "distractor_0", "distractor_1")
+    release_target = "block_base"
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         add_box(spec, "block_top", (TOP_HALF,) * 3, 0.06, texture_seed=21, color_index=4)
