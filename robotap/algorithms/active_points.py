@@ -20,6 +20,9 @@ import msgspec
 import numpy as np
 
 MOTION_SAMPLES = 10
+# A voted cluster counts as moving when at least this share of its well-seen members move
+# (`is_gripper`); the gripper's own cluster has almost none.
+MOVING_CLUSTER_SHARE = 0.25
 
 
 class PlanThresholds(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -427,14 +430,16 @@ def select_active_points(
         ids, votes = np.unique(labels[voters], return_counts=True)
         score = votes / votes.max()
         # Clusters that do not move are the gripper / grasped objects (main text). Judged on
-        # the members seen for most of the segment: a point seen in few frames has a path
-        # length near 0 whether or not it moves.
+        # the members seen for most of the segment (a point seen in few frames has a path
+        # length near 0 whether or not it moves), and by the share that moves, not the
+        # average: clustering joins the fingers to the object they will hold (stack: 72
+        # block points with 99 finger points), and the object's cluster must still count.
         measured = q.mean_visibility >= 0.5
         for cid, sc in zip(ids, score, strict=True):
             members = clean & (labels == cid)
             if (sc > t.multi_cluster or sc == 1.0) and members.any():
                 judged = members & measured if (members & measured).any() else members
-                if np.median(q.motion[judged]) >= t.is_gripper * q.motion_p90:
+                if np.mean(moving[judged]) >= MOVING_CLUSTER_SHARE:
                     clusters.append(int(cid))
     bank = clean & np.isin(labels, clusters)
     counts["multi_cluster"] = int(bank.sum())

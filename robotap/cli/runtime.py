@@ -240,12 +240,18 @@ def main(argv: list[str] | None = None) -> int:
     # Episodes are run by the process that owns the simulated world; a process with only
     # "brain" actors (sequencer, servo, ...) joins each run over the bus.
     if cfg.episodes.count > 0 and set(actors) & HARDWARE:
+        from robotap.demo_format import DemoFormatError
         from robotap.episodes import main_episodes
+        from robotap.planning.build import PlanBuildError
 
         try:
             return main_episodes(cfg, actors)
         except StartupError as exc:
             print(f"robotap-runtime: could not start: {exc}", file=sys.stderr)
+            return EXIT_START
+        except (PlanBuildError, DemoFormatError) as exc:
+            # The demos cannot make a plan: say which stage and why, not a traceback.
+            print(f"robotap-runtime: could not build the plan: {exc}", file=sys.stderr)
             return EXIT_START
     try:
         report = asyncio.run(run(cfg, actors))

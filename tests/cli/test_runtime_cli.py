@@ -44,3 +44,32 @@ def test_unknown_actor_and_bad_only_are_config_errors(tmp_path):
     assert p.returncode == 2 and "$.runtime.actors[1]: unknown actor 'teleporter'" in p.stderr
     p = runtime("--config", "configs/demo.toml", "--only", "tracker")
     assert p.returncode == 2 and "--only: 'tracker' is not among runtime.actors" in p.stderr
+
+
+def test_demos_that_cannot_make_a_plan_exit_3_naming_the_stage(tmp_path):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f"""
+include = ["{REPO}/configs/sim_pick_place.toml"]
+[sim]
+camera_width = 96
+camera_height = 72
+[tracker]
+backend = "oracle"
+[planning]
+selection = "ground_truth"
+min_points = 100000
+cache_dir = "{tmp_path}/cache"
+[planning.dense]
+points = 128
+[plan]
+path = "{tmp_path}/p.plan"
+[episodes]
+count = 1
+demos = 2
+demos_dir = "{tmp_path}/demos"
+""")
+    p = runtime("--config", str(cfg), timeout=300)
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert "could not build the plan: servo stage 0" in p.stderr
+    assert "need 100000" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "p.plan").exists()  # nothing half-written
