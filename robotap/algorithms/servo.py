@@ -54,19 +54,12 @@ class ServoLaw(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     orthogonalize: use J⊥ (False: the raw J).
     ridge: Tikhonov term of the normal equations, relative to trace(JᵀJ)/dof (see
         `solve_servo_lstsq`).
-    translate_first: an extension (0 = off, the paper): while the mean error is larger than
-        this (normalised units), the zoom, rotation and tilt commands are scaled by
-        translate_first / |mean error|. A rotation about the optical axis moves a point in
-        proportion to its distance from the image centre: with the target at the image's
-        edge, turning first sweeps it out of view (or behind the gripper), which bringing it
-        in first does not.
     """
 
     dof: Literal[4, 6] = 4
     bidirectional: bool = True
     orthogonalize: bool = True
     ridge: Annotated[float, msgspec.Meta(ge=0.0)] = 1e-6
-    translate_first: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
 
 
 _DEFAULT_LAW = ServoLaw()  # frozen: safe to share as a default
@@ -175,10 +168,6 @@ def servo_step(p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = _DEFAULT_LAW)
         a_g, b_g = _normal_equations(_jacobian(g_uv, law), -e, law.ridge)
         both = np.linalg.solve(np.stack((a_p, a_g)), np.stack((b_p, b_g))[..., None])[..., 0]
         v = 0.5 * (both[0] - both[1])
-    if law.translate_first > 0.0:
-        offset = float(np.linalg.norm(e.mean(axis=0)))
-        if offset > law.translate_first:
-            v[2:] *= law.translate_first / offset
     return v
 
 

@@ -64,6 +64,7 @@ __all__ = [
     "StageMachineParams",
     "RetryParams",
     "SearchParams",
+    "search_command",
     "search_yaw_rate",
     "Observation",
     "MachineState",
@@ -118,12 +119,30 @@ class SearchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     camera turns about its optical axis at `yaw_rate` rad/s (which moves the covered part of
     the view over the scene), sweeping +-`sweep_rad` (first one way, then the other, then
     back), until the points are in view or `StageTimeouts.select_s` runs out. yaw_rate 0
-    (default): stand still, as the paper's controller does.
+    (default): stand still, as the paper's controller does. While it turns, the camera also
+    backs away along its optical axis at `rise_speed` m/s for the first `rise_s` seconds: a
+    target beyond the image's edge, or under the held object near the image centre, is not
+    brought into view by turning about the centre, but is by a wider view.
     """
 
     yaw_rate: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
     after_s: _NonNegSeconds = 1.0
     sweep_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi)] = math.pi / 2
+    rise_speed: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    rise_s: _NonNegSeconds = 0.0
+
+
+def search_command(waited_s: float, params: SearchParams, dof: int) -> np.ndarray | None:
+    """The look-around's camera velocity [dof] after `waited_s` without usable points (the
+    action frame: z along the optical axis, the yaw last), or None while it stands still."""
+    yaw = search_yaw_rate(waited_s, params)
+    if yaw == 0.0:
+        return None
+    look = np.zeros(dof)
+    look[-1] = yaw  # about the optical axis: the last entry, 4- or 6-DoF
+    if waited_s - params.after_s < params.rise_s:
+        look[2] = -params.rise_speed  # back away: a wider view
+    return look
 
 
 def search_yaw_rate(waited_s: float, params: SearchParams) -> float:
@@ -207,6 +226,9 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     outcome, reason: running / succeeded / failed, and why.
     retries: how many failed stages were retried (`RetryParams`); last_failure: the latest
         of those failures.
+    lost_since_s: since when a servo/force stage that had chosen a demo has had too few of
+        its points in view to servo (None: it has them); found_since_s: since when it has had
+        them again (the search ends once that lasts `SearchParams.after_s`).
     """
 
     stage_index: int = 0
@@ -224,6 +246,8 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     reason: str = ""
     retries: int = 0
     last_failure: str = ""
+    lost_since_s: float | None = None
+    found_since_s: float | None = None
 
 
 class ServoTargetOut(msgspec.Struct, frozen=True, kw_only=True):
@@ -423,7 +447,7 @@ class StageMachine:
             return msgspec.structs.replace(
                 state, stage_index=index, stage_started_s=None, phase="done", demo_index=-1,
                 frame_index=0, final_steps=0, frame_steps=0, still_since_s=None,
-                outcome="succeeded",
+                lost_since_s=None, found_since_s=None, outcome="succeeded",
                 reason=f"all {len(self.plan.stages)} stages done",
             )
         kind = stage_kind(self.plan.stages[index])
@@ -431,7 +455,8 @@ class StageMachine:
                  "constant_motion": "move"}[kind]
         return msgspec.structs.replace(
             state, stage_index=index, stage_started_s=None, phase=phase, demo_index=-1,
-            frame_index=0, final_steps=0, frame_steps=0, still_since_s=None,
+            frame_index=0, final_steps=0, frame_steps=0, still_since_s=None, lost_since_s=None,
+            found_since_s=None,
         )
 
     # -------------------------------------------------------------------------------- step
@@ -529,12 +554,10 @@ class StageMachine:
                     state = self._fail(state, reason)
                     return self._finish(state, now, None, "camera", reason,
                                         self._status(state, now))
-                yaw = search_yaw_rate(waited, p.search)
-                if yaw == 0.0:
+                look = search_command(waited, p.search, self.dof)
+                if look is None:
                     return self._finish(state, now, None, "camera", reason,
                                         self._status(state, now))
-                look = np.zeros(self.dof)
-                look[-1] = yaw  # about the optical axis: the last entry, 4- or 6-DoF
                 return self._finish(state, now, look, "camera", "",
                                     self._status(state, now))
             phase = "follow" if seg.num_frames > 1 else "final"
@@ -551,9 +574,16 @@ class StageMachine:
                           frame_index=state.frame_index, goal_points=goal, goal_visibility=goal_vis)
         result = servo_velocity(points, vis, goal, goal_vis, seg.image_size, p.servo)
         if result.reason:
-            return self._finish(
-                state, now, None, "camera", result.reason, self._status(state, now),
-                servo_target=ServoTargetOut(used=np.zeros(seg.num_points, bool), **target_out))
+            return self._lost(state, now, stage, result.reason,
+                              ServoTargetOut(used=np.zeros(seg.num_points, bool), **target_out))
+        if state.lost_since_s is not None:
+            # Found again: servo, and end the search once the points stay for after_s (a
+            # glimpse between the fingers must not restart the look-around from its start).
+            found = now if state.found_since_s is None else state.found_since_s
+            if now - found >= p.search.after_s:
+                state = msgspec.structs.replace(state, lost_since_s=None, found_since_s=None)
+            else:
+                state = msgspec.structs.replace(state, found_since_s=found)
         mask = result.selection.mask
         percentile = p.targets.error_percentile
         if state.phase == "final" and p.targets.final_error_percentile is not None:
@@ -605,6 +635,28 @@ class StageMachine:
                 outputs, outcome=state_out.outcome, reason=state_out.reason,
                 query_stage=self.query_stage(state_out.stage_index))
         return state_out, outputs
+
+    def _lost(self, state: MachineState, now: float, stage: ServoStage | ForceStage,
+              reason: str, target: ServoTargetOut) -> tuple[MachineState, StepOutputs]:
+        """A chosen demo's points went out of view (swept off the image, behind the gripper):
+        zero velocity at once, then the look-around of the select phase (`SearchParams`),
+        and the stage fails once they have been gone for `select_s`."""
+        lost_since = now if state.lost_since_s is None else state.lost_since_s
+        state = msgspec.structs.replace(state, lost_since_s=lost_since, found_since_s=None)
+        p = self.params
+        waited = now - lost_since
+        if waited > p.timeouts.select_s:
+            reason = (f"stage {state.stage_index} ({stage.name!r}): lost its points for "
+                      f"{waited:.1f} s ({reason})")
+            state = self._fail(state, reason)
+            return self._finish(state, now, None, "camera", reason, self._status(state, now),
+                                servo_target=target)
+        look = search_command(waited, p.search, self.dof)
+        if look is None:
+            return self._finish(state, now, None, "camera", reason, self._status(state, now),
+                                servo_target=target)
+        # An open-loop motion, not a servo target (the servo would find too few points).
+        return self._finish(state, now, look, "camera", "", self._status(state, now))
 
     def _gripper_step(
         self, state: MachineState, obs: Observation, now: float, stage: GripperStage

@@ -301,20 +301,3 @@ def test_nan_and_inf_tracks_give_zero_and_a_reason_not_nan():
     np.testing.assert_array_equal(res.velocity, 0.0)
     assert res.reason
 
-
-def test_translate_first_holds_back_rotation_and_zoom_while_far_off():
-    from robotap.algorithms.servo import ServoLaw, servo_step
-
-    rng = np.random.default_rng(0)
-    g = rng.uniform(-0.2, 0.2, (40, 2))
-    c, s = np.cos(0.5), np.sin(0.5)
-    turned = g @ np.array([[c, -s], [s, c]]).T * 1.2
-    far, near = turned + [1.2, 0.5], turned + [0.05, 0.0]
-    plain, first = ServoLaw(), ServoLaw(translate_first=0.4)
-    v_plain, v_first = servo_step(far, g, plain), servo_step(far, g, first)
-    offset = np.linalg.norm((g - far).mean(0))
-    np.testing.assert_allclose(v_first[:2], v_plain[:2])
-    np.testing.assert_allclose(v_first[2:], v_plain[2:] * 0.4 / offset)
-    assert abs(v_plain[3]) > 0.1  # there is a rotation to hold back
-    # Within the threshold the law is the paper's.
-    np.testing.assert_allclose(servo_step(near, g, first), servo_step(near, g, plain))

@@ -504,3 +504,51 @@ def test_search_turns_the_camera_one_way_then_the_other_while_no_demo_can_be_cho
     tracks, _ = _follow_plan()
     state, out = machine.step(state, _obs(4.1, tracks[0, 0]))
     assert state.phase == "follow" and out.servo_target is not None
+
+
+def test_points_lost_while_following_stop_then_look_around_then_fail_after_select_s():
+    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts
+
+    tracks, plan = _follow_plan()
+    sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0, rise_speed=0.02, rise_s=1.0)
+    machine = StageMachine(plan, StageMachineParams(timeouts=StageTimeouts(select_s=4.0),
+                                                    search=sp))
+    state, out = machine.step(machine.initial_state(), _obs(0.0, tracks[0, 0]))
+    assert state.phase == "follow" and out.velocity is not None
+    frame = state.frame_index
+    hidden = np.zeros(10)
+    outs = []
+    for k in range(1, 60):  # the points went behind the gripper at t = 0.1
+        state, out = machine.step(state, _obs(0.1 * k, tracks[0, 0], visibility=hidden))
+        outs.append(out)
+        if out.outcome != "running":
+            break
+    # At once: no command (zero velocity), and no servo target; the frame followed is kept.
+    assert outs[0].velocity is None and state.frame_index == frame
+    looks = [o.velocity for o in outs[11:30] if o.velocity is not None]
+    assert looks and all(v[3] > 0 for v in looks) and all(o.servo_target is None for o in outs[11:30])
+    assert any(v[2] < 0 for v in looks)  # backs away along the optical axis for rise_s
+    assert all(o.velocity is None or o.velocity[2] == 0 for o in outs[25:39])
+    assert out.outcome == "failed" and "lost its points for 4" in out.reason
+    assert 4.0 < 0.1 * k <= 4.4
+
+
+def test_a_glimpse_of_the_points_does_not_restart_the_look_around():
+    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts
+
+    tracks, plan = _follow_plan()
+    sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0)
+    machine = StageMachine(plan, StageMachineParams(timeouts=StageTimeouts(select_s=30.0),
+                                                    search=sp))
+    state, _ = machine.step(machine.initial_state(), _obs(0.0, tracks[0, 0]))
+    for k in range(1, 20):
+        state, _ = machine.step(state, _obs(0.1 * k, tracks[0, 0], visibility=np.zeros(10)))
+    lost_at = state.lost_since_s
+    assert lost_at == pytest.approx(0.1)
+    state, out = machine.step(state, _obs(2.0, tracks[0, 0]))  # one frame in view: servo
+    assert out.servo_target is not None and state.lost_since_s == lost_at
+    state, out = machine.step(state, _obs(2.1, tracks[0, 0], visibility=np.zeros(10)))
+    assert out.velocity is not None and out.velocity[3] > 0  # the search goes on, no wait
+    for k in range(22, 35):  # in view for longer than after_s: the search is over
+        state, out = machine.step(state, _obs(0.1 * k, tracks[0, 0]))
+    assert state.lost_since_s is None and state.found_since_s is None
