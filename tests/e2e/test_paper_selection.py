@@ -12,7 +12,12 @@ from robotap.config_loader import load_config
 from robotap.demo_format import read_demo
 from robotap.drivers.sim.devices import SimWorld
 from robotap.episodes import ensure_demos
-from robotap.planning.build import build_plan_from_files, plan_segments, segment_anchors, segment_blocks
+from robotap.planning.build import (
+    build_plan_from_files,
+    plan_segments,
+    segment_anchors,
+    segment_blocks,
+)
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import paper_selector
 from robotap.sim.reference_selection import query_bodies, stage_bodies
