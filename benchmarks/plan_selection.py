@@ -25,7 +25,7 @@ from robotap.config import RuntimeConfig
 from robotap.config_loader import load_config
 from robotap.demo_format import list_demos, read_demo
 from robotap.drivers.sim.devices import SimWorld
-from robotap.planning.build import plan_segments, segment_blocks
+from robotap.planning.build import plan_segments, segment_anchors, segment_blocks
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import cluster_dense
 from robotap.sim.reference_selection import query_bodies, stage_bodies
@@ -55,8 +55,11 @@ def main(argv: list[str] | None = None) -> int:
         for demo in demos:
             tracker.register_demo(demo)
     cache = Path(cfg.planning.cache_dir)
+    segments = plan_segments(demos, names, cfg.planning)
     start = time.perf_counter()
-    dense = track_demos(demos, tracker, cfg.planning.dense, cache)
+    # As the plan builder tracks them (phase-aligned starts), so both share the caches.
+    dense = track_demos(demos, tracker, cfg.planning.dense, cache,
+                        anchors=segment_anchors(segments, demos))
     track_s = time.perf_counter() - start
     frames = sum(len(d.frames) for d in demos)
     h, w = demos[0].frames.shape[1:3]
@@ -64,7 +67,6 @@ def main(argv: list[str] | None = None) -> int:
     labels, errors = cluster_dense(dense, (h, w), cfg.planning, cache)
     cluster_s = time.perf_counter() - start
     bodies = query_bodies(world, demos, dense)
-    segments = plan_segments(demos, names, cfg.planning)
     print(f"{len(demos)} demos, {frames} frames, {len(dense.queries)} points; tracking "
           f"{track_s:.1f} s (0 if cached), clustering {cluster_s:.1f} s (0 if cached); "
           f"cluster sizes {np.bincount(labels[labels >= 0]).tolist()}, "
