@@ -391,8 +391,9 @@ def select_active_points(
     seed: for the final random subsampling (the same seed gives the same points).
     consistent_bank: an extension. Drop bank points that the first pass measured and
         contradicted: visible at the end in `saliency` of the demos, or in most of the
-        segment, but not moving (the gripper, a held object), or seen at the end in two or more demos at places further
-        apart than `cross_demo_var` (the table around a target that moves between demos).
+        segment, but not moving (the gripper, a held object), or seen at the end in two or
+        more demos at places further apart than `cross_demo_var` (the table around a target
+        that moves between demos).
         The bank is there to add the points the first pass could not judge (unseen at the
         end, far-away views); a cluster that also holds part of the gripper or of the table,
         as motion clustering gives when they share the object's motion for much of the demos,
@@ -426,15 +427,16 @@ def select_active_points(
     counts["avg_err_removal"] = int(clean.sum())
     voters = candidates & clean
     clusters: list[int] = []
+    # Points seen for most of the segment: their path length says whether they move (a point
+    # seen in a few frames has a path near 0 whether or not it moves).
+    measured = q.mean_visibility >= 0.5
     if voters.any():
         ids, votes = np.unique(labels[voters], return_counts=True)
         score = votes / votes.max()
         # Clusters that do not move are the gripper / grasped objects (main text). Judged on
-        # the members seen for most of the segment (a point seen in few frames has a path
-        # length near 0 whether or not it moves), and by the share that moves, not the
-        # average: clustering joins the fingers to the object they will hold (stack: 72
-        # block points with 99 finger points), and the object's cluster must still count.
-        measured = q.mean_visibility >= 0.5
+        # the measured members, by the share that moves, not the average: clustering joins
+        # the fingers to the object they will hold (stack: 72 block points with 99 finger
+        # points), and the object's cluster must still count.
         for cid, sc in zip(ids, score, strict=True):
             members = clean & (labels == cid)
             if (sc > t.multi_cluster or sc == 1.0) and members.any():
@@ -447,7 +449,7 @@ def select_active_points(
         # "Still" where the path was measured: visible at the end, or for most of the segment
         # (a finger point the tracker loses as the jaws close at the grasp is still for all
         # the frames before).
-        still = (salient | (q.mean_visibility >= 0.5)) & ~moving
+        still = (salient | measured) & ~moving
         scattered = np.isfinite(q.final_spread) & ~converging
         bank &= ~(still | scattered)
         counts["consistent_bank"] = int(bank.sum())
