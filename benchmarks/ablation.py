@@ -94,7 +94,9 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
     print(f"success: {config.tolerance.describe()}; object centre within +-"
           f"{config.image_half_range:g} of the 0.70 image half-width"
           + (f"; rotations about an axis {config.rotation_axis_offset_m:g} m along camera y"
-             if config.rotation_axis_offset_m else ""))
+             if config.rotation_axis_offset_m else "")
+          + (f"; {100 * config.background_queries:g} % of the queries anywhere in the frame"
+             if config.background_queries else ""))
     g = config.gains
     print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
           f"tilt {g.tilt:g}")
@@ -165,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="execute the commanded rotation about an axis M metres along the "
                          "camera's y instead of the camera centre (a wrist camera beside the "
                          "flange; default 0)")
+    ap.add_argument("--background-queries", type=float, default=0.0, metavar="F",
+                    help="sample this fraction of the query points anywhere in the frame, "
+                         "background included, as the paper does (its background changes "
+                         "between videos, so they have no counterpart; default 0: all on the "
+                         "object)")
     ap.add_argument("--variants", default=",".join(runner.VARIANTS),
                     help="comma-separated subset of " + ", ".join(runner.VARIANTS))
     args = ap.parse_args(argv)
@@ -183,6 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"ablation: --gains {args.gains!r}: four comma-separated non-negative numbers "
               f"expected ({exc})", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.background_queries <= 1.0:
+        print(f"ablation: --background-queries {args.background_queries} outside [0, 1]",
+              file=sys.stderr)
         return 2
     if not 0 < args.image_range < 0.70:
         print(f"ablation: --image-range {args.image_range} outside (0, 0.70)", file=sys.stderr)
@@ -211,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
                                 oracle=oracle, dataset_seed=args.seed, variants=variants,
                                 gains=gains, image_half_range=args.image_range,
-                                rotation_axis_offset_m=args.rotation_axis_offset)
+                                rotation_axis_offset_m=args.rotation_axis_offset,
+                                background_queries=args.background_queries)
 
     t0 = time.perf_counter()
     results: list[runner.TrajectoryResult] = []
@@ -262,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         line["image_range"] = args.image_range
     if args.rotation_axis_offset:
         line["rotation_axis_offset_m"] = args.rotation_axis_offset
+    if args.background_queries:
+        line["background_queries"] = args.background_queries
     if gains != runner.BENCH_GAINS:
         line["gains"] = [kt, kz, kr, ktilt]
     if args.tracker == "oracle":

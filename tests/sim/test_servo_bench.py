@@ -237,3 +237,25 @@ def test_rotation_about_an_offset_axis_keeps_that_axis_still():
     assert runner.pose_error(turned, pose)[1] == pytest.approx(math.degrees(0.05))
     same = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1)
     assert np.array_equal(same.position, pose.position)
+
+
+def test_background_queries_sample_that_share_off_the_object(scene):
+    traj = EASY[0]
+    scene.show(traj.object_index, traj.backgrounds[1])  # as the query video is rendered
+    poses = trajectories.demo_poses(traj, scene.object_centre(traj.object_index))
+    body = scene.object_body_ids[traj.object_index]
+
+    def on_object_share(config):
+        q = runner._sample_queries(scene, traj, poses, config)
+        hits = []
+        for t, y, x in q:
+            seg = scene.render_segmentation(256, 256, data=scene.scratch_data(
+                scene.qpos_of(poses[int(t)])))
+            hits.append(seg[int(y), int(x)] == body)
+        return np.mean(hits), q
+
+    share, plain = on_object_share(runner.BenchConfig(num_points=64))
+    assert share == 1.0
+    share, mixed = on_object_share(runner.BenchConfig(num_points=64, background_queries=0.5))
+    assert 0.3 < share < 0.8  # half anywhere (some of those land on the object too)
+    np.testing.assert_array_equal(mixed[:, 0], plain[:, 0])  # same query frames

@@ -141,6 +141,10 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # 0: commands rotate the camera about its own centre; else about a parallel axis this far
     # along the camera's y (integrate_camera).
     rotation_axis_offset_m: float = 0.0
+    # Fraction of the query points sampled anywhere in the frame (background included), as
+    # the paper samples them, instead of on the object's pixels. The background differs
+    # between the query video, the demo and the run, so those points have no counterpart.
+    background_queries: float = 0.0
     gains: ServoGains = BENCH_GAINS
     limits: ControlLimits = BENCH_LIMITS
     targets: TargetParams = TargetParams()
@@ -230,7 +234,8 @@ class TrajectoryData(msgspec.Struct):
 
 def _sample_queries(scene: ServoScene, trajectory: Trajectory, poses: list[CameraPose],
                     config: BenchConfig) -> np.ndarray:
-    """[N, 3] (t, y, x) queries on the object's pixels at random frames of the query video."""
+    """[N, 3] (t, y, x) queries on the object's pixels at random frames of the query video
+    (a `config.background_queries` share of them anywhere in those frames)."""
     rng = np.random.default_rng([trajectory.seed, 1])
     h, w = config.image_size
     body = scene.object_body_ids[trajectory.object_index]
@@ -248,6 +253,10 @@ def _sample_queries(scene: ServoScene, trajectory: Trajectory, poses: list[Camer
         out[sel, 0] = t
         out[sel, 1] = rows[pick] + 0.5
         out[sel, 2] = cols[pick] + 0.5
+    if config.background_queries > 0.0:
+        anywhere = rng.random(config.num_points) < config.background_queries
+        out[anywhere, 1] = rng.uniform(0.5, h - 0.5, int(anywhere.sum()))
+        out[anywhere, 2] = rng.uniform(0.5, w - 0.5, int(anywhere.sum()))
     return out
 
 
