@@ -71,8 +71,8 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
     """The demo files, recording the missing ones with the scripted demonstrator.
 
     A demo recorded from another scene, sim config or script revision (its metadata's
-    `generator`) is moved to `<demos_dir>/stale/<its digest>/` and recorded again: a plan built from it
-    would teach the robot a scene that no longer exists."""
+    `generator`) is moved to `<demos_dir>/stale/<its digest>/` and recorded again: a plan
+    built from it would teach the robot a scene that no longer exists."""
     from tqdm import tqdm
 
     from robotap.demo_format import DemoFormatError, list_demos, read_demo_metadata, write_demo
@@ -132,7 +132,8 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     from robotap.planning.build import build_plan_from_files, planning_settings
 
     path = plan_path(cfg)
-    newer = [p for p in demo_paths if path.exists() and p.stat().st_mtime > path.stat().st_mtime]
+    built_at = path.stat().st_mtime if path.exists() else None
+    newer = [p for p in demo_paths if built_at is not None and p.stat().st_mtime > built_at]
     if newer:
         print(f"rebuilding {path}: {newer[0]} was recorded after it", flush=True)
     if path.exists() and not cfg.episodes.rebuild_plan and not newer:
@@ -176,7 +177,6 @@ def open_world_and_plan(cfg: RuntimeConfig, demo_paths: list[Path]):
 
 
 async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
-
     demo_paths = ensure_demos(cfg)
     world, tracker, plan = open_world_and_plan(cfg, demo_paths)
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
