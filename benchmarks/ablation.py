@@ -95,11 +95,16 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
           f"{config.image_half_range:g} of the 0.70 image half-width"
           + (f"; rotations about an axis {config.rotation_axis_offset_m:g} m along camera y"
              if config.rotation_axis_offset_m else "")
+          + (f"; camera pitched {config.mount_pitch_deg:g} deg on the end effector"
+             if config.mount_pitch_deg else "")
+          + (f"; end-effector origin at {config.tool_point_m} m of the camera frame"
+             if any(config.tool_point_m) else "")
           + (f"; {100 * config.background_queries:g} % of the queries anywhere in the frame"
              if config.background_queries else ""))
     g = config.gains
     print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
-          f"tilt {g.tilt:g}")
+          f"tilt {g.tilt:g}"
+          + (f"; least-squares damping {config.damping:g}" if config.damping else ""))
     print()
     print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s} "
           f"{'full minus row (paired)':>26s}   outcomes")
@@ -167,6 +172,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="execute the commanded rotation about an axis M metres along the "
                          "camera's y instead of the camera centre (a wrist camera beside the "
                          "flange; default 0)")
+    ap.add_argument("--damping", type=float, default=0.0, metavar="L",
+                    help="Levenberg-Marquardt damping of every variant's solve, relative to "
+                         "trace(J^T J)/dof (default 0: exact least squares)")
+    ap.add_argument("--mount-pitch", type=float, default=0.0, metavar="DEG",
+                    help="the command is an end-effector twist and the camera is pitched DEG "
+                         "on the look-down end effector, as a wrist camera looking forward at "
+                         "the fingers (default 0: the camera's own twist)")
+    ap.add_argument("--tool-point", default="0,0,0", metavar="X,Y,Z",
+                    help="the end effector's origin (its rotation centre) in the camera frame, "
+                         "m (default 0,0,0)")
     ap.add_argument("--background-queries", type=float, default=0.0, metavar="F",
                     help="sample this fraction of the query points anywhere in the frame, "
                          "background included, as the paper does (its background changes "
@@ -193,6 +208,21 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not 0.0 <= args.background_queries <= 1.0:
         print(f"ablation: --background-queries {args.background_queries} outside [0, 1]",
+              file=sys.stderr)
+        return 2
+    try:
+        tool_point = tuple(float(x) for x in args.tool_point.split(","))
+        if len(tool_point) != 3:
+            raise ValueError(f"{len(tool_point)} numbers")
+    except ValueError as exc:
+        print(f"ablation: --tool-point {args.tool_point!r}: three comma-separated numbers "
+              f"(m, camera frame) expected ({exc})", file=sys.stderr)
+        return 2
+    if args.damping < 0:
+        print(f"ablation: --damping {args.damping} is negative", file=sys.stderr)
+        return 2
+    if not -60.0 <= args.mount_pitch <= 60.0:
+        print(f"ablation: --mount-pitch {args.mount_pitch} outside [-60, 60] deg",
               file=sys.stderr)
         return 2
     if not 0 < args.image_range < 0.70:
@@ -223,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
                                 oracle=oracle, dataset_seed=args.seed, variants=variants,
                                 gains=gains, image_half_range=args.image_range,
                                 rotation_axis_offset_m=args.rotation_axis_offset,
+                                mount_pitch_deg=args.mount_pitch, tool_point_m=tool_point,
+                                damping=args.damping,
                                 background_queries=args.background_queries)
 
     t0 = time.perf_counter()
@@ -274,6 +306,12 @@ def main(argv: list[str] | None = None) -> int:
         line["image_range"] = args.image_range
     if args.rotation_axis_offset:
         line["rotation_axis_offset_m"] = args.rotation_axis_offset
+    if args.damping:
+        line["damping"] = args.damping
+    if args.mount_pitch:
+        line["mount_pitch_deg"] = args.mount_pitch
+    if any(tool_point):
+        line["tool_point_m"] = list(tool_point)
     if args.background_queries:
         line["background_queries"] = args.background_queries
     if gains != runner.BENCH_GAINS:

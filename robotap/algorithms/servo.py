@@ -52,14 +52,21 @@ class ServoLaw(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     dof: 4 (x, y, z, rz; the paper's controller) or 6 (adds the tilts rx, ry).
     bidirectional: average the forward and the inverse solve (False: forward solve only).
     orthogonalize: use J⊥ (False: the raw J).
-    ridge: Tikhonov term of the normal equations, relative to trace(JᵀJ)/dof (see
-        `solve_servo_lstsq`).
+    ridge: Tikhonov term of the normal equations on the zoom, rotation and tilt entries,
+        relative to trace(JᵀJ)/dof (see `solve_servo_lstsq`).
+    damping: Levenberg-Marquardt damping on *every* entry, translations included, relative to
+        trace(JᵀJ)/dof: the damped least squares of the visual-servoing literature. 0 (the
+        default) solves exactly. With J⊥ it only shrinks each axis; with the raw J, whose zoom
+        and rotation columns are nearly the translation columns for a small, off-centre point
+        cloud, it moves part of a translation error into zoom and rotation (the failure the
+        paper's orthogonalisation is there to prevent).
     """
 
     dof: Literal[4, 6] = 4
     bidirectional: bool = True
     orthogonalize: bool = True
     ridge: Annotated[float, msgspec.Meta(ge=0.0)] = 1e-6
+    damping: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
 
 
 _DEFAULT_LAW = ServoLaw()  # frozen: safe to share as a default
@@ -114,7 +121,7 @@ def gain_vector(gains: ServoGains, dof: int) -> np.ndarray:
 
 
 def _normal_equations(
-    jac: np.ndarray, error: np.ndarray, ridge: float
+    jac: np.ndarray, error: np.ndarray, ridge: float, damping: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     d = jac.shape[2]
     a = jac.reshape(-1, d)
@@ -122,13 +129,16 @@ def _normal_equations(
     atb = a.T @ error.reshape(-1)
     # Ridge on the zoom/rotation/tilt entries only: the translation columns always have squared
     # norm N and need none, and leaving them alone keeps vx, vy exactly the mean error.
-    lam = ridge * (np.trace(ata) / d) + 1e-300
-    diag = ata.reshape(-1)[:: d + 1]
+    scale = np.trace(ata) / d
+    lam = ridge * scale + 1e-300
+    diag = ata.reshape(-1)[:: d + 1] + damping * scale
+    ata.reshape(-1)[:: d + 1] = diag
     ata.reshape(-1)[2 * (d + 1) :: d + 1] = diag[2:] + lam
     return ata, atb
 
 
-def solve_servo_lstsq(jac: np.ndarray, error: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
+def solve_servo_lstsq(jac: np.ndarray, error: np.ndarray, ridge: float = 1e-6,
+                      damping: float = 0.0) -> np.ndarray:
     """argmin_v ||J v - e||^2 over the stacked points.
 
     jac: [N, 2, D]; error: [N, 2] (same units as J's rows). Returns [D] float64.
@@ -142,7 +152,7 @@ def solve_servo_lstsq(jac: np.ndarray, error: np.ndarray, ridge: float = 1e-6) -
     lam / (N spread²) ≈ 0.5e-6 / spread²: 3 % for a cloud of 1 px radius in a 480 px image
     (spread² ≈ 1.7e-5), 0.03 % at 10 px, so it never biases a solve on a usable point set.
     """
-    ata, atb = _normal_equations(jac, error, ridge)
+    ata, atb = _normal_equations(jac, error, ridge, damping)
     return np.linalg.solve(ata, atb)
 
 
@@ -160,12 +170,12 @@ def servo_step(p_uv: np.ndarray, g_uv: np.ndarray, law: ServoLaw = _DEFAULT_LAW)
     """
     e = g_uv - p_uv
     if not law.bidirectional:
-        v = solve_servo_lstsq(_jacobian(p_uv, law), e, law.ridge)
+        v = solve_servo_lstsq(_jacobian(p_uv, law), e, law.ridge, law.damping)
     else:
         # Forward solve with J at p towards g, inverse solve with J at g towards p: one
         # batched solve of both 4x4 (6x6) systems.
-        a_p, b_p = _normal_equations(_jacobian(p_uv, law), e, law.ridge)
-        a_g, b_g = _normal_equations(_jacobian(g_uv, law), -e, law.ridge)
+        a_p, b_p = _normal_equations(_jacobian(p_uv, law), e, law.ridge, law.damping)
+        a_g, b_g = _normal_equations(_jacobian(g_uv, law), -e, law.ridge, law.damping)
         both = np.linalg.solve(np.stack((a_p, a_g)), np.stack((b_p, b_g))[..., None])[..., 0]
         v = 0.5 * (both[0] - both[1])
     return v

@@ -233,7 +233,9 @@ def test_rotation_about_an_offset_axis_keeps_that_axis_still():
     after = turned.position + turned.rotation @ np.array([0.0, r, 0.0])
     # First order in the angle (0.05 rad): the axis moves by ~r * angle^2 / 2, not r * angle.
     assert np.linalg.norm(after - axis_world) < 0.1 * r * 0.05
-    assert np.linalg.norm(turned.position - pose.position) == pytest.approx(r * 0.05, rel=1e-6)
+    # The chord of a 0.05 rad turn on a circle of radius r.
+    assert np.linalg.norm(turned.position - pose.position) == pytest.approx(
+        2 * r * math.sin(0.025), rel=1e-9)
     assert runner.pose_error(turned, pose)[1] == pytest.approx(math.degrees(0.05))
     same = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1)
     assert np.array_equal(same.position, pose.position)
@@ -259,3 +261,37 @@ def test_background_queries_sample_that_share_off_the_object(scene):
     share, mixed = on_object_share(runner.BenchConfig(num_points=64, background_queries=0.5))
     assert 0.3 < share < 0.8  # half anywhere (some of those land on the object too)
     np.testing.assert_array_equal(mixed[:, 0], plain[:, 0])  # same query frames
+
+
+def test_pitched_wrist_camera_keeps_the_views_and_moves_with_the_end_effector():
+    pitch = 25.0
+    target = np.array([0.02, -0.01, 0.03])
+    view = View(0.2, -0.1, 0.3, 0.4)
+    pose = trajectories.view_pose(view, target, pitch)
+    # The object's centre still appears at (a, b), `distance` along the optical axis.
+    in_cam = pose.rotation.T @ (target - pose.position)
+    np.testing.assert_allclose(in_cam, 0.3 * np.array([0.2, -0.1, 1.0]), atol=1e-12)
+    # The end effector looks straight down: its z (the camera's z pitched back) is world -z.
+    ee_z = pose.rotation @ trajectories.mount_rotation(pitch).T @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(ee_z, [0.0, 0.0, -1.0], atol=1e-12)
+    # Action +z: the end effector, and the camera with it, rises 5 cm; no turn.
+    up = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.5, 0.0]), 0.1,
+                                 mount_pitch_deg=pitch)
+    np.testing.assert_allclose(up.position - pose.position, [0.0, 0.0, 0.05], atol=1e-12)
+    assert runner.pose_error(up, pose)[1] == pytest.approx(0.0, abs=1e-6)
+    # Action rz about the end effector's origin 0.15 m ahead of the camera: that point stays,
+    # the turn is about the world vertical, and the camera swings around it.
+    tool = (0.0, 0.0, 0.15)
+    turned = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1,
+                                     mount_pitch_deg=pitch, tool_point_m=tool)
+    before = pose.position + pose.rotation @ np.array(tool)
+    after = turned.position + turned.rotation @ np.array(tool)
+    assert np.linalg.norm(after - before) < 1e-3 * 0.15
+    rel = turned.rotation @ pose.rotation.T
+    axis = np.array([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]])
+    np.testing.assert_allclose(axis / np.linalg.norm(axis), [0.0, 0.0, 1.0], atol=1e-9)
+    assert runner.pose_error(turned, pose)[1] == pytest.approx(math.degrees(0.05), rel=1e-6)
+    # The camera is 0.15 sin(25 deg) from that vertical, so it moves that x 0.05 rad.
+    radius = 0.15 * math.sin(math.radians(pitch))
+    assert np.linalg.norm(turned.position - pose.position) == pytest.approx(radius * 0.05,
+                                                                            rel=1e-3)

@@ -50,6 +50,7 @@ from robotap.sim.servo_bench.trajectories import (
     Trajectory,
     demo_poses,
     make_trajectory,
+    mount_rotation,
 )
 from robotap.tracking.protocol import QueryFeatures, Tracker
 
@@ -141,11 +142,19 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # 0: commands rotate the camera about its own centre; else about a parallel axis this far
     # along the camera's y (integrate_camera).
     rotation_axis_offset_m: float = 0.0
+    # The action frame (end effector) relative to the camera: the camera pitched by this on a
+    # look-down end effector (trajectories.mount_rotation), and the end effector's origin (its
+    # rotation centre) at `tool_point_m` [3] of the camera frame. (0, (0, 0, 0)): the command
+    # is the camera's own twist.
+    mount_pitch_deg: float = 0.0
+    tool_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # Fraction of the query points sampled anywhere in the frame (background included), as
     # the paper samples them, instead of on the object's pixels. The background differs
     # between the query video, the demo and the run, so those points have no counterpart.
     background_queries: float = 0.0
     gains: ServoGains = BENCH_GAINS
+    # ServoLaw.damping of every variant (0: exact least squares).
+    damping: float = 0.0
     limits: ControlLimits = BENCH_LIMITS
     targets: TargetParams = TargetParams()
     tolerance: SuccessTolerance = SuccessTolerance()
@@ -205,20 +214,29 @@ def pose_error(pose: CameraPose, goal: CameraPose) -> tuple[float, float]:
 
 
 def integrate_camera(pose: CameraPose, action: np.ndarray, dt_s: float,
-                     rotation_axis_offset_m: float = 0.0) -> CameraPose:
-    """The camera pose after holding the action-frame command `action` ([4] or [6]) for dt_s:
-    T <- T exp(twist dt), the twist in the camera frame (`point_cloud_camera.camera_twist`).
+                     rotation_axis_offset_m: float = 0.0, mount_pitch_deg: float = 0.0,
+                     tool_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> CameraPose:
+    """The camera pose after holding the action-frame command `action` ([4] or [6]) for dt_s.
 
-    rotation_axis_offset_m: 0 rotates about the camera centre (the controller's model). Else
-    the command's rotation is executed about the point (0, offset, 0) of the camera frame, as
-    an arm turns its flange with the wrist camera beside it (the sim robot's camera is 0.055 m
-    off its yaw axis): the camera then also moves by -w x r."""
+    The command is the twist of the end effector that carries the camera
+    (`point_cloud_camera.camera_twist` read in the end effector's axes), T_we <- T_we exp(twist
+    dt), and the camera follows rigidly. The end effector's axes are the camera's pitched back
+    by `mount_pitch_deg` (`trajectories.mount_rotation`) and its origin, the centre its
+    rotations turn about, is `tool_point_m` + (0, rotation_axis_offset_m, 0) in the camera
+    frame. All zero: the camera's own twist, the controller's model (jacobian.py). A pitch
+    puts the zoom's centre (the image of the end effector's z axis) off the principal point;
+    an offset turns the camera around an axis beside it, as an arm's flange does.
+    """
     v, w = camera_twist(action)
-    if rotation_axis_offset_m:
-        v = v - np.cross(w, np.array([0.0, rotation_axis_offset_m, 0.0]))
-    rot = np.asarray(pose.rotation)
-    return CameraPose(np.asarray(pose.position) + rot @ (v * dt_s),
-                      rot @ rotation_matrix(w * dt_s))
+    r_ec = mount_rotation(mount_pitch_deg)
+    tool = np.asarray(tool_point_m, dtype=np.float64) + np.array([0.0, rotation_axis_offset_m, 0.0])
+    # The end effector's pose: origin at `tool` of the camera frame, axes R_wc R_ec^T.
+    r_we = np.asarray(pose.rotation) @ r_ec.T
+    p_we = np.asarray(pose.position) + np.asarray(pose.rotation) @ tool
+    p_we = p_we + r_we @ (v * dt_s)
+    r_we = r_we @ rotation_matrix(w * dt_s)
+    r_wc = r_we @ r_ec
+    return CameraPose(p_we - r_wc @ tool, r_wc)
 
 
 class TrajectoryData(msgspec.Struct):
@@ -265,7 +283,7 @@ def prepare_trajectory(scene: ServoScene, trajectory: Trajectory, config: BenchC
     """Steps 1 and 2 of the module docstring: query features and the demo's goal tracks."""
     h, w = config.image_size
     obj = trajectory.object_index
-    poses = demo_poses(trajectory, scene.object_centre(obj))
+    poses = demo_poses(trajectory, scene.object_centre(obj), config.mount_pitch_deg)
     bg_demo, bg_query, _ = trajectory.backgrounds
 
     scene.show(obj, bg_query)
@@ -344,7 +362,8 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
             no_command = 0
         command = clamp_velocity(res.velocity, previous, config.dt_s, config.limits).velocity
         previous = command
-        pose = integrate_camera(pose, command, config.dt_s, config.rotation_axis_offset_m)
+        pose = integrate_camera(pose, command, config.dt_s, config.rotation_axis_offset_m,
+                                config.mount_pitch_deg, config.tool_point_m)
         distance = float(np.linalg.norm(pose.position - centre))
         if not (0.03 < distance < 2.0) or pose.position[2] < 0.01:
             outcome = "left_workspace"
@@ -358,6 +377,8 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
 
 
 def servo_controller(law: ServoLaw, config: BenchConfig) -> Controller:
+    if config.damping:
+        law = msgspec.structs.replace(law, damping=config.damping)
     params = ServoParams(law=law, gains=config.gains)
 
     def controller(p: np.ndarray, vis: np.ndarray, g: np.ndarray, gv: np.ndarray,

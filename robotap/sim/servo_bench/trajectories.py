@@ -36,6 +36,7 @@ __all__ = [
     "Trajectory",
     "make_trajectory",
     "view_pose",
+    "mount_rotation",
     "demo_views",
     "demo_poses",
     "spread_indices",
@@ -111,9 +112,19 @@ def look_down_rotation(yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
 
 
-def view_pose(view: View, target: np.ndarray) -> CameraPose:
-    """The camera pose of `view` of the point `target` [3] (world)."""
-    rot = look_down_rotation(view.yaw)
+def mount_rotation(pitch_deg: float) -> np.ndarray:
+    """R_ee_cam of a camera pitched by `pitch_deg` about its x axis on a look-down end effector:
+    the end effector's down axis appears `tan(pitch)` below the principal point (true
+    normalised coordinates), as a wrist camera that looks forward at the fingers."""
+    a = math.radians(pitch_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+
+
+def view_pose(view: View, target: np.ndarray, pitch_deg: float = 0.0) -> CameraPose:
+    """The camera pose of `view` of the point `target` [3] (world), the camera pitched by
+    `pitch_deg` on a look-down end effector (`mount_rotation`)."""
+    rot = look_down_rotation(view.yaw) @ mount_rotation(pitch_deg)
     in_cam = view.distance * np.array([view.a, view.b, 1.0])
     return CameraPose(np.asarray(target, dtype=np.float64) - rot @ in_cam, rot)
 
@@ -132,9 +143,10 @@ def demo_views(trajectory: Trajectory) -> list[View]:
     return out
 
 
-def demo_poses(trajectory: Trajectory, target: np.ndarray) -> list[CameraPose]:
-    """The demo's camera poses about the object centre `target` [3]."""
-    return [view_pose(v, target) for v in demo_views(trajectory)]
+def demo_poses(trajectory: Trajectory, target: np.ndarray,
+               pitch_deg: float = 0.0) -> list[CameraPose]:
+    """The demo's camera poses about the object centre `target` [3] (`view_pose`)."""
+    return [view_pose(v, target, pitch_deg) for v in demo_views(trajectory)]
 
 
 def spread_indices(n: int) -> list[int]:
