@@ -104,7 +104,9 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
     g = config.gains
     print(f"gains: translation {g.translation:g}, z {g.z:g}, rotation {g.rotation:g}, "
           f"tilt {g.tilt:g}"
-          + (f"; least-squares damping {config.damping:g}" if config.damping else ""))
+          + (f"; least-squares damping {config.damping:g}" if config.damping else "")
+          + ("; outlier rejection on (the runtime's extension)" if config.reject_outliers
+             else ""))
     print()
     print(f"{'':30s} {'Simulation success rate':>24s} {'paper (TAPIR)':>15s} "
           f"{'full minus row (paired)':>26s}   outcomes")
@@ -175,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--damping", type=float, default=0.0, metavar="L",
                     help="Levenberg-Marquardt damping of every variant's solve, relative to "
                          "trace(J^T J)/dof (default 0: exact least squares)")
+    ap.add_argument("--reject-outliers", action="store_true",
+                    help="every variant drops the points off the robust similarity between "
+                         "current and goal points, as the runtime does "
+                         "(servo.selection.reject_outliers; the paper's controller does not)")
     ap.add_argument("--mount-pitch", type=float, default=0.0, metavar="DEG",
                     help="the command is an end-effector twist and the camera is pitched DEG "
                          "on the look-down end effector, as a wrist camera looking forward at "
@@ -254,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                                 gains=gains, image_half_range=args.image_range,
                                 rotation_axis_offset_m=args.rotation_axis_offset,
                                 mount_pitch_deg=args.mount_pitch, tool_point_m=tool_point,
-                                damping=args.damping,
+                                damping=args.damping, reject_outliers=args.reject_outliers,
                                 background_queries=args.background_queries)
 
     t0 = time.perf_counter()
@@ -308,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
         line["rotation_axis_offset_m"] = args.rotation_axis_offset
     if args.damping:
         line["damping"] = args.damping
+    if args.reject_outliers:
+        line["reject_outliers"] = True
     if args.mount_pitch:
         line["mount_pitch_deg"] = args.mount_pitch
     if any(tool_point):

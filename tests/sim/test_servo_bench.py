@@ -295,3 +295,43 @@ def test_pitched_wrist_camera_keeps_the_views_and_moves_with_the_end_effector():
     radius = 0.15 * math.sin(math.radians(pitch))
     assert np.linalg.norm(turned.position - pose.position) == pytest.approx(radius * 0.05,
                                                                             rel=1e-3)
+
+
+def test_reject_outliers_reaches_every_variant():
+    rng = np.random.default_rng(5)
+    p = np.array([128.0, 100.0]) + rng.normal(0.0, 15.0, (40, 2))
+    g = p + np.array([4.0, -3.0])
+    g[7] += np.array([120.0, 60.0])  # a full-confidence goal outlier
+    vis = np.ones(40)
+    for reject in (False, True):
+        config = runner.BenchConfig(reject_outliers=reject)
+        for name, law in runner.VARIANTS.items():
+            res = runner.servo_controller(law, config)(p, vis, g, vis, (256, 256))
+            assert res.selection.mask[7] == (not reject), name
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--tool-point", "0,0"], "--tool-point"),
+    (["--tool-point", "x,0,0"], "--tool-point"),
+    (["--mount-pitch", "75"], "--mount-pitch"),
+    (["--damping", "-1"], "--damping"),
+])
+def test_ablation_rejects_bad_scene_options(args, flag, capsys):
+    assert _ablation_main()(["--trajectories", "1", *args]) == 2
+    assert flag in capsys.readouterr().err
+
+
+def test_ablation_wrist_camera_options_reach_the_config(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "res.json"
+    assert _ablation_main()(["--trajectories", "1", "--jobs", "1", "--out", str(out),
+                             "--variants", "full", "--mount-pitch", "25", "--tool-point",
+                             "0,0,0.15", "--damping", "0.01", "--reject-outliers"]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    last = json.loads(printed[-1])
+    assert last["mount_pitch_deg"] == 25.0 and last["tool_point_m"] == [0.0, 0.0, 0.15]
+    assert last["damping"] == 0.01 and last["reject_outliers"] is True
+    assert any("camera pitched 25 deg" in line for line in printed)
+    config = json.loads(out.read_text())["config"]
+    assert config["mount_pitch_deg"] == 25.0 and config["reject_outliers"] is True

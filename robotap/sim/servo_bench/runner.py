@@ -35,6 +35,7 @@ import numpy as np
 
 from robotap.algorithms.limits import ControlLimits, clamp_velocity
 from robotap.algorithms.point_cloud_camera import camera_twist, rotation_matrix
+from robotap.algorithms.point_selection import PointSelectionParams
 from robotap.algorithms.servo import ServoGains, ServoLaw, ServoParams, ServoResult, servo_velocity
 from robotap.algorithms.targets import (
     TargetParams,
@@ -155,6 +156,9 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     gains: ServoGains = BENCH_GAINS
     # ServoLaw.damping of every variant (0: exact least squares).
     damping: float = 0.0
+    # The runtime's extension (PointSelectionParams.reject_outliers) in every variant: points
+    # off the robust similarity between current and goal points are dropped before the solve.
+    reject_outliers: bool = False
     limits: ControlLimits = BENCH_LIMITS
     targets: TargetParams = TargetParams()
     tolerance: SuccessTolerance = SuccessTolerance()
@@ -379,7 +383,8 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
 def servo_controller(law: ServoLaw, config: BenchConfig) -> Controller:
     if config.damping:
         law = msgspec.structs.replace(law, damping=config.damping)
-    params = ServoParams(law=law, gains=config.gains)
+    params = ServoParams(law=law, gains=config.gains,
+                         selection=PointSelectionParams(reject_outliers=config.reject_outliers))
 
     def controller(p: np.ndarray, vis: np.ndarray, g: np.ndarray, gv: np.ndarray,
                    size: tuple[int, int]) -> ServoResult:
