@@ -81,6 +81,17 @@ def _outcomes(results: list[runner.TrajectoryResult], variant: str) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
 
 
+def worker_environment(tracker: str, jobs: int, environ: dict[str, str]) -> dict[str, str]:
+    """The variables to set before spawning `jobs` workers: TAPIR workers share one GPU, and
+    JAX's default preallocation (75 % of its memory per process) would leave the second
+    worker nothing, so each gets 0.9 / jobs of it unless the user chose already."""
+    if tracker != "tapir" or jobs <= 1:
+        return {}
+    if "XLA_PYTHON_CLIENT_MEM_FRACTION" in environ or "XLA_PYTHON_CLIENT_PREALLOCATE" in environ:
+        return {}
+    return {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{0.9 / jobs:.3f}"}
+
+
 def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConfig) -> None:
     n = len(results)
     tracker = config.tracker
@@ -276,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.update()
         else:
             # spawn: each worker makes its own GL context (a forked one would share ours).
+            os.environ.update(worker_environment(args.tracker, args.jobs, dict(os.environ)))
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(min(args.jobs, len(indices))) as pool:
                 for res in pool.imap_unordered(job, indices):

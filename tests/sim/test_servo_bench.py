@@ -335,3 +335,12 @@ def test_ablation_wrist_camera_options_reach_the_config(tmp_path, capsys):
     assert any("camera pitched 25 deg" in line for line in printed)
     config = json.loads(out.read_text())["config"]
     assert config["mount_pitch_deg"] == 25.0 and config["reject_outliers"] is True
+
+
+def test_tapir_workers_share_the_gpu_memory():
+    main = _ablation_main()
+    worker_environment = main.__globals__["worker_environment"]
+    assert worker_environment("tapir", 4, {}) == {"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.225"}
+    assert worker_environment("tapir", 1, {}) == {}
+    assert worker_environment("oracle", 4, {}) == {}
+    assert worker_environment("tapir", 4, {"XLA_PYTHON_CLIENT_PREALLOCATE": "false"}) == {}
