@@ -104,8 +104,6 @@ def print_table(results: list[runner.TrajectoryResult], config: runner.BenchConf
           f"tracker {tracker}, {w}x{h} frames")
     print(f"success: {config.tolerance.describe()}; object centre within +-"
           f"{config.image_half_range:g} of the 0.70 image half-width"
-          + (f"; rotations about an axis {config.rotation_axis_offset_m:g} m along camera y"
-             if config.rotation_axis_offset_m else "")
           + (f"; camera pitched {config.mount_pitch_deg:g} deg on the end effector"
              if config.mount_pitch_deg else "")
           + (f"; end-effector origin at {config.tool_point_m} m of the camera frame"
@@ -184,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rotation-axis-offset", type=float, default=0.0, metavar="M",
                     help="execute the commanded rotation about an axis M metres along the "
                          "camera's y instead of the camera centre (a wrist camera beside the "
-                         "flange; default 0)")
+                         "flange; default 0): adds (0, M, 0) to --tool-point")
     ap.add_argument("--damping", type=float, default=0.0, metavar="L",
                     help="Levenberg-Marquardt damping of every variant's solve, relative to "
                          "trace(J^T J)/dof (default 0: exact least squares)")
@@ -235,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ablation: --tool-point {args.tool_point!r}: three comma-separated numbers "
               f"(m, camera frame) expected ({exc})", file=sys.stderr)
         return 2
+    tool_point = (tool_point[0], tool_point[1] + args.rotation_axis_offset, tool_point[2])
     if args.damping < 0:
         print(f"ablation: --damping {args.damping} is negative", file=sys.stderr)
         return 2
@@ -269,7 +268,6 @@ def main(argv: list[str] | None = None) -> int:
     config = runner.BenchConfig(tracker=args.tracker, checkpoint=args.checkpoint,
                                 oracle=oracle, dataset_seed=args.seed, variants=variants,
                                 gains=gains, image_half_range=args.image_range,
-                                rotation_axis_offset_m=args.rotation_axis_offset,
                                 mount_pitch_deg=args.mount_pitch, tool_point_m=tool_point,
                                 damping=args.damping, reject_outliers=args.reject_outliers,
                                 background_queries=args.background_queries)
@@ -330,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         line["reject_outliers"] = True
     if args.mount_pitch:
         line["mount_pitch_deg"] = args.mount_pitch
-    if any(tool_point):
+    if any(tool_point) and tool_point != (0.0, args.rotation_axis_offset, 0.0):
         line["tool_point_m"] = list(tool_point)
     if args.background_queries:
         line["background_queries"] = args.background_queries

@@ -229,7 +229,8 @@ def test_rotation_about_an_offset_axis_keeps_that_axis_still():
     pose = trajectories.view_pose(View(0.1, -0.1, 0.3, 0.4), np.zeros(3))
     r = 0.055
     axis_world = pose.position + pose.rotation @ np.array([0.0, r, 0.0])
-    turned = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1, r)
+    turned = runner.integrate_camera(pose, np.array([0.0, 0.0, 0.0, 0.5]), 0.1,
+                                     tool_point_m=(0.0, r, 0.0))
     after = turned.position + turned.rotation @ np.array([0.0, r, 0.0])
     # First order in the angle (0.05 rad): the axis moves by ~r * angle^2 / 2, not r * angle.
     assert np.linalg.norm(after - axis_world) < 0.1 * r * 0.05

@@ -140,13 +140,11 @@ class BenchConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     dataset_seed: int = 0
     # Where the object's centre may be at a trajectory's ends (trajectories.make_trajectory).
     image_half_range: float = IMAGE_HALF_RANGE
-    # 0: commands rotate the camera about its own centre; else about a parallel axis this far
-    # along the camera's y (integrate_camera).
-    rotation_axis_offset_m: float = 0.0
     # The action frame (end effector) relative to the camera: the camera pitched by this on a
     # look-down end effector (trajectories.mount_rotation), and the end effector's origin (its
-    # rotation centre) at `tool_point_m` [3] of the camera frame. (0, (0, 0, 0)): the command
-    # is the camera's own twist.
+    # rotation centre) at `tool_point_m` [3] of the camera frame (e.g. (0, 0.055, 0): an axis
+    # beside the camera, as the sim robot's flange). (0, (0, 0, 0)): the command is the
+    # camera's own twist.
     mount_pitch_deg: float = 0.0
     tool_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # Fraction of the query points sampled anywhere in the frame (background included), as
@@ -218,7 +216,7 @@ def pose_error(pose: CameraPose, goal: CameraPose) -> tuple[float, float]:
 
 
 def integrate_camera(pose: CameraPose, action: np.ndarray, dt_s: float,
-                     rotation_axis_offset_m: float = 0.0, mount_pitch_deg: float = 0.0,
+                     mount_pitch_deg: float = 0.0,
                      tool_point_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> CameraPose:
     """The camera pose after holding the action-frame command `action` ([4] or [6]) for dt_s.
 
@@ -226,14 +224,13 @@ def integrate_camera(pose: CameraPose, action: np.ndarray, dt_s: float,
     (`point_cloud_camera.camera_twist` read in the end effector's axes), T_we <- T_we exp(twist
     dt), and the camera follows rigidly. The end effector's axes are the camera's pitched back
     by `mount_pitch_deg` (`trajectories.mount_rotation`) and its origin, the centre its
-    rotations turn about, is `tool_point_m` + (0, rotation_axis_offset_m, 0) in the camera
-    frame. All zero: the camera's own twist, the controller's model (jacobian.py). A pitch
+    rotations turn about, is `tool_point_m` in the camera frame. All zero: the camera's own twist, the controller's model (jacobian.py). A pitch
     puts the zoom's centre (the image of the end effector's z axis) off the principal point;
     an offset turns the camera around an axis beside it, as an arm's flange does.
     """
     v, w = camera_twist(action)
     r_ec = mount_rotation(mount_pitch_deg)
-    tool = np.asarray(tool_point_m, dtype=np.float64) + np.array([0.0, rotation_axis_offset_m, 0.0])
+    tool = np.asarray(tool_point_m, dtype=np.float64)
     # The end effector's pose: origin at `tool` of the camera frame, axes R_wc R_ec^T.
     r_we = np.asarray(pose.rotation) @ r_ec.T
     p_we = np.asarray(pose.position) + np.asarray(pose.rotation) @ tool
@@ -366,8 +363,8 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
             no_command = 0
         command = clamp_velocity(res.velocity, previous, config.dt_s, config.limits).velocity
         previous = command
-        pose = integrate_camera(pose, command, config.dt_s, config.rotation_axis_offset_m,
-                                config.mount_pitch_deg, config.tool_point_m)
+        pose = integrate_camera(pose, command, config.dt_s, config.mount_pitch_deg,
+                                config.tool_point_m)
         distance = float(np.linalg.norm(pose.position - centre))
         if not (0.03 < distance < 2.0) or pose.position[2] < 0.01:
             outcome = "left_workspace"
