@@ -8,20 +8,30 @@
    time pass, and scores the task;
 4. prints one line per episode, the success rate, the median placement error, latency and
    where the Rerun recordings are; the last line is one JSON object.
+
+Each episode also writes its outcome record (`EpisodeOutcome`: seed, success, plan outcome and
+reason, sim seconds, scores, the plan's digest, a digest of the final physics state) to
+`<runs_dir>/sim_<task>/episode_<seed>/outcome.json`, and the run writes them all with the
+summary to `<runs_dir>/sim_<task>/summary.json`. Nothing in a record depends on the wall
+clock: the same commit, config and seed give the same record on any load (tested), which
+is how a change that must not alter behaviour is checked.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import msgspec
 import numpy as np
+
+from robotap.atomic import write_atomic
+from robotap.motion_plan import plan_digest
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -48,15 +58,44 @@ class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
                              f"({self.demo_seed}..{self.demo_seed + self.demos - 1})")
 
 
-@dataclass
-class EpisodeOutcome:
+class EpisodeOutcome(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One evaluation episode's outcome record (`outcome.json`).
+
+    plan_outcome: "succeeded" / "failed" as the sequencer reported it, "running" if the
+        episode ran out of time first.
+    sim_seconds: simulated seconds from reset to the end of the plan (settling excluded).
+    score: the task's own figures (mm, N), exactly as the task computed them.
+    plan_digest: `motion_plan.plan_digest` of the plan the episode ran.
+    state_digest: sha256 of the final physics state (time, qpos, qvel, act), bytes exact:
+        two episodes that agree on it ended in the same world.
+    recording: the episode's .rrd (a path, not part of the behaviour).
+    """
+
     seed: int
     success: bool
     plan_outcome: str
     reason: str
     sim_seconds: float
     score: dict[str, float]
-    recording: str
+    plan_digest: str = ""
+    state_digest: str = ""
+    recording: str = ""
+
+    def behaviour(self) -> dict:
+        """The record without its recording path: what must be identical between two runs of
+        the same commit, config and seed."""
+        out = msgspec.structs.asdict(self)
+        out.pop("recording")
+        return out
+
+
+def physics_state_digest(physics) -> str:
+    """sha256 of the physics state that decides what happens next (bytes exact)."""
+    h = hashlib.sha256()
+    d = physics.data
+    for arr in (np.asarray([d.time]), d.qpos, d.qvel, d.act):
+        h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def demos_dir(cfg: RuntimeConfig) -> Path:
@@ -179,25 +218,29 @@ def open_world_and_plan(cfg: RuntimeConfig, demo_paths: list[Path]):
 async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     demo_paths = ensure_demos(cfg)
     world, tracker, plan = open_world_and_plan(cfg, demo_paths)
+    digest = plan_digest(plan)
+    print(f"plan digest sha256:{digest}", flush=True)
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
     outcomes: list[EpisodeOutcome] = []
     latencies: list[int] = []
     for k in range(cfg.episodes.count):
         seed = cfg.episodes.first_seed + k
         outcome = await run_one_episode(cfg, actor_names, world, tracker, plan, seed, run_root,
-                                        latencies)
+                                        latencies, digest)
         outcomes.append(outcome)
+        write_atomic(run_root / f"episode_{seed:05d}" / "outcome.json",
+                     msgspec.json.format(msgspec.json.encode(outcome)) + b"\n")
         score = ", ".join(f"{k2} {v:.1f}" for k2, v in outcome.score.items())
         print(f"episode {k + 1}/{cfg.episodes.count} seed {seed}: "
               f"{'SUCCESS' if outcome.success else 'FAILURE'} | plan {outcome.plan_outcome} "
               f"({outcome.reason}) | {outcome.sim_seconds:.1f} s sim | {score}", flush=True)
     world.physics.close()
-    return summarize(cfg, outcomes, latencies, run_root)
+    return summarize(cfg, outcomes, latencies, run_root, digest)
 
 
 async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tracker, plan,
-                          seed: int, run_root: Path, latencies_ns: list[int] | None = None
-                          ) -> EpisodeOutcome:
+                          seed: int, run_root: Path, latencies_ns: list[int] | None = None,
+                          digest: str | None = None) -> EpisodeOutcome:
     """Reset `world` with `seed`, run every actor in `actor_names` over the bus until the plan
     ends or `episodes.max_seconds` of simulated time pass, let the scene settle, score it.
     The arm's command latencies are appended to `latencies_ns`. The world is left as the
@@ -232,11 +275,13 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
         reason=report.plan_reason or getattr(seq, "reason", "") or report.stop_reason,
         sim_seconds=sim_s,
         score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
+        plan_digest=plan_digest(plan) if digest is None else digest,
+        state_digest=physics_state_digest(world.physics),
         recording=str(getattr(monitor_actor, "recording_path", "") or ""))
 
 
 def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: list[int],
-              run_root: Path) -> int:
+              run_root: Path, digest: str = "") -> int:
     n = len(outcomes)
     k = sum(o.success for o in outcomes)
     errors = [o.score.get("placement_error_mm", math.nan) for o in outcomes]
@@ -262,13 +307,19 @@ def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: 
     recs = [o.recording for o in outcomes if o.recording]
     if recs:
         print(f"Rerun recordings: {run_root}/episode_*/ (view: rerun {recs[0]})")
-    print(json.dumps({
+    summary = {
         "task": cfg.sim.task, "tracker": cfg.tracker.backend, "episodes": n, "successes": k,
         "success_rate": round(k / n, 4) if n else None,
         "placement_error_mm_median": None if median_err is None else round(median_err, 2),
         "latency_ms_p99": None if p99 is None else round(p99, 3),
         "score_medians": score_medians,
-    }))
+        "perception_latency_s": cfg.sim.perception_latency_s,
+        "first_seed": cfg.episodes.first_seed,
+        "plan_digest": digest,
+    }
+    write_atomic(run_root / "summary.json", msgspec.json.format(msgspec.json.encode(
+        {**summary, "outcomes": outcomes})) + b"\n")
+    print(json.dumps(summary))
     return 0
 
 

@@ -206,10 +206,15 @@ ActorState = Literal["starting", "running", "stopping", "failed"]
 
 
 class Heartbeat(Message, frozen=True, kw_only=True):
+    """An actor is alive. Sent only while the actor's own code keeps coming back to the
+    framework (`robotap.liveness`): a hung actor goes silent. `progress` counts its returns
+    from framework waits (it only grows while the actor runs)."""
+
     actor: str
     seq: NonNegInt
     state: ActorState = "running"
     period_ns: int = 0
+    progress: NonNegInt = 0
 
 
 class ProtectiveStop(Message, frozen=True, kw_only=True):

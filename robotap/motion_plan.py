@@ -61,6 +61,7 @@ __all__ = [
     "load_plan",
     "summary_path",
     "summarize_plan",
+    "plan_digest",
 ]
 
 FORMAT_VERSION = 1
@@ -342,6 +343,14 @@ def encode_plan(plan: MotionPlan) -> bytes:
     return _plan_encoder.encode(_PlanEnvelope(PLAN_MAGIC, plan.format_version, digest, payload))
 
 
+def plan_digest(plan: MotionPlan) -> str:
+    """sha256 (hex) of the plan's content: the msgpack payload `encode_plan` writes, which is
+    the same bytes for the same stages, arrays, settings and notes (msgspec encodes fields in
+    declaration order and dicts in insertion order). Two builds that agree on it made the same
+    plan; `robotap-plan show` prints it, and episode outcome records carry it."""
+    return hashlib.sha256(_plan_encoder.encode(plan)).hexdigest()
+
+
 def decode_plan(data: bytes, source: str = "<bytes>") -> MotionPlan:
     """Inverse of `encode_plan`; raises `PlanFileError` naming `source` on any problem."""
     try:
@@ -424,6 +433,7 @@ def summarize_plan(plan: MotionPlan, size_bytes: int | None = None) -> str:
     """A human-readable description of `plan`: header, stage table, task config."""
     lines = [
         f"motion plan for task {plan.task_name!r} (format version {plan.format_version})",
+        f"digest: sha256:{plan_digest(plan)}",
         f"tracker: {plan.tracker_backend} (fingerprint {plan.tracker_fingerprint})",
         f"controller: {plan.dof}-DoF; {len(plan.stages)} stages; demos: "
         + (", ".join(plan.demo_names) if plan.demo_names else "(unnamed)"),

@@ -2,15 +2,20 @@
 velocity may reach it (`algorithms.arm_watchdog.arm_command`).
 
 Servo commands are forwarded the moment they arrive (capture-to-command latency is the
-servo's, not a multiple of the control period). If nothing arrives for one period, the
-watchdog tick re-evaluates: a command that has gone stale, stale tracks, a silent required
-actor or a latched protective stop all send zero at once, and the arm stays at zero until
-fresh commands flow again. A protective stop latches until an explicit release.
+servo's, not a multiple of the control period), once: a command is never sent to the driver
+again, so the driver's own hold timer still stops the robot if this process goes quiet. If
+nothing arrives for one period, the watchdog tick re-evaluates: a command that has gone
+stale (judged from when it arrived here, not from its sender's stamp), stale tracks, a silent
+required actor or a latched protective stop all send zero at once, and the arm stays at zero
+until fresh commands flow again. Commands whose stamps are in the future or already stale on
+arrival are refused and counted (`refused`). A protective stop latches until an explicit
+release.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import time
 
 import numpy as np
@@ -23,11 +28,13 @@ from robotap.algorithms.arm_watchdog import (
     Twist,
     WatchdogConfig,
     WatchdogDecision,
+    admit_command,
     arm_command,
 )
 from robotap.algorithms.limits import ControlLimits
 from robotap.drivers.errors import ArmFault, protective_stop
 from robotap.drivers.protocols import Arm
+from robotap.log_limits import RateLimitedLog
 
 
 class ArmActor(Actor):
@@ -47,6 +54,9 @@ class ArmActor(Actor):
         self.sent = 0
         self.stops_sent = 0
         self.latencies_ns: collections.deque[int] = collections.deque(maxlen=100_000)
+        # Commands refused at the door, by sender and reason kind (future stamp, stale...).
+        self.refused: collections.Counter[str] = collections.Counter()
+        self._warn = RateLimitedLog(logging.getLogger(f"robotap.actor.{name}"))
 
     async def run(self) -> None:
         sel = Select(self.clock, servo=self.subscribe(topics.SERVO_COMMAND),
@@ -56,31 +66,46 @@ class ArmActor(Actor):
         period_ns = int(self.cfg.period_s * 1e9)
         heartbeats: dict[str, int] = {}
         servo: Twist | None = None
+        force: ForceOverride | None = None
         deadline = self.now_ns() + period_ns
         try:
             while True:
                 got = await sel.wait(deadline)
                 if "stop" in got:
                     self._on_stop_message(got["stop"])
+                now = self.now_ns()
+                fresh_servo = False
                 if "servo" in got:
                     cmd: m.VelocityCommand = got["servo"]
-                    servo = Twist(np.asarray(cmd.twist), cmd.stamp_ns, cmd.capture_ns,
-                                  cmd.wall_ns, cmd.compute_ns)
-                    fresh_servo = True
-                else:
-                    fresh_servo = False
+                    refused = admit_command(now, cmd.stamp_ns, cmd.capture_ns, self.cfg)
+                    if refused:
+                        self._refuse(cmd.source, refused)
+                    else:
+                        servo = Twist(np.asarray(cmd.twist), cmd.stamp_ns, cmd.capture_ns,
+                                      cmd.wall_ns, cmd.compute_ns, received_ns=now)
+                        fresh_servo = True
+                # Heartbeats and force commands count from when they are read here (at most
+                # one period after they arrived: the loop wakes at least once a period).
                 while (beat := beat_sub.poll()) is not None:
-                    heartbeats[beat.actor] = beat.stamp_ns
-                force_msg = force_sub.latest()
-                force = (ForceOverride(force_msg.active, force_msg.vz, force_msg.stamp_ns)
-                         if force_msg is not None else None)
-                now = self.now_ns()
+                    heartbeats[beat.actor] = now
+                while (f := force_sub.poll()) is not None:
+                    if f.stamp_ns - now > self.cfg.max_clock_skew_s * 1e9:
+                        self._refuse(f.source, "force command stamped in the future")
+                        continue
+                    force = ForceOverride(f.active, f.vz, f.stamp_ns, received_ns=now)
                 decision = arm_command(now, servo, force, heartbeats, self.stop_reason,
                                        self.previous, self.cfg, self.limits, self.dof)
-                await self._send(decision, servo if fresh_servo else None, now)
+                if fresh_servo or not decision.moving:
+                    await self._send(decision, servo if fresh_servo else None, now)
+                # else: the driver executes the command it has; it is never re-sent.
                 deadline = now + period_ns
         finally:
             sel.close()
+
+    def _refuse(self, source: str, reason: str) -> None:
+        kind = reason.split(" ")[0] if reason.startswith(("stamped", "already")) else reason[:40]
+        self.refused[f"{source}: {kind}"] += 1
+        self._warn.warn(f"{source}:{kind}", "refused a command from %s: %s", source, reason)
 
     def _on_stop_message(self, msg: m.ProtectiveStop) -> None:
         if msg.engaged:

@@ -17,6 +17,7 @@ from robotap import messages as m
 from robotap import topics
 from robotap.bus.base import Bus, Subscription
 from robotap.clock import Clock
+from robotap.liveness import Liveness, parked
 from robotap.topics import Topic
 
 T = TypeVar("T")
@@ -55,6 +56,7 @@ class Actor:
         self.clock = ctx.clock
         self.log = logging.getLogger(f"robotap.actor.{name}")
         self.tick_stats = TickStats()
+        self.liveness = Liveness()
         self._subs: list[Subscription[Any]] = []
 
     async def run(self) -> None:
@@ -91,7 +93,8 @@ class Actor:
         index = 0
         while True:
             deadline += period_ns
-            await self.clock.sleep_until(deadline)
+            with parked():
+                await self.clock.sleep_until(deadline)
             late = self.clock.now_ns() - deadline
             if late >= period_ns:
                 self.tick_stats.overruns += 1
@@ -107,7 +110,7 @@ class Actor:
 
     def heartbeat(self, seq: int, state: m.ActorState, period_ns: int) -> m.Heartbeat:
         return m.Heartbeat(stamp_ns=self.now_ns(), source=self.name, actor=self.name, seq=seq,
-                           state=state, period_ns=period_ns)
+                           state=state, period_ns=period_ns, progress=self.liveness.progress)
 
 
 class Select:
@@ -133,7 +136,8 @@ class Select:
             sleeper = asyncio.create_task(self.clock.sleep_until(deadline_ns))
             waiters.add(sleeper)
         try:
-            done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+            with parked():
+                done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
         finally:
             if sleeper is not None:
                 sleeper.cancel()

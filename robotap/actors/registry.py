@@ -65,7 +65,8 @@ ACTORS: dict[str, Builder] = {
     "arm": lambda n, ctx, cfg, r: ArmActor(n, ctx, _need(r, "arm", n), cfg.arm.watchdog,
                                            cfg.control.limits, cfg.arm.dof),
     "tracker": lambda n, ctx, cfg, r: TrackerActor(
-        n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.world is None),
+        n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.world is None,
+        latency_s=cfg.sim.perception_latency_s if r.world is not None else 0.0),
     "sequencer": lambda n, ctx, cfg, r: SequencerActor(
         n, ctx, _need(r, "plan", n), cfg.control, cfg.sequencer),
     "servo": lambda n, ctx, cfg, r: ServoActor(

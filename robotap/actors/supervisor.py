@@ -3,8 +3,9 @@
 Each actor runs under a restart policy: a crash is logged and the actor restarted after a
 backoff, up to `max_restarts` within `window_s`; past that budget the supervisor raises a
 protective stop (the arm stops and stays stopped) and, by default, ends the run. Heartbeats
-for each actor are published from here so a silent (crashed or hung) actor is visible to
-the arm watchdog and the monitor. SIGINT/SIGTERM end the run gracefully: every actor is
+for each actor are published from here, but only for an actor whose own code is alive
+(`robotap.liveness`: parked in a framework wait, or back from one since the last heartbeat),
+so a crashed or hung actor goes silent for the arm watchdog and the monitor. SIGINT/SIGTERM end the run gracefully: every actor is
 cancelled and its `on_stop()` runs (the arm actor commands zero velocity there).
 """
 
@@ -23,6 +24,7 @@ from robotap import topics
 from robotap.actors.base import Actor
 from robotap.bus.base import Bus
 from robotap.clock import Clock
+from robotap.liveness import attach
 
 log = logging.getLogger("robotap.supervisor")
 
@@ -47,6 +49,8 @@ class ActorRecord:
     failures: list[str] = field(default_factory=list)
     state: m.ActorState = "starting"
     finished: bool = False
+    beat_progress: int = -1  # the actor's progress at its last heartbeat
+    hung_since_ns: int = -1  # when it was first seen neither waiting nor progressing
 
 
 class Supervisor:
@@ -90,6 +94,7 @@ class Supervisor:
         actor = rec.actor
         failure_times: list[int] = []
         backoff = self.policy.backoff_s
+        attach(actor.liveness)  # this task is the actor's: its waits count as its liveness
         while True:
             rec.state = "running"
             try:
@@ -136,12 +141,30 @@ class Supervisor:
         seq = 0
         deadline = self.clock.now_ns()
         while True:
+            now = self.clock.now_ns()
             for rec in self.records.values():
-                if rec.state in ("running", "starting"):
+                if rec.state in ("running", "starting") and self._alive(rec, now):
                     self.bus.publish(topics.HEARTBEAT, rec.actor.heartbeat(seq, rec.state, period_ns))
             seq += 1
             deadline += period_ns
             await self.clock.sleep_until(deadline)
+
+    def _alive(self, rec: ActorRecord, now_ns: int) -> bool:
+        """Whether `rec`'s actor is parked in a framework wait or came back from one since
+        its last heartbeat; a first heartbeat is always sent (the actor is starting)."""
+        live = rec.actor.liveness
+        alive = live.waiting > 0 or live.progress != rec.beat_progress
+        rec.beat_progress = live.progress
+        if alive:
+            if rec.hung_since_ns >= 0:
+                log.warning("actor %s is responsive again after %.2f s", rec.actor.name,
+                            (now_ns - rec.hung_since_ns) / 1e9)
+            rec.hung_since_ns = -1
+        elif rec.hung_since_ns < 0:
+            rec.hung_since_ns = now_ns
+            log.warning("actor %s is busy outside the framework's waits (no heartbeat)",
+                        rec.actor.name)
+        return alive
 
     async def run(self, duration_s: float | None = None) -> str:
         """Run every actor until all finish, a stop is requested, or `duration_s` passes.

@@ -6,12 +6,18 @@ The sequencer says which stage's query set to run (`TRACKER_QUERY`); switching s
 `Tracker.set_queries`, which resets the online state of the points. In simulation the step
 runs on the loop (the simulated clock cannot move while it computes, so runs are
 deterministic); on a robot it runs in a worker thread so the loop keeps serving the arm.
+
+`latency_s` (simulation's `sim.perception_latency_s`) holds each step's tracks back until
+that long after the frame's capture on the actor's clock, so the simulated world moves on
+meanwhile as it would while a real tracker computes; "measured" holds them for the step's
+own compute time.
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from typing import Literal
 
 import msgspec
 
@@ -27,13 +33,18 @@ class TrackerActor(Actor):
     outputs = (topics.TRACKS,)
 
     def __init__(self, name: str, ctx: ActorContext, tracker: Tracker, plan: MotionPlan,
-                 in_thread: bool = True) -> None:
+                 in_thread: bool = True, latency_s: float | Literal["measured"] = 0.0) -> None:
         super().__init__(name, ctx)
         # A plan's query features only mean something to the tracker that made them.
         check_tracker(plan, tracker.name, tracker.fingerprint())
         self.tracker = tracker
         self.plan = plan
         self.in_thread = in_thread
+        if latency_s != "measured" and not (isinstance(latency_s, int | float)
+                                            and 0.0 <= latency_s < float("inf")):
+            raise ValueError(f"tracker latency_s must be seconds >= 0 or 'measured'; got "
+                             f"{latency_s!r}")
+        self.latency_s = latency_s
         self.active_stage = -1
         self._ids = None
         self.frames_tracked = 0
@@ -64,10 +75,19 @@ class TrackerActor(Actor):
             else:
                 points, vis = self.tracker.step(image)
             compute = time.monotonic_ns() - t0
+            delay_ns = compute if self.latency_s == "measured" else round(self.latency_s * 1e9)
+            held_wall_ns = 0
+            if delay_ns > 0:
+                t_hold = time.monotonic_ns()
+                await self.clock.sleep_until(frame.capture_ns + delay_ns)
+                # The wall time the simulator spent stepping through the hold is the simulated
+                # tracker's, not the runtime's: keep it out of the measured latency.
+                held_wall_ns = time.monotonic_ns() - t_hold
             self.frames_tracked += 1
             self.compute_ns_total += compute
             msg = m.PointTracks.build(
                 points, vis, self._ids, stamp_ns=self.now_ns(), frame_seq=frame.frame_seq,
                 capture_ns=frame.capture_ns, stage=self.active_stage, source=self.name,
                 compute_ns=compute)
-            self.publish(topics.TRACKS, msgspec.structs.replace(msg, wall_ns=frame.wall_ns))
+            self.publish(topics.TRACKS, msgspec.structs.replace(
+                msg, wall_ns=frame.wall_ns + held_wall_ns))

@@ -22,6 +22,7 @@ from typing import Any, Generic, TypeVar
 
 import msgspec
 
+from robotap.liveness import parked
 from robotap.topics import Topic
 
 T = TypeVar("T")
@@ -108,7 +109,8 @@ class Subscription(Generic[T]):
         return self
 
     async def __anext__(self) -> T:
-        return await self.recv()
+        with parked():  # an actor waiting for its input is idle, not hung
+            return await self.recv()
 
     def _close(self) -> None:
         self.closed = True

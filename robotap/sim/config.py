@@ -18,6 +18,8 @@ from typing import Annotated, Literal
 import msgspec
 
 TaskName = Literal["pick_place", "stack", "insert", "press_slide"]
+# Seconds (a fixed, reproducible latency) or "measured" (the tracker's own compute time).
+PerceptionLatency = Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] | Literal["measured"]
 
 
 class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -33,6 +35,13 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     control_hz: rate of the end-effector velocity interface (the paper's 10 Hz).
     ft_noise_n: standard deviation of white noise on each force reading, N (torques get
         1/100 of it, in N m); 0 = exact. A Robotiq FT 300 is about 0.1 N.
+    perception_latency_s: simulated seconds from a frame's capture to its tracks reaching the
+        sequencer and servo, while the physics moves on and the arm keeps executing the
+        previous command (as on a robot whose tracker takes that long). The tracker is busy
+        meanwhile: it takes the newest frame when it is done, so a latency above the control
+        period also lowers the tracking rate. A number keeps runs deterministic; "measured"
+        charges each step's actual compute time on this machine (realistic, not
+        reproducible). 0 = the tracker is instantaneous (frozen physics while it computes).
     """
 
     task: TaskName = "pick_place"
@@ -48,6 +57,7 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # actors in other processes (on the wall clock) take part.
     realtime: bool = False
     ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
+    perception_latency_s: PerceptionLatency = 0.0
 
 
 class _SimFile(msgspec.Struct, forbid_unknown_fields=False):

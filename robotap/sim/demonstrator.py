@@ -349,7 +349,11 @@ SCRIPT_REVISION = 3
 def generator_signature(physics: Physics, task: str) -> str:
     """What a recorded demo of task `task` in `physics` depends on besides its seed: the
     compiled scene, the sim config (seed and pacing aside) and the script revision."""
-    config = msgspec.structs.replace(physics.config, seed=0, realtime=False)
+    config = msgspec.structs.asdict(msgspec.structs.replace(physics.config, seed=0,
+                                                            realtime=False))
+    # The scripted demonstrator never runs a tracker: perception latency is not part of what
+    # a demo shows (the signature of demos recorded before the setting existed still holds).
+    config.pop("perception_latency_s")
     h = hashlib.sha256(physics.model_digest().encode())
     h.update(msgspec.json.encode(config))
     h.update(f"{task}:{SCRIPT_REVISION}".encode())

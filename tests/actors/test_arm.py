@@ -38,7 +38,8 @@ async def rig():
     limits = ControlLimits(max_linear_speed=0.1, max_angular_speed=0.5,
                            max_linear_accel=None, max_angular_accel=None)
     actor = ArmActor("arm", ActorContext(bus, clock), arm,
-                     WatchdogConfig(period_s=0.1, command_timeout_s=0.15, max_track_age_s=0.3),
+                     WatchdogConfig(period_s=0.1, command_timeout_s=0.15, max_track_age_s=0.3,
+                                    required_actors=[]),
                      limits)
     task = asyncio.create_task(actor.run())
     await clock.advance(0)
@@ -175,3 +176,58 @@ async def test_an_arm_fault_becomes_a_latched_protective_stop_with_the_reason(ri
     await clock.advance(1 * MS)
     assert arm.last()[0] == "stop"
     assert "protective stop" in bus.sent(topics.ARM_COMMAND)[-1].reason
+
+
+async def test_a_command_is_sent_once_and_never_repeated_by_the_watchdog(rig):
+    bus, clock, arm, actor = rig
+    servo(bus, clock, [0.05, 0, 0, 0])
+    await clock.advance(140 * MS)     # a tick at +100 ms: the command is still fresh
+    assert [k for k, _ in arm.log] == ["move"]  # ...and is not sent again (driver holds it)
+    await clock.advance(110 * MS)
+    assert arm.last()[0] == "stop"
+
+
+async def test_a_future_stamp_cannot_keep_a_command_alive(rig):
+    bus, clock, arm, actor = rig
+    now = clock.now_ns()
+    bus.publish(topics.SERVO_COMMAND, m.VelocityCommand(
+        stamp_ns=now + 3600 * 10**9, source="intruder", twist=[0.1, 0, 0, 0],
+        capture_ns=now + 3600 * 10**9))
+    await clock.advance(1 * MS)
+    assert all(k == "stop" for k, _ in arm.log)
+    assert actor.refused == {"intruder: stamped": 1}
+    # A command whose stamp is already past the timeout when it arrives is refused too.
+    bus.publish(topics.SERVO_COMMAND, m.VelocityCommand(
+        stamp_ns=clock.now_ns() - 200 * MS, source="slow", twist=[0.1, 0, 0, 0]))
+    await clock.advance(1 * MS)
+    assert all(k == "stop" for k, _ in arm.log) and actor.refused["slow: already"] == 1
+    # A good command judged by its arrival: one stamped 50 ms ago (clock offset within the
+    # skew bound) still goes stale 150 ms after it arrived, not after its stamp.
+    t0 = clock.now_ns()
+    bus.publish(topics.SERVO_COMMAND, m.VelocityCommand(
+        stamp_ns=t0 + 40 * MS, twist=[0.05, 0, 0, 0]))
+    await clock.advance(1 * MS)
+    assert arm.last()[0] == "move"
+    await clock.advance(250 * MS)
+    assert arm.last()[0] == "stop"
+
+
+async def test_heartbeats_count_from_arrival_not_from_their_stamps():
+    bus, clock = FakeBus(), FakeClock(start_ns=10_000 * MS)
+    arm = RecordingArm()
+    actor = ArmActor("arm", ActorContext(bus, clock), arm,
+                     WatchdogConfig(heartbeat_timeout_s=0.5, required_actors=["servo"]),
+                     ControlLimits())
+    task = asyncio.create_task(actor.run())
+    await clock.advance(0)
+    # One heartbeat stamped an hour ahead, then silence: the actor is silent after 0.5 s.
+    bus.publish(topics.HEARTBEAT, m.Heartbeat(stamp_ns=clock.now_ns() + 3600 * 10**9,
+                                              actor="servo", seq=0))
+    for _ in range(8):
+        await clock.advance(100 * MS)
+        servo(bus, clock, [0.01, 0, 0, 0])
+    await clock.advance(1 * MS)
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    assert actor.stop_reason.startswith("actor servo silent")
+    assert bus.sent(topics.PROTECTIVE_STOP)[-1].engaged

@@ -59,6 +59,35 @@ async def test_tracker_runs_the_selected_stage_on_the_newest_frame_only():
     assert list(ids) == list(range(100, 116)) and tracker.set_calls == 1
 
 
+async def test_tracker_holds_tracks_for_the_perception_latency_and_takes_the_newest_frame_after():
+    bus, clock = FakeBus(), FakeClock()
+    actor = TrackerActor("tracker", ActorContext(bus, clock), ScriptedTracker(), plan(),
+                         in_thread=False, latency_s=0.25)
+    task = await start(actor)
+    bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0))
+    bus.publish(topics.CAMERA_FRAME, frame(0, 0))
+    await clock.advance(240 * MS)
+    assert bus.sent(topics.TRACKS) == []                      # still "computing"
+    for seq in (1, 2):                                        # frames that come meanwhile
+        bus.publish(topics.CAMERA_FRAME, frame(seq, seq * 100 * MS))
+    await clock.advance(10 * MS)
+    [first] = bus.sent(topics.TRACKS)
+    assert first.frame_seq == 0 and first.stamp_ns == 250 * MS  # published at capture + 0.25 s
+    await clock.advance(190 * MS)                             # frame 2 (t = 0.2 s) is next: 0.45 s
+    assert len(bus.sent(topics.TRACKS)) == 1
+    await clock.advance(10 * MS)
+    await stop(task)
+    assert [t.frame_seq for t in bus.sent(topics.TRACKS)] == [0, 2]
+    assert bus.sent(topics.TRACKS)[1].stamp_ns == 450 * MS
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("inf"), float("nan"), "slow"])
+def test_tracker_rejects_a_bad_latency(bad):
+    bus, clock = FakeBus(), FakeClock()
+    with pytest.raises(ValueError, match="latency_s"):
+        TrackerActor("tracker", ActorContext(bus, clock), ScriptedTracker(), plan(), latency_s=bad)
+
+
 def test_tracker_refuses_a_plan_made_with_another_tracker():
     bus, clock = FakeBus(), FakeClock()
     tracker = ScriptedTracker()

@@ -98,9 +98,12 @@ async def test_heartbeats_name_each_running_actor_and_stop_with_the_run():
     bus, clock = FakeBus(), FakeClock()
     ctx = ActorContext(bus, clock)
 
-    class Idle(Actor):
+    class Idle(Actor):  # waiting for input that never comes: idle, not hung
+        inputs = (topics.TRACKS,)
+
         async def run(self):
-            await asyncio.Event().wait()
+            async for _ in self.subscribe(topics.TRACKS):
+                pass
 
     sup = Supervisor(bus, clock, [Idle("a", ctx), Idle("b", ctx)], RestartPolicy(heartbeat_s=0.5))
     task = asyncio.create_task(sup.run(duration_s=2.0))
@@ -110,6 +113,35 @@ async def test_heartbeats_name_each_running_actor_and_stop_with_the_run():
     beats = bus.sent(topics.HEARTBEAT)
     assert {b.actor for b in beats} == {"a", "b"}
     assert 8 <= len(beats) <= 12  # 2 actors x ~5 beats in 2 s
+
+
+async def test_an_actor_hung_outside_the_framework_goes_silent_and_beats_again_when_back():
+    bus, clock = FakeBus(), FakeClock()
+    ctx = ActorContext(bus, clock)
+    release = asyncio.Event()
+
+    class Stuck(Actor):  # a driver call that does not return, then does
+        async def run(self):
+            async for _ in self.ticks(100_000_000):
+                if self.clock.now_ns() >= 1_000_000_000 and not release.is_set():
+                    await release.wait()
+
+    sup = Supervisor(bus, clock, [Stuck("stuck", ctx)], RestartPolicy(heartbeat_s=0.5))
+    task = asyncio.create_task(sup.run(duration_s=5.0))
+    for _ in range(30):
+        await clock.advance(100_000_000)
+    stamps = [b.stamp_ns // 1_000_000 for b in bus.sent(topics.HEARTBEAT)]
+    # Beats every 0.5 s while it ticks; stuck from 1.0 s, it gets at most the one beat that
+    # its last tick earned, then nothing for the 2 s it stays stuck.
+    assert stamps[:3] == [0, 500, 1000] and max(stamps) <= 1500, stamps
+    release.set()
+    for _ in range(20):
+        await clock.advance(100_000_000)
+    await asyncio.wait_for(task, 1)
+    beats = bus.sent(topics.HEARTBEAT)
+    assert len(beats) > 3 and beats[-1].stamp_ns > 3_000_000_000
+    progress = [b.progress for b in beats]
+    assert progress == sorted(progress) and progress[-1] > progress[2]
 
 
 async def test_actor_may_only_publish_declared_outputs():
