@@ -4,8 +4,10 @@
     python3 tasks.py demo   # create .venv if missing, install, run the simulated demo
     python3 tasks.py test   # create .venv if missing, install, run the test suite
 
-Re-running does not reinstall: the install is skipped while pyproject.toml is unchanged
-(its hash is kept in .venv/.setup-stamp).
+Re-running does not reinstall: the install is skipped while pyproject.toml and
+requirements.lock are unchanged (their hash is kept in .venv/.setup-stamp). The install is
+constrained to requirements.lock, the versions the suite and the README's figures were
+measured with.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ ROOT = Path(__file__).resolve().parent
 VENV = ROOT / ".venv"
 STAMP = VENV / ".setup-stamp"
 PY = VENV / "bin" / "python"
+LOCK = ROOT / "requirements.lock"
 
 
 def _run(cmd: list[str], **kw) -> None:
@@ -30,6 +33,8 @@ def _run(cmd: list[str], **kw) -> None:
 
 def _wanted_stamp() -> str:
     h = hashlib.sha256((ROOT / "pyproject.toml").read_bytes())
+    if LOCK.exists():
+        h.update(LOCK.read_bytes())
     h.update(sys.version.encode())
     return h.hexdigest()
 
@@ -42,7 +47,8 @@ def setup() -> None:
     if STAMP.exists() and STAMP.read_text().strip() == stamp:
         return
     _run([str(PY), "-m", "pip", "install", "--quiet", "--upgrade", "pip"])
-    _run([str(PY), "-m", "pip", "install", "--quiet", "-e", ".[dev]"])
+    constraints = ["-c", str(LOCK)] if LOCK.exists() else []
+    _run([str(PY), "-m", "pip", "install", "--quiet", *constraints, "-e", ".[dev]"])
     # Rerun's CLI sends usage analytics unless told not to.
     subprocess.run([str(VENV / "bin" / "rerun"), "analytics", "disable"], cwd=ROOT,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)

@@ -18,13 +18,38 @@ ALLOWED_DTYPES = frozenset(
 )
 
 
+# Bounds every decoded array is held to (a bus peer or a file chooses these numbers).
+MAX_NDIM = 8
+MAX_ARRAY_BYTES = 256 * 2**20
+
+
 class NDArray(msgspec.Struct, frozen=True, array_like=True):
-    """An n-d array: `dtype` name (little-endian), `shape`, C-order `data`."""
+    """An n-d array: `dtype` name (little-endian), `shape`, C-order `data`.
+
+    Checked when made and when decoded (msgspec runs `__post_init__` on decode, so a bad
+    array is a `ValidationError` of the message or file that carries it): an allowed dtype,
+    at most `MAX_NDIM` non-negative dimensions, and exactly the bytes the shape needs, at
+    most `MAX_ARRAY_BYTES`."""
 
     dtype: str
     shape: tuple[int, ...]
     # memoryview: msgspec decodes it as a view on the input buffer (no copy).
     data: memoryview
+
+    def __post_init__(self) -> None:
+        if self.dtype not in ALLOWED_DTYPES:
+            raise ValueError(f"array dtype {self.dtype!r} not allowed")
+        if len(self.shape) > MAX_NDIM or any(s < 0 for s in self.shape):
+            raise ValueError(f"array shape {self.shape}: at most {MAX_NDIM} dimensions >= 0")
+        expected = np.dtype(self.dtype).itemsize
+        for s in self.shape:
+            expected *= s
+            if expected > MAX_ARRAY_BYTES:
+                raise ValueError(f"array of shape {self.shape} {self.dtype} is over "
+                                 f"{MAX_ARRAY_BYTES} bytes")
+        if self.data.nbytes != expected:
+            raise ValueError(f"array of shape {self.shape} {self.dtype} needs {expected} bytes, "
+                             f"got {self.data.nbytes}")
 
 
 def pack(array: np.ndarray) -> NDArray:

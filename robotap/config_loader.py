@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -45,6 +46,10 @@ class _Layered:
             path = (*prefix, key)
             if isinstance(value, dict) and isinstance(target.get(key), dict):
                 self.merge(value, origin, path, target[key])
+            elif isinstance(target.get(key), dict) and not isinstance(value, dict):
+                # Replacing a whole table by a value would silently reset it to defaults.
+                raise ConfigError([f"{origin}: $.{'.'.join(path)}: is a table (set its keys, "
+                                   f"e.g. {'.'.join(path)}.KEY=VALUE), got {value!r}"])
             else:
                 target[key] = _deepcopy(value)
                 self._mark(path, value, origin)
@@ -71,23 +76,49 @@ def _deepcopy(value: Any) -> Any:
     return value
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
+def _non_finite(value: Any, path: str = "") -> list[tuple[str, float]]:
+    """Every inf/nan in a parsed TOML tree (TOML has literals for them), with its path: no
+    timeout, limit or gain of a robot may be infinite."""
+    if isinstance(value, float):
+        return [] if math.isfinite(value) else [(path, value)]
+    if isinstance(value, dict):
+        return [b for k, v in value.items() for b in _non_finite(v, f"{path}.{k}" if path else k)]
+    if isinstance(value, list):
+        return [b for i, v in enumerate(value) for b in _non_finite(v, f"{path}[{i}]")]
+    return []
+
+
 def _read_toml(path: Path, chain: tuple[Path, ...]) -> list[tuple[dict[str, Any], str]]:
     """The layers of `path`: its includes (recursively, in order), then itself."""
     path = path.resolve()
     if path in chain:
         cycle = " -> ".join(str(p) for p in (*chain, path))
         raise ConfigError([f"{path}: include cycle: {cycle}"])
+    where = f" (included from {chain[-1]})" if chain else ""
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        where = f" (included from {chain[-1]})" if chain else ""
-        raise ConfigError([f"{path}: config file not found{where}"]) from None
+        if not path.is_file():
+            raise ConfigError([f"{path}: config file not found{where}" if not path.exists()
+                               else f"{path}: not a regular file{where}"])
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
-        raise ConfigError([f"{path}: cannot read: {exc}"]) from None
+        raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError([f"{path}: over {MAX_CONFIG_BYTES} bytes: not a config file"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError([f"{path}: not UTF-8 text (byte {exc.start}): not a config file"]) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"{path}: TOML syntax error: {exc}"]) from None
+    bad = _non_finite(data)
+    if bad:
+        raise ConfigError([f"{path}: $.{p}: {v} is not a finite number" for p, v in bad])
     includes = data.pop("include", [])
     if isinstance(includes, str):
         includes = [includes]
@@ -111,6 +142,9 @@ def _parse_override(item: str) -> tuple[tuple[str, ...], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    bad = _non_finite(value, key)
+    if bad:
+        raise ConfigError([f"--set {item!r}: {v} is not a finite number" for _, v in bad])
     return tuple(key.split(".")), value
 
 

@@ -9,6 +9,7 @@ Arrays travel as `robotap.arrays.NDArray` (dtype + shape + bytes) and decode wit
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 import msgspec
@@ -17,6 +18,39 @@ import numpy as np
 from robotap.arrays import NDArray, pack, unpack
 
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
+# A plan stage index (-1: none). The schema bounds it; whether it exists in the plan is the
+# consumer's check (it drops and counts messages about stages its plan does not have).
+StageIndex = Annotated[int, msgspec.Meta(ge=-1, le=10_000)]
+# Free text on the wire (names, reasons): bounded, so a peer cannot make receivers log
+# megabytes per message.
+Text = Annotated[str, msgspec.Meta(max_length=4000)]
+MAX_POINTS = 100_000
+MAX_IMAGE_SIDE = 8192
+
+
+def _vector(value: NDArray, what: str, dtype: str, n: int | None, width: int | None = None
+            ) -> np.ndarray:
+    """`value` as [n] (width None) or [n, width] of `dtype`, all finite; raises ValueError."""
+    if value.dtype != dtype:
+        raise ValueError(f"{what} must be {dtype}, got {value.dtype}")
+    want = (n,) if width is None else (n, width)
+    if len(value.shape) != len(want) or (width is not None and value.shape[1] != width) or (
+            n is not None and value.shape[0] != n):
+        shape = "[N]" if width is None else f"[N, {width}]"
+        raise ValueError(f"{what} must be {shape}"
+                         + ("" if n is None else f" with N = {n}") + f", got {list(value.shape)}")
+    if value.shape[0] > MAX_POINTS:
+        raise ValueError(f"{what}: {value.shape[0]} points, at most {MAX_POINTS}")
+    a = unpack(value, what=what)
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{what} has non-finite values")
+    return a
+
+
+def _finite(values, what: str) -> None:
+    for x in values:
+        if not math.isfinite(x):
+            raise ValueError(f"{what} is not finite: {list(values)}")
 
 
 class Message(msgspec.Struct, frozen=True, kw_only=True):
@@ -24,7 +58,7 @@ class Message(msgspec.Struct, frozen=True, kw_only=True):
 
     stamp_ns: int
     frame_seq: int = -1
-    source: str = ""
+    source: Text = ""
     # Wall-clock monotonic ns at which the camera frame this message derives from was read.
     # Equal in spirit to capture_ns on a robot; in simulation stamps are simulated time, and
     # this is what end-to-end latency is measured with.
@@ -39,10 +73,16 @@ class CameraFrame(Message, frozen=True, kw_only=True):
     """One camera image. `frame_seq` is this frame's own sequence number."""
 
     capture_ns: int
-    height: NonNegInt
-    width: NonNegInt
+    height: Annotated[int, msgspec.Meta(ge=1, le=MAX_IMAGE_SIDE)]
+    width: Annotated[int, msgspec.Meta(ge=1, le=MAX_IMAGE_SIDE)]
     encoding: ImageEncoding = "rgb8"
     pixels: memoryview
+
+    def __post_init__(self) -> None:
+        expected = self.height * self.width * _CHANNELS[self.encoding]
+        if self.pixels.nbytes != expected:
+            raise ValueError(f"CameraFrame {self.frame_seq}: {self.pixels.nbytes} pixel bytes "
+                             f"for {self.height}x{self.width} {self.encoding} (expected {expected})")
 
     def image(self) -> np.ndarray:
         """[H, W, C] uint8 read-only view on the message buffer."""
@@ -73,12 +113,19 @@ class PointTracks(Message, frozen=True, kw_only=True):
     """
 
     capture_ns: int
-    stage: int = -1
+    stage: StageIndex = -1
     # Wall-clock ns the tracker spent on this frame (so latency can exclude it).
     compute_ns: int = 0
     points: NDArray
     visibility: NDArray
     point_ids: NDArray
+
+    def __post_init__(self) -> None:
+        pts = _vector(self.points, "PointTracks.points", "float32", None, 2)
+        vis = _vector(self.visibility, "PointTracks.visibility", "float32", len(pts))
+        _vector(self.point_ids, "PointTracks.point_ids", "int32", len(pts))
+        if ((vis < 0) | (vis > 1)).any():
+            raise ValueError("PointTracks.visibility must be in [0, 1]")
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pts = unpack(self.points, what="PointTracks.points")
@@ -94,17 +141,25 @@ class PointTracks(Message, frozen=True, kw_only=True):
     def build(points: np.ndarray, visibility: np.ndarray, point_ids: np.ndarray, *,
               stamp_ns: int, frame_seq: int, capture_ns: int, stage: int = -1,
               source: str = "", compute_ns: int = 0) -> PointTracks:
+        """points [N, 2], visibility [N], point_ids [N]. A point a tracker could not place
+        (non-finite position or visibility) travels as (0, 0) with visibility 0; visibility
+        is clipped to [0, 1]."""
+        pts = np.asarray(points, np.float32)
+        vis = np.asarray(visibility, np.float32)
+        if vis.ndim == 1 and pts.shape == (len(vis), 2):  # else __post_init__ says what is wrong
+            lost = ~np.isfinite(vis) | ~np.isfinite(pts).all(axis=-1)
+            pts = np.where(lost[:, None], np.float32(0), pts)
+            vis = np.where(lost, np.float32(0), np.clip(vis, 0, 1)).astype(np.float32)
         return PointTracks(stamp_ns=stamp_ns, frame_seq=frame_seq, capture_ns=capture_ns,
                            source=source, stage=stage, compute_ns=compute_ns,
-                           points=pack(np.asarray(points, np.float32)),
-                           visibility=pack(np.asarray(visibility, np.float32)),
+                           points=pack(pts), visibility=pack(vis),
                            point_ids=pack(np.asarray(point_ids, np.int32)))
 
 
 class QuerySelection(Message, frozen=True, kw_only=True):
     """Which plan stage's query set the tracker should run (-1: none)."""
 
-    stage: int
+    stage: StageIndex
 
 
 ServoPhase = Literal["select", "follow", "final"]
@@ -114,13 +169,20 @@ class ServoTarget(Message, frozen=True, kw_only=True):
     """Where the active points should go. goal: [N, 2] float32 (x, y) pixels;
     weight: [N] float32 visibility of each goal point in the demo; point_ids: [N] int32."""
 
-    stage: int
+    stage: StageIndex
     phase: ServoPhase
     demo: int = -1
     demo_frame: int = -1
     goal: NDArray
     weight: NDArray
     point_ids: NDArray
+
+    def __post_init__(self) -> None:
+        goal = _vector(self.goal, "ServoTarget.goal", "float32", None, 2)
+        weight = _vector(self.weight, "ServoTarget.weight", "float32", len(goal))
+        _vector(self.point_ids, "ServoTarget.point_ids", "int32", len(goal))
+        if ((weight < 0) | (weight > 1)).any():
+            raise ValueError("ServoTarget.weight must be in [0, 1]")
 
 
 Frame = Literal["camera", "ee", "base"]
@@ -136,11 +198,12 @@ class VelocityCommand(Message, frozen=True, kw_only=True):
     # Tracker compute (wall ns) inside the latency of this command, so it can be excluded.
     compute_ns: int = 0
     # Why the twist is what it is ("servo", "no_points", "clamped", "watchdog: tracks stale"...).
-    reason: str = ""
+    reason: Text = ""
 
     def __post_init__(self) -> None:
         if len(self.twist) not in (4, 6):
             raise ValueError(f"VelocityCommand.twist has {len(self.twist)} entries (4 or 6)")
+        _finite(self.twist, "VelocityCommand.twist")
 
 
 GripperAction = Literal["open", "close", "width"]
@@ -148,8 +211,8 @@ GripperAction = Literal["open", "close", "width"]
 
 class GripperCommand(Message, frozen=True, kw_only=True):
     action: GripperAction
-    width_m: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
-    stage: int = -1
+    width_m: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    stage: StageIndex = -1
 
 
 class GripperState(Message, frozen=True, kw_only=True):
@@ -166,13 +229,20 @@ class Wrench(Message, frozen=True, kw_only=True):
     torque: Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
 
 
+class TareRequest(Message, frozen=True, kw_only=True):
+    """From the sequencer: zero the force-torque sensor now (after a grasp and its lift, with
+    the held object in free air, so its weight is not read as contact force)."""
+
+    stage: StageIndex = -1
+
+
 class ForcePhase(Message, frozen=True, kw_only=True):
     """From the sequencer: whether a force stage is running and the force it wants (N,
     positive = pressing into the scene along the camera's optical axis)."""
 
     active: bool
-    target_n: float = 0.0
-    stage: int = -1
+    target_n: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 0.0
+    stage: StageIndex = -1
 
 
 class ForceCommand(Message, frozen=True, kw_only=True):
@@ -183,23 +253,26 @@ class ForceCommand(Message, frozen=True, kw_only=True):
     target_n: float = 0.0
     measured_n: float = 0.0
     within_tolerance: bool = False
-    stage: int = -1
+    stage: StageIndex = -1
+
+    def __post_init__(self) -> None:
+        _finite((self.vz, self.target_n), "ForceCommand vz / target_n")
 
 
 Outcome = Literal["running", "succeeded", "failed", "idle"]
 
 
 class StageStatus(Message, frozen=True, kw_only=True):
-    stage: int
-    name: str
-    kind: str
+    stage: StageIndex
+    name: Text
+    kind: Text
     phase: str = ""
     demo: int = -1
     demo_frame: int = -1
     error_px: float = float("nan")
     threshold_px: float = float("nan")
     outcome: Outcome = "running"
-    reason: str = ""
+    reason: Text = ""
 
 
 ActorState = Literal["starting", "running", "stopping", "failed"]
@@ -210,7 +283,7 @@ class Heartbeat(Message, frozen=True, kw_only=True):
     framework (`robotap.liveness`): a hung actor goes silent. `progress` counts its returns
     from framework waits (it only grows while the actor runs)."""
 
-    actor: str
+    actor: Text
     seq: NonNegInt
     state: ActorState = "running"
     period_ns: int = 0
@@ -222,11 +295,11 @@ class ProtectiveStop(Message, frozen=True, kw_only=True):
     Releasing (`engaged=False`) is an explicit act, never a timeout."""
 
     engaged: bool = True
-    reason: str
+    reason: Text
 
 
 class RunEvent(Message, frozen=True, kw_only=True):
     """Lifecycle events (episode start/end, actor restarts) for logs and the summary."""
 
-    kind: str
-    detail: str = ""
+    kind: Text
+    detail: Text = ""

@@ -50,6 +50,7 @@ ARM_COMMAND = Topic("arm/command", m.VelocityCommand)
 GRIPPER_COMMAND = Topic("gripper/command", m.GripperCommand, "queue", 16)
 GRIPPER_STATE = Topic("gripper/state", m.GripperState)
 WRENCH = Topic("ft/wrench", m.Wrench)
+FT_TARE = Topic("ft/tare", m.TareRequest, "queue", 4)
 HEARTBEAT = Topic("health/heartbeat", m.Heartbeat, "queue", 256)
 PROTECTIVE_STOP = Topic("safety/stop", m.ProtectiveStop, "queue", 16)
 EVENTS = Topic("run/events", m.RunEvent, "queue", 64)
@@ -57,5 +58,6 @@ EVENTS = Topic("run/events", m.RunEvent, "queue", 64)
 ALL: tuple[Topic, ...] = (
     CAMERA_FRAME, TRACKS, SERVO_TARGET, TRACKER_QUERY, STAGE_STATUS, SERVO_COMMAND, FORCE_PHASE,
     MOTION_COMMAND, FORCE_COMMAND,
-    ARM_COMMAND, GRIPPER_COMMAND, GRIPPER_STATE, WRENCH, HEARTBEAT, PROTECTIVE_STOP, EVENTS,
+    ARM_COMMAND, GRIPPER_COMMAND, GRIPPER_STATE, WRENCH, FT_TARE, HEARTBEAT, PROTECTIVE_STOP,
+    EVENTS,
 )

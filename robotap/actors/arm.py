@@ -8,12 +8,15 @@ nothing arrives for one period, the watchdog tick re-evaluates: a command that h
 stale (judged from when it arrived here, not from its sender's stamp), stale tracks, a silent
 required actor or a latched protective stop all send zero at once, and the arm stays at zero
 until fresh commands flow again. Commands whose stamps are in the future or already stale on
-arrival are refused and counted (`refused`). A protective stop latches until an explicit
-release.
+arrival are refused and counted (`refused`). A protective stop latches until the operator
+releases it on the robot's own host (`release`: the runtime sets it on SIGUSR1 to the process
+that runs this actor); a release message on the bus is ignored and counted, as libfranka's
+and UR's recovery are local acts. Engaging a stop stays open to every actor.
 """
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import logging
 import time
@@ -42,8 +45,13 @@ class ArmActor(Actor):
     outputs = (topics.ARM_COMMAND, topics.PROTECTIVE_STOP)
 
     def __init__(self, name: str, ctx: ActorContext, arm: Arm, watchdog: WatchdogConfig,
-                 limits: ControlLimits, dof: int = 4) -> None:
+                 limits: ControlLimits, dof: int = 4, release: asyncio.Event | None = None
+                 ) -> None:
+        """release: set by the local operator to release a latched protective stop (cleared
+        here once taken); None: a stop stays until the process ends."""
         super().__init__(name, ctx)
+        self.release = release
+        self.remote_releases_ignored = 0
         self.arm = arm
         self.cfg = watchdog
         self.limits = limits
@@ -74,6 +82,9 @@ class ArmActor(Actor):
                 if "stop" in got:
                     self._on_stop_message(got["stop"])
                 now = self.now_ns()
+                if self.release is not None and self.release.is_set():
+                    self.release.clear()
+                    self._release_locally()
                 fresh_servo = False
                 if "servo" in got:
                     cmd: m.VelocityCommand = got["servo"]
@@ -108,13 +119,27 @@ class ArmActor(Actor):
         self._warn.warn(f"{source}:{kind}", "refused a command from %s: %s", source, reason)
 
     def _on_stop_message(self, msg: m.ProtectiveStop) -> None:
+        if msg.source == self.name and not msg.engaged:
+            return  # this actor's own announcement of a local release
         if msg.engaged:
             if not self.stop_reason:
                 self.log.error("protective stop from %s: %s", msg.source, msg.reason)
             self.stop_reason = f"{msg.reason} (from {msg.source})"
-        elif self.stop_reason:
-            self.log.warning("protective stop released by %s: %s", msg.source, msg.reason)
+        else:
+            # Anyone on the bus could send this: a release is the local operator's act.
+            self.remote_releases_ignored += 1
+            self._warn.warn("release", "ignored a protective-stop release from %r over the bus "
+                            "(release it on the robot's host: kill -USR1 <runtime pid>)",
+                            msg.source)
+
+    def _release_locally(self) -> None:
+        if self.stop_reason:
+            self.log.warning("protective stop released by the local operator (was: %s)",
+                             self.stop_reason)
             self.stop_reason = ""
+            self.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(
+                stamp_ns=self.now_ns(), source=self.name, engaged=False,
+                reason="released by the local operator"))
 
     async def _send(self, decision: WatchdogDecision, servo: Twist | None, now: int) -> None:
         was_moving = self.last_decision is not None and self.last_decision.moving

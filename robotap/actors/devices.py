@@ -102,6 +102,10 @@ class ForceTorqueActorConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=
 
 
 class ForceTorqueActor(Actor):
+    """Publishes the wrench at `rate_hz`; zeroes the sensor at start and whenever the
+    sequencer asks (`FT_TARE`: after a grasp, so a held tool's weight is not contact force)."""
+
+    inputs = (topics.FT_TARE,)
     outputs = (topics.WRENCH,)
 
     def __init__(self, name: str, ctx: ActorContext, sensor: ForceTorque,
@@ -109,11 +113,19 @@ class ForceTorqueActor(Actor):
         super().__init__(name, ctx)
         self.sensor = sensor
         self.cfg = cfg
+        self.tares = 0
 
     async def run(self) -> None:
+        tares = self.subscribe(topics.FT_TARE)
         if self.cfg.zero_at_start:
             await self.sensor.zero()
         async for _ in self.ticks(int(1e9 / self.cfg.rate_hz)):
+            if tares.poll() is not None:
+                while tares.poll() is not None:
+                    pass
+                await self.sensor.zero()
+                self.tares += 1
+                self.log.info("force-torque sensor tared (request %d)", self.tares)
             wrench, t_ns = await self.sensor.read()
             self.publish(topics.WRENCH, m.Wrench(
                 stamp_ns=t_ns, source=self.name, force=[float(x) for x in wrench[:3]],

@@ -6,6 +6,7 @@ actors receive those and their own config structs, never the whole config.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,8 @@ class Resources:
     world: Any = None  # the SimWorld when devices.backend == "sim"
     plan: MotionPlan | None = None
     tracker: Any = None
+    # Set by the local operator (SIGUSR1 to this process) to release a protective stop.
+    release_stop: asyncio.Event | None = None
     run_dir: Path = Path("runs/latest")
 
 
@@ -63,7 +66,8 @@ ACTORS: dict[str, Builder] = {
     "gripper": lambda n, ctx, cfg, r: GripperActor(n, ctx, _need(r, "gripper", n), cfg.gripper),
     "ft": lambda n, ctx, cfg, r: ForceTorqueActor(n, ctx, _need(r, "force_torque", n), cfg.ft),
     "arm": lambda n, ctx, cfg, r: ArmActor(n, ctx, _need(r, "arm", n), cfg.arm.watchdog,
-                                           cfg.control.limits, cfg.arm.dof),
+                                           cfg.control.limits, cfg.arm.dof,
+                                           release=r.release_stop),
     "tracker": lambda n, ctx, cfg, r: TrackerActor(
         n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.world is None,
         latency_s=cfg.sim.perception_latency_s if r.world is not None else 0.0),

@@ -26,7 +26,8 @@ from robotap.algorithms.stage_machine import (
     StepOutputs,
 )
 from robotap.arrays import pack
-from robotap.motion_plan import ForceStage, MotionPlan
+from robotap.log_limits import RateLimitedLog
+from robotap.motion_plan import ConstantMotionStage, ForceStage, GripperStage, MotionPlan
 
 # Loop passes the sequencer gives the servo -> arm chain before stepping the stage machine
 # (measured in the sim at 320x240: 1 pass p99 6.0-7.0 ms, 4 passes 3.7-3.8 ms).
@@ -42,10 +43,24 @@ class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     tracks_timeout_s: Annotated[float, msgspec.Meta(gt=0)] = 3.0
 
 
+def tare_stages(plan: MotionPlan) -> set[int]:
+    """Indices of the stages that follow a gripper close (and the constant-motion lift right
+    after it, if any): where the held object hangs free and the F/T sensor can be tared."""
+    out = set()
+    for i, stage in enumerate(plan.stages):
+        if isinstance(stage, GripperStage) and stage.action == "close":
+            j = i + 1
+            if j < len(plan.stages) and isinstance(plan.stages[j], ConstantMotionStage):
+                j += 1
+            if j < len(plan.stages):
+                out.add(j)
+    return out
+
+
 class SequencerActor(Actor):
     inputs = (topics.TRACKS, topics.GRIPPER_STATE, topics.WRENCH)
     outputs = (topics.SERVO_TARGET, topics.TRACKER_QUERY, topics.STAGE_STATUS,
-               topics.GRIPPER_COMMAND, topics.FORCE_PHASE, topics.MOTION_COMMAND)
+               topics.GRIPPER_COMMAND, topics.FORCE_PHASE, topics.MOTION_COMMAND, topics.FT_TARE)
 
     def __init__(self, name: str, ctx: ActorContext, plan: MotionPlan,
                  params: StageMachineParams, cfg: SequencerConfig) -> None:
@@ -59,6 +74,12 @@ class SequencerActor(Actor):
         self.failed = False
         self._last_gripper_cmd: tuple[int, str] | None = None
         self._last_status: tuple | None = None
+        self.tracks_dropped = 0
+        # Stages at whose start the F/T sensor is tared: right after a close and its lift
+        # (the held object in free air), so its weight never reads as contact force.
+        self._tare_at = tare_stages(plan)
+        self._tared: set[int] = set()
+        self._warn = RateLimitedLog(self.log)
 
     async def run(self) -> None:
         gripper = self.subscribe(topics.GRIPPER_STATE)
@@ -105,6 +126,20 @@ class SequencerActor(Actor):
             stamp_ns=self.now_ns(), source=self.name, stage=i, name=stage.name,
             kind=type(stage).__name__, outcome="failed", reason=reason))
 
+    def _tracks_fit(self, tracks: m.PointTracks) -> bool:
+        """Whether `tracks` are of a servo/force stage of this plan with its number of points;
+        others (a stranger's, a corrupted sender's) are dropped and counted, never stepped on."""
+        i = tracks.stage
+        seg = getattr(self.plan.stages[i], "segment", None) if 0 <= i < len(self.plan.stages) \
+            else None
+        if seg is not None and len(tracks.points.shape) == 2 and (
+                tracks.points.shape[0] == seg.shape[2]):
+            return True
+        self.tracks_dropped += 1
+        self._warn.warn("tracks", "dropped tracks from %r: stage %d with %s points does not fit "
+                        "the plan", tracks.source, i, tracks.points.shape[:1])
+        return False
+
     @staticmethod
     def _query(stage: int | None) -> int:
         return -1 if stage is None else stage
@@ -112,6 +147,8 @@ class SequencerActor(Actor):
     def _observe(self, tracks: m.PointTracks | None, grip: m.GripperState | None,
                  wrench: m.Wrench | None) -> Observation:
         kw = {}
+        if tracks is not None and not self._tracks_fit(tracks):
+            tracks = None
         if tracks is not None:
             points, vis, _ = tracks.arrays()
             kw.update(points=points, visibility=vis, tracks_time_s=tracks.capture_ns / 1e9,
@@ -128,6 +165,10 @@ class SequencerActor(Actor):
         self.publish(topics.TRACKER_QUERY, m.QuerySelection(
             stamp_ns=now, source=self.name, stage=self._query(out.query_stage)))
         st = out.status
+        if st.index in self._tare_at and st.index not in self._tared:
+            self._tared.add(st.index)
+            self.publish(topics.FT_TARE, m.TareRequest(stamp_ns=now, source=self.name,
+                                                       stage=st.index))
         stage = self.plan.stages[st.index] if 0 <= st.index < len(self.plan.stages) else None
         if out.servo_target is not None:
             t = out.servo_target

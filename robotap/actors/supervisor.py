@@ -74,14 +74,18 @@ class Supervisor:
             self.stop_reason = reason
             self._stop.set()
 
-    def install_signal_handlers(self) -> None:
+    def install_signal_handlers(self, release_stop: asyncio.Event | None = None) -> None:
+        """SIGINT/SIGTERM end the run; SIGUSR1 sets `release_stop` (the local operator's
+        protective-stop release: only a user allowed to signal this process can send it)."""
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self.request_stop, f"signal {signal.Signals(sig).name}")
+        if release_stop is not None:
+            loop.add_signal_handler(signal.SIGUSR1, release_stop.set)
 
     def remove_signal_handlers(self) -> None:
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
             loop.remove_signal_handler(sig)
 
     def protective_stop(self, reason: str, source: str = "supervisor") -> None:

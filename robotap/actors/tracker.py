@@ -24,6 +24,7 @@ import msgspec
 from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext
+from robotap.log_limits import RateLimitedLog
 from robotap.motion_plan import ForceStage, MotionPlan, ServoStage, check_tracker
 from robotap.tracking.protocol import Tracker
 
@@ -49,6 +50,22 @@ class TrackerActor(Actor):
         self._ids = None
         self.frames_tracked = 0
         self.compute_ns_total = 0
+        self.dropped: dict[str, int] = {}
+        self._warn = RateLimitedLog(self.log)
+
+    def _query_problem(self, stage_index: int) -> str:
+        if stage_index >= len(self.plan.stages):
+            return f"stage {stage_index} is not in the plan ({len(self.plan.stages)} stages)"
+        stage = self.plan.stages[stage_index]
+        if not isinstance(stage, ServoStage | ForceStage):
+            return f"stage {stage_index} ({stage.name}) has no query set to track"
+        return ""
+
+    def _drop(self, kind: str, msg: str, *args: object) -> None:
+        """Bus input that decodes but does not fit the plan: dropped and counted (never a
+        crash that would spend the restart budget)."""
+        self.dropped[kind] = self.dropped.get(kind, 0) + 1
+        self._warn.warn(kind, msg, *args)
 
     def _activate(self, stage_index: int) -> None:
         stage = self.plan.stages[stage_index]
@@ -67,8 +84,19 @@ class TrackerActor(Actor):
             if selection is None or selection.stage < 0:
                 continue
             if selection.stage != self.active_stage:
+                problem = self._query_problem(selection.stage)
+                if problem:
+                    self._drop("query", "ignored a query selection from %r: %s",
+                               selection.source, problem)
+                    continue
                 self._activate(selection.stage)
             image = frame.image()
+            want = self.plan.stages[self.active_stage].segment.image_size
+            if image.shape[:2] != tuple(want):
+                self._drop("frame", "dropped frame %d from %r: %dx%d, the plan's images are "
+                           "%dx%d", frame.frame_seq, frame.source, image.shape[1],
+                           image.shape[0], want[1], want[0])
+                continue
             t0 = time.monotonic_ns()
             if self.in_thread:
                 points, vis = await asyncio.to_thread(self.tracker.step, image)

@@ -36,14 +36,16 @@ class ControlLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         before it moves: a target at the image's edge is swept out of view. Off by default.
     """
 
-    max_linear_speed: _Positive = 0.1
-    max_angular_speed: _Positive = 0.5
-    max_speed_per_axis: tuple[_Positive, ...] | None = None
-    max_linear_accel: _Positive | None = 0.5
-    max_angular_accel: _Positive | None = 2.0
-    linear_deadband: _NonNegative = 0.0
-    angular_deadband: _NonNegative = 0.0
-    max_dt_s: _Positive = 0.2
+    # Upper bounds: nothing a collaborative arm should be asked for (a Panda's Cartesian
+    # limits are 1.7 m/s and 2.5 rad/s); a typo of 100 must be an error, not a command.
+    max_linear_speed: Annotated[float, msgspec.Meta(gt=0.0, le=2.0)] = 0.1
+    max_angular_speed: Annotated[float, msgspec.Meta(gt=0.0, le=6.3)] = 0.5
+    max_speed_per_axis: tuple[Annotated[float, msgspec.Meta(gt=0.0, le=6.3)], ...] | None = None
+    max_linear_accel: Annotated[float, msgspec.Meta(gt=0.0, le=20.0)] | None = 0.5
+    max_angular_accel: Annotated[float, msgspec.Meta(gt=0.0, le=60.0)] | None = 2.0
+    linear_deadband: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    angular_deadband: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.0
+    max_dt_s: Annotated[float, msgspec.Meta(gt=0.0, le=10.0)] = 0.2
     preserve_direction: bool = False
 
 

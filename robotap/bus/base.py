@@ -23,6 +23,7 @@ from typing import Any, Generic, TypeVar
 import msgspec
 
 from robotap.liveness import parked
+from robotap.log_limits import RateLimitedLog
 from robotap.topics import Topic
 
 T = TypeVar("T")
@@ -40,6 +41,7 @@ class TopicStats:
     dropped: int = 0
     superseded: int = 0
     decode_errors: int = 0
+    callback_errors: int = 0  # anything else that went wrong handling a received sample
 
 
 @dataclass
@@ -131,6 +133,7 @@ class Bus(ABC):
         self._encoder = msgspec.msgpack.Encoder()
         self._subs: dict[str, list[Subscription[Any]]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._warn = RateLimitedLog(log)
 
     def full_key(self, key: str) -> str:
         return f"robotap/{self.namespace}/{key}"
@@ -145,12 +148,17 @@ class Bus(ABC):
         return self._encoder.encode(msg)
 
     def _decode_or_count(self, topic: Topic[T], payload: bytes | memoryview) -> T | None:
+        """The decoded message, or None (counted in `decode_errors`, warned about at most
+        once a second per topic) for anything that is not a valid `topic.type`: decoding is
+        the schema's whole validation (shapes, dtypes, finiteness, bounds), and nothing a
+        peer sends may raise past it (deep nesting included: RecursionError)."""
         try:
             return self._decoder(topic.type).decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - bus data must never raise into zenoh
             self._counters.of(topic.key).decode_errors += 1
-            log.warning("dropped payload on %s: not a valid %s (%s)",
-                        self.full_key(topic.key), topic.type.__name__, exc)
+            self._warn.warn(topic.key, "dropped payload on %s: not a valid %s (%s: %s)",
+                            self.full_key(topic.key), topic.type.__name__,
+                            type(exc).__name__, str(exc)[:200])
             return None
 
     def _loop_or_running(self) -> asyncio.AbstractEventLoop:

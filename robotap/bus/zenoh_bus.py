@@ -13,6 +13,7 @@ import asyncio
 import inspect
 import json
 import logging
+from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
@@ -25,8 +26,56 @@ T = TypeVar("T")
 log = logging.getLogger("robotap.bus.zenoh")
 
 
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def _readable(path: str, what: str) -> Path:
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"bus.{what} = {path!r}: no such file")
+    return p
+
+
+def access_control(cfg: BusConfig) -> dict | None:
+    """zenoh's `access_control` section for `cfg.access`: deny by default; the publishers may
+    do anything under this robot's keys, the readers only subscribe and receive. Identities
+    are certificate common names (with `[bus.tls]`) and users (with `[bus.auth]`)."""
+    if cfg.access is None:
+        return None
+    if cfg.tls is None and not cfg.listen:
+        # zenoh's user/password check runs on the accepting side only: a process that only
+        # connects never learns its peers' users, and rules naming them would deny it
+        # everything. The processes others connect to (the robot side) enforce the rules.
+        return None
+    keys = [f"robotap/{cfg.namespace}/**"]
+    subjects, publishers, readers = [], [], []
+    for kind, field in (("cert", "cert_common_names"), ("user", "usernames")):
+        if (kind == "cert" and cfg.tls is None) or (kind == "user" and cfg.auth is None):
+            continue
+        for role, names, ids in (("publishers", cfg.access.publishers, publishers),
+                                 ("readers", cfg.access.readers, readers)):
+            if names:
+                subjects.append({"id": f"{role}-{kind}", field: list(names)})
+                ids.append(f"{role}-{kind}")
+    rules = [
+        {"id": "publish", "permission": "allow", "flows": ["ingress", "egress"],
+         "messages": _ALL_MESSAGES, "key_exprs": keys},
+        {"id": "subscribe", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber"], "key_exprs": keys},
+        {"id": "deliver", "permission": "allow", "flows": ["egress"], "messages": ["put"],
+         "key_exprs": keys},
+    ]
+    policies = [{"rules": ["publish"], "subjects": publishers}]
+    if readers:
+        policies.append({"rules": ["subscribe", "deliver"], "subjects": readers})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
-    """The explicit zenoh config for `cfg`: never zenoh's defaults (all interfaces + multicast)."""
+    """The explicit zenoh config for `cfg`: never zenoh's defaults (all interfaces + multicast).
+    Raises ValueError naming the setting when a TLS or password file cannot be read."""
     zc = zenoh.Config()
     zc.insert_json5("mode", json.dumps(cfg.mode))
     zc.insert_json5("scouting/multicast/enabled", "false")
@@ -34,6 +83,30 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
     zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     if cfg.mode == "client" and not cfg.connect:
         raise ValueError("bus.mode = 'client' needs at least one bus.connect endpoint")
+    if cfg.tls is not None:
+        ca = _readable(cfg.tls.root_ca_certificate, "tls.root_ca_certificate")
+        cert = _readable(cfg.tls.certificate, "tls.certificate")
+        key = _readable(cfg.tls.private_key, "tls.private_key")
+        zc.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": str(ca), "enable_mtls": cfg.tls.mutual,
+            "listen_certificate": str(cert), "listen_private_key": str(key),
+            "connect_certificate": str(cert), "connect_private_key": str(key),
+            "verify_name_on_connect": True}))
+    if cfg.auth is not None:
+        try:
+            password = _readable(cfg.auth.password_file, "auth.password_file").read_text(
+                ).splitlines()[0].strip()
+        except (OSError, UnicodeDecodeError, IndexError) as exc:
+            raise ValueError(f"bus.auth.password_file = {cfg.auth.password_file!r}: cannot "
+                             f"read a password from it ({exc})") from None
+        auth = {"user": cfg.auth.user, "password": password}
+        if cfg.auth.dictionary_file:
+            auth["dictionary_file"] = str(_readable(cfg.auth.dictionary_file,
+                                                    "auth.dictionary_file"))
+        zc.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    acl = access_control(cfg)
+    if acl is not None:
+        zc.insert_json5("access_control", json.dumps(acl))
     return zc
 
 
@@ -49,7 +122,10 @@ class ZenohBus(Bus):
 
     @classmethod
     async def open(cls, cfg: BusConfig) -> ZenohBus:
-        zc = zenoh_config(cfg)
+        try:
+            zc = zenoh_config(cfg)
+        except ValueError as exc:
+            raise RuntimeError(f"cannot configure the zenoh session: {exc}") from None
         try:
             session = await asyncio.to_thread(zenoh.open, zc)
         except zenoh.ZError as exc:
@@ -72,14 +148,26 @@ class ZenohBus(Bus):
         dispatch = self._dispatch
         decode = self._decode_or_count
 
+        stats = self._counters.of(topic.key)
+        warn = self._warn
+
         def on_sample(sample: zenoh.Sample) -> None:
-            msg = decode(topic, sample.payload.to_bytes())
-            if msg is None:
-                return
+            # Runs on a zenoh thread: an exception here would only print a traceback and
+            # lose the sample uncounted, so every one is caught and counted.
             try:
+                msg = decode(topic, sample.payload.to_bytes())
+                if msg is None:
+                    return
                 loop.call_soon_threadsafe(dispatch, topic, msg)
-            except RuntimeError:  # loop already closed: the process is shutting down
-                pass
+            except RuntimeError as exc:
+                if loop.is_closed():  # the process is shutting down
+                    return
+                stats.callback_errors += 1
+                warn.warn(f"cb:{topic.key}", "sample on %s lost: %s", topic.key, exc)
+            except Exception as exc:  # noqa: BLE001
+                stats.callback_errors += 1
+                warn.warn(f"cb:{topic.key}", "sample on %s lost: %s: %s", topic.key,
+                          type(exc).__name__, exc)
 
         # Remote origin only: this process's own messages were delivered at publish time.
         self._zsubs.append(self._session.declare_subscriber(

@@ -22,6 +22,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -176,9 +177,10 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
     t0 = time.monotonic()
     try:
         ctx = ActorContext(bus, clock)
+        devices.release_stop = devices.release_stop or asyncio.Event()
         actors: list[Actor] = [build_actor(name, ctx, cfg, devices) for name in actor_names]
         sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer",))
-        sup.install_signal_handlers()
+        sup.install_signal_handlers(release_stop=devices.release_stop)
         seen: dict = {}
         background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0)),
                       asyncio.create_task(watch_outcome(bus, sup, seen, stop_on_protective_stop))]
@@ -237,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"robotap-runtime: actors {', '.join(actors)}; bus {cfg.bus.backend} "
           f"mode={cfg.bus.mode} listen={cfg.bus.listen} connect={cfg.bus.connect} "
           f"namespace={cfg.bus.namespace}", flush=True)
+    if "arm" in actors:
+        print(f"robotap-runtime: release a protective stop from this host with "
+              f"`kill -USR1 {os.getpid()}`", flush=True)
     # Episodes are run by the process that owns the simulated world; a process with only
     # "brain" actors (sequencer, servo, ...) joins each run over the bus.
     if cfg.episodes.count > 0 and set(actors) & HARDWARE:

@@ -104,6 +104,11 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Mark as not visible the demo-frame positions of active points that disagree with the
     # stage's other points (`algorithms.track_cleaning`): tracker errors, not motion.
     clean_tracks: bool = True
+    # The force a force stage holds: the paper's constant (`force_target_n`, 1.5 N), or the
+    # demos' median contact force in the segment ("demo_median", an extension for tasks
+    # taught with another force; the demo signal includes a held tool's weight).
+    force_target: Literal["paper", "demo_median"] = "paper"
+    force_target_n: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.5
     # Where a stage's live query features come from: each point's own dense query ("dense"),
     # or the demo frame nearest the segment's start where the point is tracked ("segment_start":
     # the view the live tracker must find it in when the stage begins; a point queried on a
@@ -309,8 +314,8 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
             end_frames=[int(round(at[-1])) for at in segments.resampled[s]])
         force = segments.force_n[s]
         if force is not None:
-            stages.append(ForceStage(name=stage_name, segment=segment,
-                                     target_force_n=max(force, 0.0)))
+            target = params.force_target_n if params.force_target == "paper" else max(force, 0.0)
+            stages.append(ForceStage(name=stage_name, segment=segment, target_force_n=target))
         else:
             stages.append(ServoStage(name=stage_name, segment=segment))
     return MotionPlan(task_name=task_name, task_config=task_config or {},

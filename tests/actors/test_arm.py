@@ -105,11 +105,32 @@ async def test_protective_stop_is_immediate_and_latched_until_released(rig):
         await clock.advance(30 * MS)
         assert arm.last()[0] == "stop"
     assert "protective stop: operator" in bus.sent(topics.ARM_COMMAND)[-1].reason
+    # A release over the bus does nothing: anyone on the bus could send it.
     bus.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(stamp_ns=clock.now_ns(), source="op",
                                                          engaged=False, reason="cleared"))
     servo(bus, clock, [0.05, 0, 0, 0])
     await clock.advance(1 * MS)
-    assert arm.last()[0] == "move"
+    assert arm.last()[0] == "stop" and actor.remote_releases_ignored == 1
+
+
+async def test_only_the_local_operator_releases_a_protective_stop():
+    bus, clock = FakeBus(), FakeClock(start_ns=10_000 * MS)
+    arm, release = RecordingArm(), asyncio.Event()
+    actor = ArmActor("arm", ActorContext(bus, clock), arm, WatchdogConfig(required_actors=[]),
+                     ControlLimits(max_linear_accel=None, max_angular_accel=None),
+                     release=release)
+    task = asyncio.create_task(actor.run())
+    await clock.advance(0)
+    bus.publish(topics.PROTECTIVE_STOP, m.ProtectiveStop(stamp_ns=clock.now_ns(), reason="x"))
+    await clock.advance(1 * MS)
+    release.set()                        # the operator, on the robot's host
+    await clock.advance(100 * MS)        # taken at the next period at the latest
+    servo(bus, clock, [0.05, 0, 0, 0])
+    await clock.advance(1 * MS)
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)
+    assert arm.last()[0] == "move" and not release.is_set()
+    assert bus.sent(topics.PROTECTIVE_STOP)[-1].engaged is False
 
 
 async def test_force_phase_replaces_the_vertical_component(rig):

@@ -1,3 +1,4 @@
+import msgspec
 import numpy as np
 import pytest
 
@@ -15,7 +16,7 @@ from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.arrays import pack, unpack
 from robotap.bus import FakeBus
 from robotap.clock import FakeClock
-from robotap.motion_plan import TrackerMismatchError
+from robotap.motion_plan import ServoStage, TrackerMismatchError
 
 from .helpers import MS, FakeCamera, FakeGripper, ScriptedTracker, grid, plan, start, stop
 
@@ -240,3 +241,80 @@ async def test_sequencer_fails_the_run_when_the_tracker_goes_silent():
     assert task.done() and actor.failed
     last = bus.sent(topics.STAGE_STATUS)[-1]
     assert last.outcome == "failed" and "tracker silent" in last.reason
+
+
+async def test_tracker_drops_queries_and_frames_that_do_not_fit_its_plan():
+    bus, clock = FakeBus(), FakeClock()
+    actor = TrackerActor("tracker", ActorContext(bus, clock), ScriptedTracker(), plan(),
+                         in_thread=False)
+    task = await start(actor)
+    for stage in (99, 1):  # not in the plan; a gripper stage
+        bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=stage))
+        bus.publish(topics.CAMERA_FRAME, frame(stage, 0))
+        await clock.advance(0)
+    bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0))
+    big = m.CameraFrame.from_image(np.zeros((240, 320, 3), np.uint8), frame_seq=5,
+                                   capture_ns=0, stamp_ns=0)
+    bus.publish(topics.CAMERA_FRAME, big)
+    await clock.advance(0)
+    bus.publish(topics.CAMERA_FRAME, frame(6, 0))
+    await clock.advance(0)
+    await stop(task)
+    assert actor.dropped == {"query": 2, "frame": 1}
+    assert [t.frame_seq for t in bus.sent(topics.TRACKS)] == [6]
+
+
+async def test_sequencer_drops_tracks_that_do_not_fit_its_plan_and_keeps_running():
+    bus, clock = FakeBus(), FakeClock(start_ns=1_000 * MS)
+    actor = SequencerActor("sequencer", ActorContext(bus, clock), plan(), StageMachineParams(),
+                           SequencerConfig(period_s=0.1))
+    task = await start(actor)
+    forged = [m.PointTracks.build(np.zeros((3, 2)), np.ones(3), np.arange(3), stamp_ns=0,
+                                  frame_seq=0, capture_ns=clock.now_ns(), stage=0),   # 3 of 16
+              m.PointTracks.build(grid(), np.ones(16), np.arange(16), stamp_ns=0,
+                                  frame_seq=0, capture_ns=clock.now_ns(), stage=7)]   # no stage 7
+    for msg in forged:
+        bus.publish(topics.TRACKS, msg)
+        await clock.advance(10 * MS)
+    bus.publish(topics.TRACKS, tracks(grid(), t=clock.now_ns()))
+    await clock.advance(10 * MS)
+    assert not task.done() and actor.tracks_dropped == 2 and actor.outcome == "running"
+    await stop(task)
+
+
+def test_the_sensor_is_tared_after_a_grasp_and_its_lift():
+    from robotap.actors.sequencer import tare_stages
+    from robotap.motion_plan import ConstantMotionStage, GripperStage
+
+    p = plan()  # reach, grasp (close)
+    seg = p.stages[0].segment
+    lift = ConstantMotionStage(name="lift", velocity=[0, 0, -0.05, 0], duration_s=1.0)
+    stages = [p.stages[0], p.stages[1], lift, ServoStage(name="place", segment=seg),
+              GripperStage(name="release", action="open", target_width_m=0.08)]
+    assert tare_stages(msgspec.structs.replace(p, stages=stages)) == {3}
+    assert tare_stages(p) == set()  # nothing after the close
+
+
+async def test_ft_actor_tares_when_asked():
+    from robotap.actors.devices import ForceTorqueActor, ForceTorqueActorConfig
+
+    class Sensor:
+        def __init__(self):
+            self.zeros = 0
+
+        async def zero(self):
+            self.zeros += 1
+
+        async def read(self):
+            return np.zeros(6), 0
+
+    bus, clock = FakeBus(), FakeClock()
+    sensor = Sensor()
+    actor = ForceTorqueActor("ft", ActorContext(bus, clock), sensor, ForceTorqueActorConfig())
+    task = await start(actor)
+    await clock.advance(100 * MS)
+    assert sensor.zeros == 1                      # at start
+    bus.publish(topics.FT_TARE, m.TareRequest(stamp_ns=0, stage=3))
+    await clock.advance(100 * MS)
+    await stop(task)
+    assert sensor.zeros == 2 and actor.tares == 1

@@ -1,7 +1,8 @@
 """Reproducibility is a property of the code, tested: the same commit, config and seed give the
 same plan (byte-exact digest) and the same episode (outcome record, final physics state),
-whatever else the machine is doing. Each thing is done twice, the second time with both cores
-kept busy by other processes, on the demo's own path: the classical tracker, the paper's
+whatever else the machine is doing and wherever the episode falls in a batch. Each thing is
+done twice, the second time with both cores kept busy by other processes (and the episode
+alone instead of second of two), on the demo's own path: the classical tracker, the paper's
 selection (motion clustering in JAX), perception latency on. Small images and a short
 clustering schedule keep it to a few minutes."""
 
@@ -75,7 +76,7 @@ def small_task(tmp_path_factory):
         [plan]
         path = "{root}/a.plan"
         [episodes]
-        count = 1
+        count = 2
         first_seed = 1000
         demos = 2
         demos_dir = "{root}/demos"
@@ -89,8 +90,8 @@ def small_task(tmp_path_factory):
     return root, cfg, p.stdout
 
 
-def outcome(runs_dir: Path) -> dict:
-    [path] = list(runs_dir.rglob("outcome.json"))
+def outcome(runs_dir: Path, seed: int) -> dict:
+    [path] = list(runs_dir.rglob(f"episode_{seed:05d}/outcome.json"))
     record = json.loads(path.read_text())
     record.pop("recording")
     return record
@@ -109,15 +110,16 @@ def test_a_plan_built_again_under_load_is_byte_identical(small_task):
     assert plan_digest(root / "b.plan") == first
 
 
-def test_an_episode_run_again_under_load_has_the_same_outcome_record(small_task):
+def test_an_episode_run_again_alone_and_under_load_has_the_same_outcome_record(small_task):
     root, cfg, _ = small_task
-    a = outcome(root / "runs_a")
+    a = outcome(root / "runs_a", 1001)  # the second episode of the first run
     assert a["state_digest"] and a["plan_digest"] == plan_digest(root / "a.plan")
+    assert a["seed"] == 1001 and outcome(root / "runs_a", 1000)["state_digest"] != a["state_digest"]
     with cpu_hog():
-        p = run("robotap.cli.runtime", "--config", str(cfg),
+        p = run("robotap.cli.runtime", "--config", str(cfg), "--set", "episodes.count=1",
+                "--set", "episodes.first_seed=1001",
                 "--set", f'runtime.runs_dir="{root}/runs_b"')
     assert p.returncode == 0, (p.stdout + p.stderr)[-4000:]
-    b = outcome(root / "runs_b")
-    assert b == a
+    assert outcome(root / "runs_b", 1001) == a
     summary = json.loads((root / "runs_b" / "sim_pick_place" / "summary.json").read_text())
     assert summary["perception_latency_s"] == 0.1 and summary["episodes"] == 1

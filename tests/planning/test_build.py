@@ -15,6 +15,7 @@ HZ = 10.0
 
 
 def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | None = None,
+         press_n: float = 1.5,
          seed: int = 0) -> Demo:
     """Gripper open 1.0 / closed 0.5; moves down (camera +z) before a grasp, up after it."""
     rng = np.random.default_rng(seed)
@@ -29,7 +30,7 @@ def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | N
         vel[frame + 3:frame + 13, 2] = -0.1
     wrench = np.zeros((t, 6))
     if press:
-        wrench[press[0]:press[1], 2] = 1.5
+        wrench[press[0]:press[1], 2] = press_n
     meta = make_metadata("synthetic", HZ, np.arange(t) * 100_000_000, np.zeros((t, 7)), vel,
                          opening, opening * 0.085, wrench)
     return Demo(meta, np.zeros((t, 8, 8, 3), np.uint8))
@@ -90,6 +91,17 @@ def test_a_contact_segment_becomes_a_force_stage_with_the_demos_force():
                       lambda tr, vis, s: np.arange(32), "synthetic", segments=segs)
     [force] = [st for st in plan.stages if isinstance(st, ForceStage)]
     assert force.target_force_n == pytest.approx(1.5, abs=0.1) and force.name.startswith("press")
+
+
+@pytest.mark.parametrize("mode,expected", [("paper", 1.5), ("demo_median", 4.0)])
+def test_the_force_target_is_the_papers_unless_the_demos_median_is_asked_for(mode, expected):
+    # Demos that pressed with 4 N: the paper holds 1.5 N whatever the demos did.
+    demos = [demo([(30, "close")], t=150, press=(60, 110), press_n=4.0, seed=i) for i in range(2)]
+    params = PlanningSection(resample_frames=20, min_points=4, max_force=2.0, force_target=mode)
+    plan = build_plan(demos, ["a", "b"], dense(64, 150, 2), FakeTracker(), params,
+                      lambda tr, vis, s: np.arange(32), "synthetic")
+    [force] = [st for st in plan.stages if isinstance(st, ForceStage)]
+    assert force.target_force_n == pytest.approx(expected, abs=0.05)
 
 
 def test_demos_that_disagree_on_their_events_are_named():

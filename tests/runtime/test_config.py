@@ -108,3 +108,32 @@ def test_non_loopback_listen_is_refused_with_the_fix(tmp_path):
     p = write(tmp_path, "a.toml", "[bus]\nlisten = ['tcp/0.0.0.0:7447']\n")
     [line] = problems(p)
     assert "not a loopback address" in line and "allow_remote" in line
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("[control.limits]\nmax_linear_speed = inf\n", "$.control.limits.max_linear_speed: inf is not a finite"),
+    ("[arm.watchdog]\ncommand_timeout_s = nan\n", "$.arm.watchdog.command_timeout_s: nan is not a finite"),
+    ("[control.limits]\nmax_linear_speed = 1000.0\n", "Expected `float` <= 2.0"),
+    ("[arm.watchdog]\ncommand_timeout_s = 3600.0\n", "Expected `float` <= 2.0"),
+])
+def test_infinite_or_absurd_limits_and_timeouts_are_refused(tmp_path, text, expected):
+    [line] = problems(write(tmp_path, "a.toml", text))
+    assert line.startswith(str(tmp_path / "a.toml")) and expected in line, line
+
+
+def test_files_that_are_not_configs_give_one_line_not_a_traceback(tmp_path):
+    binary = tmp_path / "b.toml"
+    binary.write_bytes(b"\xff\xfe[runtime]\n")
+    assert "not UTF-8" in problems(binary)[0]
+    assert "not a regular file" in problems(tmp_path)[0]
+    huge = tmp_path / "h.toml"
+    huge.write_text("# " + "x" * (1 << 20) + "\n")
+    assert "over 1048576 bytes" in problems(huge)[0]
+    inc = write(tmp_path, "i.toml", 'include = ["/dev/zero"]\n')
+    assert "/dev/zero: not a regular file" in problems(inc)[0]
+
+
+def test_set_cannot_replace_a_table_or_smuggle_infinity(tmp_path):
+    p = write(tmp_path, "a.toml", "[runtime]\nduration_s = 3.0\n")
+    assert "is a table" in problems(p, ["runtime=5"])[0]
+    assert "not a finite number" in problems(p, ["control.limits.max_linear_speed=inf"])[0]

@@ -21,6 +21,9 @@ from robotap.sim.demonstrator import rotation_to_quat
 from robotap.sim.physics import Physics, build_world
 from robotap.sim.tasks import Task, make_task
 
+# Where every episode's clock starts (1 s: stamps stay positive and clear of the -1 "none").
+EPISODE_START_NS = 1_000_000_000
+
 
 @dataclass
 class SimWorld:
@@ -37,10 +40,15 @@ class SimWorld:
         return cls(physics, task, SimClock(physics))
 
     def reset(self, seed: int) -> None:
-        """A new episode. Physics time restarts, but the clock keeps counting up (monotonic)."""
-        before = self.clock.now_ns()
+        """A new episode: the task's initial state for `seed`, and the clock at
+        `EPISODE_START_NS`, the same for every episode. An episode must not depend on the
+        ones before it in the process: with a clock that kept counting, every stamp (and
+        every float of seconds made from one) differed with the episode's place in the
+        batch, and seed 1002 of pick_place ended 17.9 mm off alone but ran out of time as the
+        third of five. Actors, bus and drivers are made anew per episode, so no stamp of the
+        last episode is compared with one of this."""
         self.task.reset(self.physics, seed)
-        self.clock.offset_ns = before - self.physics.time_ns
+        self.clock.offset_ns = EPISODE_START_NS - self.physics.time_ns
 
     @property
     def camera(self) -> SimCamera:
