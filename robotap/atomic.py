@@ -4,10 +4,39 @@ under its final name. Write to a temporary file in the same folder, flush it to 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+
+# Temporary files are `.<final name>.tmp-<random><suffix>`: a writer killed mid-write leaves
+# one, never a torn file under the final name; `remove_stale_temporaries` clears them.
+TEMP_MARK = ".tmp-"
+_TEMP = re.compile(r"^\..+\.tmp-[A-Za-z0-9_]{8}")
+
+
+def remove_stale_temporaries(folder: str | os.PathLike[str], older_than_s: float = 600.0
+                             ) -> list[Path]:
+    """Delete the temporary files of killed atomic writes in `folder` (not its subfolders)
+    last modified more than `older_than_s` ago (younger ones may be a live writer's). Returns
+    what it removed; a missing folder is nothing to clean."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    now = time.time()
+    for p in folder.iterdir():
+        if _TEMP.match(p.name) and p.is_file():
+            try:
+                if now - p.stat().st_mtime > older_than_s:
+                    p.unlink()
+                    removed.append(p)
+            except OSError:
+                pass  # gone already, or not ours to remove
+    return removed
 
 
 @contextmanager
@@ -17,7 +46,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = ".tmp") -> Iterator[
     extension (OpenCV's ".mp4")."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TEMP_MARK}", suffix=suffix)
     os.close(fd)
     tmp = Path(name)
     try:

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Annotated
 import msgspec
 import numpy as np
 
-from robotap.atomic import write_atomic
+from robotap.atomic import remove_stale_temporaries, write_atomic
 from robotap.motion_plan import plan_digest
 
 if TYPE_CHECKING:
@@ -120,6 +120,8 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
     from robotap.sim.tasks import make_task
 
     folder = demos_dir(cfg)
+    for stale in remove_stale_temporaries(folder) + remove_stale_temporaries(plan_path(cfg).parent):
+        print(f"removed {stale}: left by a write that was killed", flush=True)
     task = make_task(cfg.sim.task)
     physics = build_world(cfg.sim, task.add_objects)
     signature = generator_signature(physics, task.name)

@@ -237,6 +237,11 @@ def _segment_problems(seg: ServoSegment, where: str, plan: MotionPlan) -> list[s
         )
         return problems
     d, t, n, _ = tracks.shape
+    if not np.isfinite(tracks).all():
+        # A NaN goal is a servo target nobody can reach: the builder never writes one, so a
+        # plan that holds one was made or altered by something else.
+        problems.append(f"{where}.target_tracks: {int((~np.isfinite(tracks)).sum())} values "
+                        "are not finite")
     if d < 1 or t < 1 or n < 1:
         problems.append(f"{where}.target_tracks: empty shape {tracks.shape} (need D, T, N >= 1)")
     if vis.dtype != np.float32 or vis.shape != (d, t, n):

@@ -46,6 +46,7 @@ def sample_message(topic: Topic[Any], n_points: int = 16) -> msgspec.Struct:
         m.GripperCommand: m.GripperCommand(stamp_ns=t, action="close"),
         m.GripperState: m.GripperState(stamp_ns=t, width_m=0.05, opening=0.6),
         m.Wrench: m.Wrench(stamp_ns=t, force=[0.0, 0.0, 1.0], torque=[0.0, 0.0, 0.0]),
+        m.TareRequest: m.TareRequest(stamp_ns=t, stage=2),
         m.Heartbeat: m.Heartbeat(stamp_ns=t, actor="servo", seq=1),
         m.ProtectiveStop: m.ProtectiveStop(stamp_ns=t, reason="fuzz"),
         m.RunEvent: m.RunEvent(stamp_ns=t, kind="restart"),

@@ -1,6 +1,6 @@
 """The fuzz campaign, kept: 10,000 hostile payloads per topic (robotap.bus.payload_fuzz)
 through the real decode path into the actors that consume them (tracker, servo, sequencer,
-force, gripper, arm on an in-memory bus, fake clock). Nothing may raise out of the decoder,
+force, gripper, F/T, arm on an in-memory bus, fake clock). Nothing may raise out of the decoder,
 no actor may crash, and the arm may only ever be given finite commands within its limits."""
 
 import asyncio
@@ -11,7 +11,12 @@ import pytest
 from robotap import topics
 from robotap.actors.arm import ArmActor
 from robotap.actors.base import ActorContext
-from robotap.actors.devices import GripperActor, GripperActorConfig
+from robotap.actors.devices import (
+    ForceTorqueActor,
+    ForceTorqueActorConfig,
+    GripperActor,
+    GripperActorConfig,
+)
 from robotap.actors.force import ForceActor
 from robotap.actors.sequencer import SequencerActor, SequencerConfig
 from robotap.actors.servo import ServoActor
@@ -49,6 +54,14 @@ class CheckingArm:
         pass
 
 
+class ZeroSensor:
+    async def zero(self):
+        pass
+
+    async def read(self):
+        return np.zeros(6), 0
+
+
 async def test_ten_thousand_hostile_payloads_per_topic_crash_nothing_and_move_nothing_unsafely():
     bus, clock = FakeBus(), FakeClock(start_ns=1_000_000_000)
     ctx = ActorContext(bus, clock)
@@ -60,6 +73,7 @@ async def test_ten_thousand_hostile_payloads_per_topic_crash_nothing_and_move_no
         SequencerActor("sequencer", ctx, the_plan, StageMachineParams(), SequencerConfig()),
         ForceActor("force", ctx, ForceParams()),
         GripperActor("gripper", ctx, FakeGripper(), GripperActorConfig()),
+        ForceTorqueActor("ft", ctx, ZeroSensor(), ForceTorqueActorConfig()),
         ArmActor("arm", ctx, arm, WatchdogConfig(required_actors=[]), LIMITS),
     ]
     tasks = {a.name: asyncio.create_task(a.run()) for a in actors}

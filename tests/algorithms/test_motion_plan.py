@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 
 import msgspec
@@ -11,6 +12,7 @@ import pytest
 from robotap.arrays import pack
 from robotap.motion_plan import (
     FORMAT_VERSION,
+    PLAN_MAGIC,
     ConstantMotionStage,
     ForceStage,
     GripperStage,
@@ -202,3 +204,20 @@ def test_tracker_check_refuses_another_fingerprint():
 
 def test_encode_is_deterministic():
     assert encode_plan(_plan()) == encode_plan(_plan())
+
+
+def test_a_plan_with_a_nan_goal_does_not_load_even_with_a_valid_digest(tmp_path):
+    seg = _segment(seed=1)
+    _, tracks, vis = seg.arrays()
+    bad = tracks.copy()
+    bad[0, 2, 3, 0] = np.nan
+    poisoned = msgspec.structs.replace(seg, target_tracks=pack(bad))
+    plan = _plan(stages=[ServoStage(name="reach", segment=poisoned)])
+    with pytest.raises(PlanError, match="target_tracks: 1 values are not finite"):
+        encode_plan(plan)
+    # Written by something that skips validation, with a correct sha256: refused at load.
+    payload = msgspec.msgpack.encode(plan)
+    data = msgspec.msgpack.encode(_PlanEnvelope(PLAN_MAGIC, FORMAT_VERSION,
+                                                hashlib.sha256(payload).hexdigest(), payload))
+    with pytest.raises(PlanFileError, match="not finite"):
+        decode_plan(data, source="poisoned.plan")
