@@ -11,7 +11,6 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-
 # Temporary files are `.<final name>.tmp-<random><suffix>`: a writer killed mid-write leaves
 # one, never a torn file under the final name; `remove_stale_temporaries` clears them.
 TEMP_MARK = ".tmp-"
