@@ -1,8 +1,13 @@
 """The runtime config: one Struct per TOML table, composed from the structs that live next to
-the code they configure. `robotap-runtime --config FILE` decodes a file into `RuntimeConfig`."""
+the code they configure. `robotap-runtime --config FILE` decodes a file into `RuntimeConfig`.
+
+Light by contract: importing this module loads no MuJoCo, JAX, OpenCV, Rerun or zenoh
+(tests/runtime/test_light_config.py), so a robot-side or tracker-only process reads its TOML
+without paying for the others."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Literal
 
 import msgspec
@@ -15,11 +20,10 @@ from robotap.algorithms.arm_watchdog import WatchdogConfig
 from robotap.algorithms.stage_machine import StageMachineParams
 from robotap.bus.config import BusConfig
 from robotap.drivers.hardware_config import HardwareConfig
-from robotap.episodes import EpisodesSection
-from robotap.planning.build import PlanningSection
-from robotap.rerun_view import RerunConfig
-from robotap.sim.config import SimConfig
-from robotap.tracking.factory import TrackerSection
+from robotap.monitor_config import RerunConfig
+from robotap.planning.config import PlanningSection
+from robotap.sim.config import EpisodesSection, SimConfig
+from robotap.tracking.config import TrackerSection
 
 Seconds = Annotated[float, msgspec.Meta(gt=0)]
 
@@ -88,3 +92,9 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     episodes: EpisodesSection = EpisodesSection()
     recorder: RecorderConfig = RecorderConfig()
     planning: PlanningSection = PlanningSection()
+
+
+def plan_path(cfg: RuntimeConfig) -> Path:
+    """The plan a run uses: `plan.path`, or the simulated task's default
+    `plans/sim_<task>_<tracker backend>.plan`."""
+    return Path(cfg.plan.path or f"plans/sim_{cfg.sim.task}_{cfg.tracker.backend}.plan")

@@ -25,37 +25,19 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING
 
 import msgspec
 import numpy as np
 
 from robotap.atomic import remove_stale_temporaries, write_atomic
+from robotap.config import plan_path
 from robotap.motion_plan import plan_digest
+from robotap.sim.config import EpisodesSection  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
 
-_Seconds = Annotated[float, msgspec.Meta(gt=0)]
-
-
-class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The `[episodes]` table (simulation only). count = 0 runs the actors once instead."""
-
-    count: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
-    # Evaluation seeds start here; demo seeds are demo_seed .. demo_seed + demos - 1.
-    first_seed: Annotated[int, msgspec.Meta(ge=0)] = 1000
-    max_seconds: _Seconds = 60.0
-    settle_s: Annotated[float, msgspec.Meta(ge=0)] = 1.0
-    demos: Annotated[int, msgspec.Meta(ge=1, le=100)] = 6
-    demo_seed: Annotated[int, msgspec.Meta(ge=0)] = 0
-    demos_dir: str = ""
-    rebuild_plan: bool = False
-
-    def __post_init__(self) -> None:
-        if self.count and self.demo_seed <= self.first_seed < self.demo_seed + self.demos:
-            raise ValueError(f"first_seed {self.first_seed} is a demo seed "
-                             f"({self.demo_seed}..{self.demo_seed + self.demos - 1})")
 
 
 class EpisodeOutcome(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -100,10 +82,6 @@ def physics_state_digest(physics) -> str:
 
 def demos_dir(cfg: RuntimeConfig) -> Path:
     return Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
-
-
-def plan_path(cfg: RuntimeConfig) -> Path:
-    return Path(cfg.plan.path or f"plans/sim_{cfg.sim.task}_{cfg.tracker.backend}.plan")
 
 
 def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
@@ -247,8 +225,8 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
     ends or `episodes.max_seconds` of simulated time pass, let the scene settle, score it.
     The arm's command latencies are appended to `latencies_ns`. The world is left as the
     episode ended (callers may read more from it)."""
-    from robotap.actors.registry import open_resources
-    from robotap.cli.runtime import run
+    from robotap.actor_registry import open_resources
+    from robotap.runtime import run
 
     ep_cfg = msgspec.structs.replace(
         cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))

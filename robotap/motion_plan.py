@@ -36,7 +36,7 @@ import numpy as np
 
 from robotap.arrays import NDArray, pack, unpack
 from robotap.atomic import write_atomic
-from robotap.tracking.protocol import QueryFeatures
+from robotap.query_features import QueryFeatures
 
 __all__ = [
     "FORMAT_VERSION",

@@ -16,11 +16,7 @@ reverse order) on exit; see configs/franka_robotiq.toml and docs/hardware.md.
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import AsyncIterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import msgspec
 
@@ -28,7 +24,6 @@ from robotap.config_loader import load_config
 from robotap.drivers.basler.config import BaslerCameraConfig
 from robotap.drivers.franka.config import FrankaConfig
 from robotap.drivers.opencv.config import OpenCVCameraConfig
-from robotap.drivers.protocols import Arm, Camera, ForceTorque, Gripper
 from robotap.drivers.robotiq.config import FT300Config, RobotiqGripperConfig
 from robotap.drivers.ur.config import URConfig
 
@@ -62,46 +57,3 @@ def load_hardware_config(path: str | Path, overrides: list[str] = ()) -> Hardwar
     """Decode `path`'s [devices] table; `robotap.config_loader.ConfigError` names the file
     and field of every problem."""
     return load_config(path, HardwareFile, list(overrides)).devices
-
-
-@dataclass
-class HardwareDevices:
-    camera: Camera | None = None
-    arm: Arm | None = None
-    gripper: Gripper | None = None
-    ft: ForceTorque | None = None
-
-
-def make_camera(cfg: CameraConfig) -> Any:
-    if isinstance(cfg, OpenCVCameraConfig):
-        from robotap.drivers.opencv.camera import OpenCVCamera
-        return OpenCVCamera(cfg)
-    from robotap.drivers.basler.camera import BaslerCamera
-    return BaslerCamera(cfg)
-
-
-def make_arm(cfg: ArmConfig) -> Any:
-    if isinstance(cfg, FrankaConfig):
-        from robotap.drivers.franka.arm import FrankaArm
-        return FrankaArm(cfg)
-    from robotap.drivers.ur.arm import URArm
-    return URArm(cfg)
-
-
-@contextlib.asynccontextmanager
-async def open_hardware(cfg: HardwareConfig) -> AsyncIterator[HardwareDevices]:
-    """Connect every configured device (sensors first, the arm last); on exit, or if one
-    fails to connect, close those already open in reverse order."""
-    devices = HardwareDevices()
-    async with contextlib.AsyncExitStack() as stack:
-        if cfg.ft is not None:
-            from robotap.drivers.robotiq.ft300 import RobotiqFT300
-            devices.ft = await stack.enter_async_context(RobotiqFT300(cfg.ft))
-        if cfg.gripper is not None:
-            from robotap.drivers.robotiq.gripper import RobotiqGripper
-            devices.gripper = await stack.enter_async_context(RobotiqGripper(cfg.gripper))
-        if cfg.camera is not None:
-            devices.camera = await stack.enter_async_context(make_camera(cfg.camera))
-        if cfg.arm is not None:
-            devices.arm = await stack.enter_async_context(make_arm(cfg.arm))
-        yield devices

@@ -12,7 +12,7 @@ import numpy as np
 from robotap.algorithms.active_points import ActivePointSelection
 from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
-from robotap.planning.build import PlanningSection, Selector
+from robotap.planning.config import PlanningSection, Selector
 from robotap.planning.dense_tracking import DenseTracks
 
 

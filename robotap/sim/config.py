@@ -60,6 +60,42 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     perception_latency_s: PerceptionLatency = 0.0
 
 
+class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """`[tracker.oracle]`: the simulator's ground truth as a tracker, with tracker-like errors:
+    pixel noise (std), full-confidence outliers and dropouts, seeded."""
+    noise_px: float = msgspec.field(default=0.0)
+    outlier_prob: float = 0.0
+    dropout_prob: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.noise_px < 0:
+            raise ValueError(f"oracle.noise_px must be >= 0, got {self.noise_px}")
+        for name in ("outlier_prob", "dropout_prob"):
+            p = getattr(self, name)
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"oracle.{name} must be in [0, 1], got {p}")
+
+
+class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The `[episodes]` table (simulation only). count = 0 runs the actors once instead."""
+
+    count: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
+    # Evaluation seeds start here; demo seeds are demo_seed .. demo_seed + demos - 1.
+    first_seed: Annotated[int, msgspec.Meta(ge=0)] = 1000
+    max_seconds: Annotated[float, msgspec.Meta(gt=0)] = 60.0
+    settle_s: Annotated[float, msgspec.Meta(ge=0)] = 1.0
+    demos: Annotated[int, msgspec.Meta(ge=1, le=100)] = 6
+    demo_seed: Annotated[int, msgspec.Meta(ge=0)] = 0
+    demos_dir: str = ""
+    rebuild_plan: bool = False
+
+    def __post_init__(self) -> None:
+        if self.count and self.demo_seed <= self.first_seed < self.demo_seed + self.demos:
+            raise ValueError(f"first_seed {self.first_seed} is a demo seed "
+                             f"({self.demo_seed}..{self.demo_seed + self.demos - 1})")
+
+
 class _SimFile(msgspec.Struct, forbid_unknown_fields=False):
     sim: SimConfig = msgspec.field(default_factory=SimConfig)
 

@@ -18,29 +18,14 @@ from __future__ import annotations
 
 import hashlib
 
-import msgspec
 import numpy as np
 
 from robotap.arrays import pack, unpack
 from robotap.demo_format import Demo
 from robotap.sim import ground_truth
+from robotap.sim.config import OracleConfig
 from robotap.sim.physics import Physics
 from robotap.tracking.protocol import QueryFeatures
-
-
-class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    noise_px: float = msgspec.field(default=0.0)
-    outlier_prob: float = 0.0
-    dropout_prob: float = 0.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.noise_px < 0:
-            raise ValueError(f"oracle.noise_px must be >= 0, got {self.noise_px}")
-        for name in ("outlier_prob", "dropout_prob"):
-            p = getattr(self, name)
-            if not 0.0 <= p <= 1.0:
-                raise ValueError(f"oracle.{name} must be in [0, 1], got {p}")
 
 
 def _frame_key(frame: np.ndarray) -> bytes:

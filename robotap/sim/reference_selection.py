@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from robotap.demo_format import Demo
-from robotap.planning.build import PlanningSection, Selector
+from robotap.planning.config import PlanningSection, Selector
 from robotap.planning.dense_tracking import DenseTracks
 from robotap.sim import ground_truth
 

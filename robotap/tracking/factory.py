@@ -3,28 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-import msgspec
-
-from robotap.sim.oracle import OracleConfig
-from robotap.tracking.classical import ClassicalTrackerConfig
+from robotap.tracking.config import TrackerSection
 from robotap.tracking.protocol import Tracker
-
-
-class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """backend: `classical` (no weights; the default), `tapir` (needs `checkpoint`), or
-    `oracle` (simulation only: ground truth through the sim, with optional noise).
-    checkpoint: path to an official TAPIR `.npy` checkpoint (relative: under
-    $ROBOTAP_CHECKPOINT_DIR or ~/.cache/robotap/checkpoints). variant: override the variant
-    inferred from the file name.
-    """
-
-    backend: Literal["classical", "tapir", "oracle"] = "classical"
-    checkpoint: str = ""
-    variant: str = ""
-    classical: ClassicalTrackerConfig = ClassicalTrackerConfig()
-    oracle: OracleConfig = OracleConfig()
 
 
 def checkpoint_path(section: TrackerSection) -> Path:

@@ -10,6 +10,7 @@ import pytest
 from robotap import messages as m
 from robotap import topics
 from robotap.bus import BusConfig, ZenohBus
+from robotap.bus.config import BusAccess, BusTls
 from robotap.bus.zenoh_bus import zenoh_config
 
 
@@ -139,7 +140,11 @@ def test_listen_endpoints_are_loopback_unless_allowed(ep, ok):
     else:
         with pytest.raises(ValueError):
             BusConfig(listen=[ep])
-    BusConfig(listen=["tcp/0.0.0.0:7447"], allow_remote=True)
+    # On the network: only as TLS with mutual authentication and access control.
+    with pytest.raises(ValueError, match="needs \\[bus.tls\\]"):
+        BusConfig(listen=["tcp/0.0.0.0:7447"], allow_remote=True)
+    BusConfig(listen=["tls/0.0.0.0:7447"], allow_remote=True,
+              tls=BusTls("ca.pem", "robot.pem", "robot.key"), access=BusAccess(["robot"]))
 
 
 async def test_local_subscribers_get_the_object_once_and_peers_get_a_copy_once(loopback_endpoint):

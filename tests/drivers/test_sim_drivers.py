@@ -162,12 +162,17 @@ async def test_camera_frame_and_6dof_rejection(world):
         await world.arm.command_velocity(np.array([0, 0, 0, 0.1, 0, 0]))
 
 
-async def test_clock_stays_monotonic_across_resets(world):
-    t0 = world.clock.now_ns()
+async def test_every_episode_starts_at_the_same_clock_time(world):
+    # An episode must not depend on what ran before it in the process: its stamps (and the
+    # floats of seconds made from them) are the same whatever its place in a batch.
+    from robotap.drivers.sim.devices import EPISODE_START_NS
+
     world.reset(1)
     t1 = world.clock.now_ns()
+    await world.clock.run(until_ns=t1 + 2_500_000_000)
+    world.reset(1)
+    assert world.clock.now_ns() == t1 == EPISODE_START_NS
     await world.clock.run(until_ns=t1 + 100_000_000)
-    assert t0 <= t1 < world.clock.now_ns()
     assert world.clock.now_ns() - t1 == 100_000_000
 
 

@@ -14,7 +14,8 @@ import pytest
 from robotap.config_loader import ConfigError
 from robotap.drivers.basler.config import BaslerCameraConfig
 from robotap.drivers.franka.config import FrankaConfig
-from robotap.drivers.hardware_config import HardwareConfig, load_hardware_config, open_hardware
+from robotap.drivers.hardware import open_hardware
+from robotap.drivers.hardware_config import HardwareConfig, load_hardware_config
 from robotap.drivers.opencv.config import OpenCVCameraConfig
 from robotap.drivers.robotiq.config import FT300Config, RobotiqGripperConfig
 from robotap.drivers.ur.config import URConfig

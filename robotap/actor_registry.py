@@ -111,7 +111,7 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
         res.gripper, res.force_torque = world.gripper, world.force_torque
     if names & NEEDS_PLAN:
         if plan is None:
-            from robotap.episodes import plan_path
+            from robotap.config import plan_path
 
             path = cfg.plan.path or (str(plan_path(cfg)) if sim else "")
             if not path:

@@ -1,0 +1,78 @@
+"""The `[planning]` table and the selector type: what shapes a plan, readable without loading
+the plan builder (JAX, the trackers)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from robotap.algorithms.active_points import PlanThresholds
+from robotap.algorithms.clustering.params import ClusterParams
+from robotap.planning.dense_tracking import DenseTrackingParams
+
+# A selector gets the resampled blocks of one servo segment, [D, L, N, 2] and [D, L, N], plus
+# its index, and returns the indices of the active points.
+Selector = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
+
+
+class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The `[planning]` table.
+
+    gripper_open: normalised opening below which the gripper counts as closed (the paper's
+        per-task "Gripper open").
+    resample_frames: length of the fixed block each servo segment is resampled to.
+    selection: how active points are chosen (see the module docstring).
+    max_points: at most this many active points per stage (the paper: 128).
+    min_points: fewer than this after selection is an error naming the stage.
+    lift_s: duration of the constant-motion primitive after a grasp or release (0: none).
+    """
+
+    dense: DenseTrackingParams = DenseTrackingParams()
+    gripper_open: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.75
+    # The paper's "Max force" (f_threshold of the force normalisation), N: a contact phase is
+    # where the smoothed |f_z| exceeds half of max(max_force, its 5 s local maximum).
+    max_force: Annotated[float, msgspec.Meta(gt=0.0)] = 10.0
+    resample_frames: Annotated[int, msgspec.Meta(ge=2, le=500)] = 40
+    selection: Literal["paper", "ground_truth"] = "paper"
+    max_points: Annotated[int, msgspec.Meta(ge=8, le=256)] = 128
+    min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
+    seed: int = 0
+    cache_dir: str = "cache/tracks"
+    # paper selection: the clustering and the thresholds (None: picked automatically from
+    # the distribution of each thresholded quantity; or a preset of the paper's table).
+    max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
+    # Sized for minutes, not hours, on a CPU (docs/planning.md has the measurements): every
+    # 4th frame of ~1300, the network fitted to 768 points (the rest assigned to its
+    # motions), 100 steps a phase, a 300-step refit, the better of 2 restarts.
+    cluster: ClusterParams = ClusterParams(
+        steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
+        restarts=2, frame_stride=4, max_points=768)
+    thresholds: PlanThresholds | None = None
+    # An extension (`select_active_points(consistent_bank=...)`): drop the voted clusters'
+    # points that the first pass saw contradict the stage (still while visible, or ending
+    # at scattered places across demos).
+    consistent_bank: bool = False
+    # Extra queries inside the active object's region where its points are scarce
+    # (`densify_queries`); 0 disables.
+    densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384
+    densify_below: Annotated[int, msgspec.Meta(ge=1)] = 24
+    # ground_truth selection: keep body points visible in at least this fraction of frames.
+    gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
+    # Mark as not visible the demo-frame positions of active points that disagree with the
+    # stage's other points (`algorithms.track_cleaning`): tracker errors, not motion.
+    clean_tracks: bool = True
+    # The force a force stage holds: the paper's constant (`force_target_n`, 1.5 N), or the
+    # demos' median contact force in the segment ("demo_median", an extension for tasks
+    # taught with another force; the demo signal includes a held tool's weight).
+    force_target: Literal["paper", "demo_median"] = "paper"
+    force_target_n: Annotated[float, msgspec.Meta(gt=0.0, le=100.0)] = 1.5
+    # Where a stage's live query features come from: each point's own dense query ("dense"),
+    # or the demo frame nearest the segment's start where the point is tracked ("segment_start":
+    # the view the live tracker must find it in when the stage begins; a point queried on a
+    # close-up is hard to find from afar, most of all for the classical tracker).
+    stage_queries: Literal["dense", "segment_start"] = "segment_start"
+    # segment_start: look for that frame in the first this fraction of the segment.
+    stage_query_window: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.25

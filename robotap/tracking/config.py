@@ -1,0 +1,25 @@
+"""The `[tracker]` table: which backend and its settings. Light: no tracker code loads."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import msgspec
+
+from robotap.sim.config import OracleConfig
+from robotap.tracking.config_classical import ClassicalTrackerConfig
+
+
+class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """backend: `classical` (no weights; the default), `tapir` (needs `checkpoint`), or
+    `oracle` (simulation only: ground truth through the sim, with optional noise).
+    checkpoint: path to an official TAPIR `.npy` checkpoint (relative: under
+    $ROBOTAP_CHECKPOINT_DIR or ~/.cache/robotap/checkpoints). variant: override the variant
+    inferred from the file name.
+    """
+
+    backend: Literal["classical", "tapir", "oracle"] = "classical"
+    checkpoint: str = ""
+    variant: str = ""
+    classical: ClassicalTrackerConfig = ClassicalTrackerConfig()
+    oracle: OracleConfig = OracleConfig()
