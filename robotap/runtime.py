@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from robotap import topics
-from robotap.actors.base import Actor, ActorContext, Select
 from robotap.actor_registry import HARDWARE, Resources, build_actor, open_resources
+from robotap.actors.base import Actor, ActorContext, Select
 from robotap.actors.supervisor import Supervisor
 from robotap.bus import FakeBus
 from robotap.bus.base import Bus

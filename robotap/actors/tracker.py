@@ -104,13 +104,16 @@ class TrackerActor(Actor):
                 points, vis = self.tracker.step(image)
             compute = time.monotonic_ns() - t0
             delay_ns = compute if self.latency_s == "measured" else round(self.latency_s * 1e9)
-            held_wall_ns = 0
+            wall_origin = frame.wall_ns
             if delay_ns > 0:
                 t_hold = time.monotonic_ns()
                 await self.clock.sleep_until(frame.capture_ns + delay_ns)
-                # The wall time the simulator spent stepping through the hold is the simulated
-                # tracker's, not the runtime's: keep it out of the measured latency.
-                held_wall_ns = time.monotonic_ns() - t_hold
+                # Simulated latency: the simulator runs the pipeline one stage at a time, so
+                # the wall time between this frame's read and the step's start (the previous
+                # tracks' chain ran meanwhile) and the hold itself are artefacts, not the
+                # runtime's latency. The latency figure then counts from the step's start,
+                # hold excluded: what follows the tracker.
+                wall_origin = t0 + (time.monotonic_ns() - t_hold)
             self.frames_tracked += 1
             self.compute_ns_total += compute
             msg = m.PointTracks.build(
@@ -118,4 +121,4 @@ class TrackerActor(Actor):
                 capture_ns=frame.capture_ns, stage=self.active_stage, source=self.name,
                 compute_ns=compute)
             self.publish(topics.TRACKS, msgspec.structs.replace(
-                msg, wall_ns=frame.wall_ns + held_wall_ns))
+                msg, wall_ns=wall_origin))
