@@ -9,7 +9,8 @@
 4. prints one line per episode, the success rate, the median placement error, latency and
    where the Rerun recordings are; the last line is one JSON object.
 
-Each episode also writes its outcome record (`EpisodeOutcome`: seed, success, plan outcome and
+The effective config goes to `<runs_dir>/sim_<task>/config.json`. Each episode also writes
+its outcome record (`EpisodeOutcome`: seed, success, plan outcome and
 reason, sim seconds, scores, the plan's digest, a digest of the final physics state) to
 `<runs_dir>/sim_<task>/episode_<seed>/outcome.json`, and the run writes them all with the
 summary to `<runs_dir>/sim_<task>/summary.json`. Nothing in a record depends on the wall
@@ -201,6 +202,9 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
     digest = plan_digest(plan)
     print(f"plan digest sha256:{digest}", flush=True)
     run_root = Path(cfg.runtime.runs_dir) / f"sim_{cfg.sim.task}"
+    from robotap.runtime import effective_config_json
+
+    write_atomic(run_root / "config.json", effective_config_json(cfg))
     outcomes: list[EpisodeOutcome] = []
     latencies: list[int] = []
     for k in range(cfg.episodes.count):

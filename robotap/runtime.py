@@ -9,7 +9,10 @@ import asyncio
 import contextlib
 import time
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
+
+import msgspec
 
 from robotap import topics
 from robotap.actor_registry import HARDWARE, Resources, build_actor, open_resources
@@ -85,16 +88,39 @@ async def status_printer(bus: Bus, sup: Supervisor, period_s: float, t0: float) 
         print(status_line(bus, sup, t0), flush=True)
 
 
+def new_run_dir(cfg: RuntimeConfig, config_path: str | Path, now: datetime | None = None
+                ) -> Path:
+    """`<runs_dir>/<config file stem>/<UTC timestamp>/`, created: one folder per run, never
+    overwritten (a second run in the same second gets a `-2` suffix)."""
+    stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
+    base = Path(cfg.runtime.runs_dir) / Path(config_path).stem
+    for k in range(1, 1000):
+        folder = base / (stamp if k == 1 else f"{stamp}-{k}")
+        try:
+            folder.mkdir(parents=True, exist_ok=False)
+            return folder
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"cannot make a run folder under {base}")
+
+
+def effective_config_json(cfg: RuntimeConfig) -> bytes:
+    """The config as the run uses it (files, includes and --set merged, defaults filled)."""
+    return msgspec.json.format(msgspec.json.encode(cfg), indent=2) + b"\n"
+
+
 class StartupError(RuntimeError):
     """The run could not start: a bus, driver or model failed to open."""
 
 
 async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources | None = None,
-              clock: Clock | None = None, stop_on_protective_stop: bool = False) -> RunReport:
+              clock: Clock | None = None, stop_on_protective_stop: bool = False,
+              run_dir: Path | None = None) -> RunReport:
+    """run_dir: where this run's files go (`new_run_dir`); default `<runs_dir>/latest`."""
     async with contextlib.AsyncExitStack() as stack:
         try:
-            devices = resources or open_resources(cfg, actor_names,
-                                                  Path(cfg.runtime.runs_dir) / "latest")
+            devices = resources or open_resources(
+                cfg, actor_names, run_dir or Path(cfg.runtime.runs_dir) / "latest")
             if (isinstance(cfg.devices, HardwareConfig) and resources is None
                     and set(actor_names) & HARDWARE):
                 hw = await stack.enter_async_context(open_hardware(cfg.devices))

@@ -20,14 +20,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import os
 import sys
 
 from robotap.actor_registry import ACTORS, HARDWARE
+from robotap.atomic import write_atomic
 from robotap.config import RuntimeConfig
 from robotap.config_loader import ConfigError, load_config
-from robotap.runtime import RunReport, StartupError, run
+from robotap.runtime import RunReport, StartupError, effective_config_json, new_run_dir, run
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
 
@@ -46,6 +48,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="override one config value, e.g. --set servo.gain=0.5 (repeatable)")
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     ap.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING or ERROR")
+    ap.add_argument("--print-config", action="store_true",
+                    help="print the effective config (files, includes, --set merged) as JSON "
+                         "and exit")
     return ap.parse_args(argv)
 
 
@@ -98,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         for line in exc.problems:
             print(line, file=sys.stderr)
         return EXIT_CONFIG
+    if args.print_config:
+        sys.stdout.write(effective_config_json(cfg).decode())
+        return EXIT_OK
     sys.setswitchinterval(cfg.runtime.gil_switch_interval_s)
     logging.basicConfig(level=cfg.runtime.log_level.upper(),
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
@@ -126,12 +134,29 @@ def main(argv: list[str] | None = None) -> int:
             # The demos cannot make a plan: say which stage and why, not a traceback.
             print(f"robotap-runtime: could not build the plan: {exc}", file=sys.stderr)
             return EXIT_START
+    run_dir = new_run_dir(cfg, args.config)
+    write_atomic(run_dir / "config.json", effective_config_json(cfg))
+    log_file = logging.FileHandler(run_dir / "run.log")
+    log_file.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(log_file)
+    print(f"robotap-runtime: this run's files: {run_dir}/ (config.json, run.log, summary.json, "
+          "the recording)", flush=True)
     try:
-        report = asyncio.run(run(cfg, actors))
+        report = asyncio.run(run(cfg, actors, run_dir=run_dir))
     except StartupError as exc:
         print(f"robotap-runtime: could not start: {exc}", file=sys.stderr)
+        write_atomic(run_dir / "summary.json", json.dumps(
+            {"started": False, "error": str(exc)}).encode() + b"\n")
         return EXIT_START
+    finally:
+        logging.getLogger().removeHandler(log_file)
+        log_file.close()
     print_summary(report)
+    write_atomic(run_dir / "summary.json", json.dumps({
+        "started": True, "stop_reason": report.stop_reason, "seconds": round(report.seconds, 3),
+        "failed": report.failed, "plan_outcome": report.plan_outcome,
+        "plan_reason": report.plan_reason, "protective_stops": report.protective_stops,
+        "restarts": report.restarts, "topics": report.topics}, indent=2).encode() + b"\n")
     return EXIT_FAILED if report.failed else EXIT_OK
 
 

@@ -73,3 +73,25 @@ demos_dir = "{tmp_path}/demos"
     assert "could not build the plan: servo stage 0" in p.stderr
     assert "need 100000" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "p.plan").exists()  # nothing half-written
+
+
+def test_each_run_gets_its_own_folder_with_config_log_and_summary(tmp_path):
+    import json
+
+    args = ("--config", "configs/demo.toml", "--duration", "0.5", "--set",
+            "sim.camera_width=160", "--set", "sim.camera_height=120", "--set",
+            f'runtime.runs_dir="{tmp_path}"')
+    first, second = runtime(*args), runtime(*args)
+    assert first.returncode == 0 and second.returncode == 0, first.stderr + second.stderr
+    runs = sorted((tmp_path / "demo").iterdir())
+    assert len(runs) == 2  # never overwritten, even within one second
+    for run in runs:
+        assert {"config.json", "run.log", "summary.json"} <= {p.name for p in run.iterdir()}
+        cfg = json.loads((run / "config.json").read_text())
+        assert cfg["sim"]["camera_width"] == 160 and cfg["runtime"]["actors"][0] == "camera"
+        summary = json.loads((run / "summary.json").read_text())
+        assert summary["stop_reason"] == "duration 0.5 s reached"
+        assert summary["topics"]["camera/frame"]["published"] >= 4
+    p = runtime("--config", "configs/demo.toml", "--print-config", "--set",
+                'sim.perception_latency_s="measured"')
+    assert p.returncode == 0 and json.loads(p.stdout)["sim"]["perception_latency_s"] == "measured"
