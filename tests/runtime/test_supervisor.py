@@ -153,3 +153,19 @@ async def test_actor_may_only_publish_declared_outputs():
         assert "arm/command" in str(exc)
     else:
         raise AssertionError("undeclared output was accepted")
+
+
+async def test_sigusr1_to_the_process_is_the_local_protective_stop_release():
+    import os
+    import signal
+
+    bus, clock = FakeBus(), FakeClock()
+    release = asyncio.Event()
+    sup = Supervisor(bus, clock, [], RestartPolicy())
+    sup.install_signal_handlers(release_stop=release)
+    try:
+        os.kill(os.getpid(), signal.SIGUSR1)
+        await asyncio.wait_for(release.wait(), 2.0)
+    finally:
+        sup.remove_signal_handlers()
+    assert release.is_set()
