@@ -41,6 +41,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
     ap.add_argument("--runs-dir", default="runs/results")
     ap.add_argument("--out", default="", help="also write the Markdown table to this file")
+    ap.add_argument("--render", nargs="+", default=None, metavar="SUMMARY_JSON",
+                    help="only print the table of finished runs' summary.json files")
     args = ap.parse_args(argv)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     bad = [t for t in tasks if t not in TASKS]
@@ -90,6 +92,18 @@ def _fmt_scores(medians: dict) -> str:
     return ", ".join(f"{k} {v:g}" for k, v in sorted(medians.items())) or "-"
 
 
+def _failure(o: dict) -> str:
+    """Why an episode failed, in a table cell: the plan's reason, or (the plan ran to its end
+    but the task was not done) the scores."""
+    if o["plan_outcome"] == "succeeded":
+        scores = ", ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}"  # JSON null: inf
+                           for k, v in sorted(o["score"].items()))
+        return f"{o['seed']}: plan ran to its end, task not done ({scores})"
+    if o["plan_outcome"] == "running":
+        return f"{o['seed']}: plan still running at the time limit"
+    return f"{o['seed']}: {o['reason']}"[:170]
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| task | tracker | latency (s) | seeds | success | score medians | plan digest "
              "| failures (seed: reason) |",
@@ -101,8 +115,7 @@ def table(rows: list[dict]) -> str:
             continue
         outcomes = r["outcomes"]
         seeds = f"{outcomes[0]['seed']}-{outcomes[-1]['seed']}" if outcomes else "-"
-        fails = "; ".join(f"{o['seed']}: {o['reason'] or o['plan_outcome']}"[:160]
-                          for o in outcomes if not o["success"]) or "-"
+        fails = "; ".join(_failure(o) for o in outcomes if not o["success"]) or "-"
         lines.append(
             f"| {r['task']} | {r['tracker']} | {r['perception_latency_s']} | {seeds} | "
             f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) | "
@@ -112,6 +125,10 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.render:
+        rows = [json.loads(Path(f).read_text()) for f in args.render]
+        print(table(rows))
+        return 0
     load_before = os.getloadavg()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO,
                             capture_output=True, text=True).stdout.strip() or "unknown"
