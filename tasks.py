@@ -3,6 +3,7 @@
 
     python3 tasks.py demo   # create .venv if missing, install, run the simulated demo
     python3 tasks.py test   # create .venv if missing, install, run the test suite
+    python3 tasks.py setup [--extras cuda,franka,ur,robotiq,basler]   # install only
 
 Re-running does not reinstall: the install is skipped while pyproject.toml and
 requirements.lock are unchanged (their hash is kept in .venv/.setup-stamp). The install is
@@ -31,24 +32,29 @@ def _run(cmd: list[str], **kw) -> None:
     subprocess.run(cmd, check=True, cwd=ROOT, **kw)
 
 
-def _wanted_stamp() -> str:
+def _wanted_stamp(extras: list[str]) -> str:
     h = hashlib.sha256((ROOT / "pyproject.toml").read_bytes())
+    h.update(",".join(extras).encode())
     if LOCK.exists():
         h.update(LOCK.read_bytes())
     h.update(sys.version.encode())
     return h.hexdigest()
 
 
-def setup() -> None:
+def setup(extras: list[str] = ()) -> None:
+    """Install robotap with its dev extra and `extras` (pyproject's optional dependencies:
+    cuda, franka, ur, robotiq, basler) into .venv."""
+    extras = sorted(set(extras))
     if not PY.exists():
         print(f"creating virtual environment in {VENV}", flush=True)
         venv.EnvBuilder(with_pip=True).create(VENV)
-    stamp = _wanted_stamp()
+    stamp = _wanted_stamp(extras)
     if STAMP.exists() and STAMP.read_text().strip() == stamp:
         return
     _run([str(PY), "-m", "pip", "install", "--quiet", "--upgrade", "pip"])
     constraints = ["-c", str(LOCK)] if LOCK.exists() else []
-    _run([str(PY), "-m", "pip", "install", "--quiet", *constraints, "-e", ".[dev]"])
+    _run([str(PY), "-m", "pip", "install", "--quiet", *constraints,
+          "-e", f".[{','.join(['dev', *extras])}]"])
     # Rerun's CLI sends usage analytics unless told not to.
     subprocess.run([str(VENV / "bin" / "rerun"), "analytics", "disable"], cwd=ROOT,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
@@ -66,8 +72,16 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("demo", "test", "setup"):
         print(__doc__)
         return 2
-    setup()
     what, rest = argv[0], argv[1:]
+    extras: list[str] = []
+    if what == "setup" and rest[:1] == ["--extras"] and len(rest) >= 2:
+        extras = [e.strip() for e in rest[1].split(",") if e.strip()]
+        known = {"cuda", "franka", "ur", "robotiq", "basler", "opencv"}
+        unknown = [e for e in extras if e not in known]
+        if unknown:
+            print(f"tasks.py setup: unknown extra(s) {unknown}; known: {sorted(known)}")
+            return 2
+    setup(extras)
     if what == "setup":
         return 0
     if what == "test":

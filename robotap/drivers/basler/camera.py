@@ -41,7 +41,7 @@ def _pylon() -> Any:
     try:
         from pypylon import pylon
     except ImportError as e:
-        raise ImportError("the Basler driver needs pypylon: pip install 'robotap[basler]'") from e
+        raise ImportError("the Basler driver needs pypylon: python3 tasks.py setup --extras basler (from the robotap checkout)") from e
     return pylon
 
 

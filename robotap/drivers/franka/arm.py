@@ -80,7 +80,7 @@ class FrankyBackend:
         try:
             import franky
         except ImportError as e:
-            raise ImportError("the Franka driver needs franky: pip install 'robotap[franka]'"
+            raise ImportError("the Franka driver needs franky: python3 tasks.py setup --extras franka (from the robotap checkout)"
                               ) from e
         self.franky = franky
         self.host = config.host

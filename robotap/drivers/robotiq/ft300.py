@@ -215,7 +215,7 @@ class RobotiqFT300:
         try:
             import serial
         except ImportError as e:
-            raise ImportError("the FT 300 driver needs pyserial: pip install 'robotap[robotiq]'"
+            raise ImportError("the FT 300 driver needs pyserial: python3 tasks.py setup --extras robotiq (from the robotap checkout)"
                               ) from e
         try:
             return serial.Serial(self.config.port, self.config.baudrate, bytesize=8, parity="N",

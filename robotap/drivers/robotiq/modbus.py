@@ -72,7 +72,7 @@ class ModbusRtuLink:
             from pymodbus.framer import FramerType
         except ImportError as e:  # the `robotiq` extra
             raise ImportError("the Robotiq drivers need pymodbus and pyserial: "
-                              "pip install 'robotap[robotiq]'") from e
+                              "python3 tasks.py setup --extras robotiq (from the robotap checkout)") from e
         self._executor = concurrent.futures.ThreadPoolExecutor(
             max_workers=1, thread_name_prefix=f"modbus-{self.port}")
         self._client = ModbusSerialClient(

@@ -84,7 +84,7 @@ class RtdeBackend:
             import rtde_control
             import rtde_receive
         except ImportError as e:
-            raise ImportError("the UR driver needs ur-rtde: pip install 'robotap[ur]'") from e
+            raise ImportError("the UR driver needs ur-rtde: python3 tasks.py setup --extras ur (from the robotap checkout)") from e
         self.config = config
         self.watch = FrozenStateWatch(config.state_timeout_s)
         self.receive = rtde_receive.RTDEReceiveInterface(config.host, config.frequency)
