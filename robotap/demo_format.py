@@ -14,7 +14,6 @@ is truncated or corrupt raises `DemoFormatError` naming the file.
 from __future__ import annotations
 
 import io
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,8 +162,9 @@ def read_demo(path: str | Path) -> Demo:
             meta_bytes = z["metadata"].tobytes()
     except DemoFormatError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as e:
-        raise DemoFormatError(f"demo file {path}: truncated or not a robotap demo ({e})") from None
+    except Exception as e:  # noqa: BLE001 - zlib.error, NotImplementedError, ...: all corruption
+        raise DemoFormatError(f"demo file {path}: truncated or not a robotap demo "
+                              f"({type(e).__name__}: {e})") from None
     try:
         meta = msgspec.msgpack.decode(meta_bytes, type=DemoMetadata)
     except msgspec.DecodeError as e:
@@ -174,7 +174,14 @@ def read_demo(path: str | Path) -> Demo:
             f"demo file {path}: format_version {meta.format_version}, this reader knows "
             f"{FORMAT_VERSION}")
     demo = Demo(meta, frames)
-    validate(demo, f"demo file {path}")
+    try:
+        validate(demo, f"demo file {path}")
+    except DemoFormatError:
+        raise
+    except (ValueError, IndexError, TypeError, KeyError) as e:
+        # Metadata that decodes but whose arrays do not fit together.
+        raise DemoFormatError(f"demo file {path}: inconsistent metadata "
+                              f"({type(e).__name__}: {e})") from None
     return demo
 
 
@@ -187,8 +194,9 @@ def read_demo_metadata(path: str | Path) -> DemoMetadata:
         return msgspec.msgpack.decode(meta_bytes, type=DemoMetadata)
     except FileNotFoundError:
         raise DemoFormatError(f"demo file {path}: no such file") from None
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, msgspec.DecodeError) as e:
-        raise DemoFormatError(f"demo file {path}: truncated or not a robotap demo ({e})") from None
+    except Exception as e:  # noqa: BLE001 - any corruption is the file's fault, named
+        raise DemoFormatError(f"demo file {path}: truncated or not a robotap demo "
+                              f"({type(e).__name__}: {e})") from None
 
 
 def list_demos(folder: str | Path) -> list[Path]:
