@@ -39,8 +39,8 @@ class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     tracks_timeout_s: during a servo or force stage, no tracks for this long ends the run as
         failed ("tracker silent"); the arm has long been stopped by its watchdog by then."""
 
-    period_s: Annotated[float, msgspec.Meta(gt=0)] = 0.1
-    tracks_timeout_s: Annotated[float, msgspec.Meta(gt=0)] = 3.0
+    period_s: Annotated[float, msgspec.Meta(gt=0, le=1.0)] = 0.1
+    tracks_timeout_s: Annotated[float, msgspec.Meta(gt=0, le=600.0)] = 3.0
 
 
 def tare_stages(plan: MotionPlan) -> set[int]:

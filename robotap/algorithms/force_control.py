@@ -36,10 +36,10 @@ class ForceParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     press_direction: the sign of z that presses into the scene.
     """
 
-    target_force_n: Annotated[float, msgspec.Meta(ge=0.0)] = 1.5
-    tolerance_n: Annotated[float, msgspec.Meta(gt=0.0)] = 0.3
-    gain: Annotated[float, msgspec.Meta(ge=0.0)] = 0.005
-    max_speed: Annotated[float, msgspec.Meta(gt=0.0)] = 0.02
+    target_force_n: Annotated[float, msgspec.Meta(ge=0.0, le=100.0)] = 1.5
+    tolerance_n: Annotated[float, msgspec.Meta(gt=0.0, le=50.0)] = 0.3
+    gain: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.005
+    max_speed: Annotated[float, msgspec.Meta(gt=0.0, le=0.5)] = 0.02
     press_direction: Literal[-1, 1] = -1
 
 

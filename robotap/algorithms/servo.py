@@ -81,10 +81,10 @@ class ServoGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     tilt: rx and ry (6-DoF only); None means `rotation`.
     """
 
-    translation: Annotated[float, msgspec.Meta(ge=0.0)] = 0.5
-    z: Annotated[float, msgspec.Meta(ge=0.0)] | None = None
-    rotation: Annotated[float, msgspec.Meta(ge=0.0)] = 0.5
-    tilt: Annotated[float, msgspec.Meta(ge=0.0)] | None = None
+    translation: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5
+    z: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
+    rotation: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.5
+    tilt: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] | None = None
 
 
 class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

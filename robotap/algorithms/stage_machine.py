@@ -78,8 +78,8 @@ __all__ = [
     "camera_twist_from_action",
 ]
 
-_Seconds = Annotated[float, msgspec.Meta(gt=0.0)]
-_NonNegSeconds = Annotated[float, msgspec.Meta(ge=0.0)]
+_Seconds = Annotated[float, msgspec.Meta(gt=0.0, le=86400.0)]
+_NonNegSeconds = Annotated[float, msgspec.Meta(ge=0.0, le=86400.0)]
 
 Outcome = Literal["running", "succeeded", "failed"]
 VelocityFrame = Literal["camera", "base"]
@@ -125,7 +125,7 @@ class SearchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     brought into view by turning about the centre, but is by a wider view.
     """
 
-    yaw_rate: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    yaw_rate: Annotated[float, msgspec.Meta(ge=0.0, le=6.3)] = 0.0
     after_s: _NonNegSeconds = 1.0
     sweep_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi)] = math.pi / 2
     rise_speed: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
