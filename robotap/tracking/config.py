@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -20,6 +20,8 @@ class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     backend: Literal["classical", "tapir", "oracle"] = "classical"
     checkpoint: str = ""
+    # The checkpoint file's sha256 (hex): a file with other bytes is refused ("" = any).
+    checkpoint_sha256: Annotated[str, msgspec.Meta(pattern=r"^([0-9a-fA-F]{64})?$")] = ""
     variant: str = ""
     classical: ClassicalTrackerConfig = ClassicalTrackerConfig()
     oracle: OracleConfig = OracleConfig()

@@ -36,4 +36,5 @@ def make_tracker(section: TrackerSection, world: Any = None) -> Tracker:
         raise ValueError(f"tracker.checkpoint {path} does not exist (see docs/checkpoints.md)")
     from robotap.tracking import tapir_backend
 
-    return tapir_backend.TapirTracker.from_checkpoint(path, variant=section.variant or None)
+    return tapir_backend.TapirTracker.from_checkpoint(
+        path, variant=section.variant or None, pinned_sha256=section.checkpoint_sha256)

@@ -32,6 +32,7 @@ from robotap.algorithms.tapir.refinement import CausalState, QueryFeatureLevel, 
 from robotap.algorithms.tapir.sampling import sample_query_features
 from robotap.algorithms.tapir.visibility import visibility_score
 from robotap.arrays import pack, unpack
+from robotap.tracking.checkpoint_isolation import check_pinned_sha256, read_tree_isolated
 from robotap.tracking.protocol import QueryFeatures
 
 BACKEND_NAME = "tapir"
@@ -108,10 +109,15 @@ class TapirTracker:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path, variant: str | None = None, config: TapirTrackerConfig = DEFAULT_CONFIG
+        cls, path: str | Path, variant: str | None = None, config: TapirTrackerConfig = DEFAULT_CONFIG,
+        pinned_sha256: str = "", isolate: bool = True,
     ) -> TapirTracker:
-        """Load an official checkpoint (`causal_*` files are causal unless `variant` says otherwise)."""
-        return cls(load_checkpoint(path, variant=variant), config)
+        """Load an official checkpoint (`causal_*` files are causal unless `variant` says
+        otherwise). pinned_sha256: refuse a file with other bytes; isolate: read its pickle in
+        a child process, so a corrupt file cannot crash this one."""
+        check_pinned_sha256(path, pinned_sha256)
+        reader = read_tree_isolated if isolate else None
+        return cls(load_checkpoint(path, variant=variant, read_tree=reader), config)
 
     @property
     def max_queries(self) -> int:

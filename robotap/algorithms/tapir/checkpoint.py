@@ -13,7 +13,7 @@ import hashlib
 import io
 import os
 import pickle
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -210,12 +210,15 @@ class Checkpoint(msgspec.Struct, frozen=True, dict=True):
         return prepare_params(self.params, self.config, jnp.float32 if dtype is None else dtype)
 
 
-def load_checkpoint(path: str | os.PathLike, variant: str | None = None, causal: bool | None = None) -> Checkpoint:
+def load_checkpoint(path: str | os.PathLike, variant: str | None = None, causal: bool | None = None,
+                    read_tree: Callable[[Path], dict] | None = None) -> Checkpoint:
     """Load and validate an official TAPIR/BootsTAPIR checkpoint.
 
     variant: one of `causal_tapir`, `causal_bootstapir`, `tapir`, `bootstapir`; it must agree with
     the weights (extra convs present or not) and sets causal mode. Without it, `causal` decides,
     and without that the file name does: `causal_*` files load as causal models.
+    read_tree: how the file's dict is read (default `read_checkpoint_tree`, in this process;
+    `robotap.tracking.checkpoint_isolation.read_tree_isolated` reads it in a child process).
     """
     p = Path(path).expanduser()
     if not p.is_file():
@@ -225,7 +228,7 @@ def load_checkpoint(path: str | os.PathLike, variant: str | None = None, causal:
         )
     if variant is not None and variant not in VARIANTS:
         raise CheckpointError(f"{p}: unknown variant {variant!r}; expected one of {VARIANTS}")
-    tree = read_checkpoint_tree(p)
+    tree = (read_tree or read_checkpoint_tree)(p)
     params = tree.get("params")
     if not isinstance(params, Mapping):
         raise CheckpointError(f"{p}: no 'params' dict in the checkpoint (top-level keys {sorted(tree)})")
