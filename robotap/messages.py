@@ -47,6 +47,16 @@ def _vector(value: NDArray, what: str, dtype: str, n: int | None, width: int | N
     return a
 
 
+def _check_point_set(points: NDArray, weights: NDArray, ids: NDArray,
+                     names: tuple[str, str, str]) -> None:
+    """points [N, 2] float32 finite, weights [N] float32 in [0, 1], ids [N] int32."""
+    pts = _vector(points, names[0], "float32", None, 2)
+    w = _vector(weights, names[1], "float32", len(pts))
+    _vector(ids, names[2], "int32", len(pts))
+    if ((w < 0) | (w > 1)).any():
+        raise ValueError(f"{names[1]} must be in [0, 1]")
+
+
 def _finite(values, what: str) -> None:
     for x in values:
         if not math.isfinite(x):
@@ -121,11 +131,8 @@ class PointTracks(Message, frozen=True, kw_only=True):
     point_ids: NDArray
 
     def __post_init__(self) -> None:
-        pts = _vector(self.points, "PointTracks.points", "float32", None, 2)
-        vis = _vector(self.visibility, "PointTracks.visibility", "float32", len(pts))
-        _vector(self.point_ids, "PointTracks.point_ids", "int32", len(pts))
-        if ((vis < 0) | (vis > 1)).any():
-            raise ValueError("PointTracks.visibility must be in [0, 1]")
+        _check_point_set(self.points, self.visibility, self.point_ids,
+                         ("PointTracks.points", "PointTracks.visibility", "PointTracks.point_ids"))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pts = unpack(self.points, what="PointTracks.points")
@@ -178,11 +185,8 @@ class ServoTarget(Message, frozen=True, kw_only=True):
     point_ids: NDArray
 
     def __post_init__(self) -> None:
-        goal = _vector(self.goal, "ServoTarget.goal", "float32", None, 2)
-        weight = _vector(self.weight, "ServoTarget.weight", "float32", len(goal))
-        _vector(self.point_ids, "ServoTarget.point_ids", "int32", len(goal))
-        if ((weight < 0) | (weight > 1)).any():
-            raise ValueError("ServoTarget.weight must be in [0, 1]")
+        _check_point_set(self.goal, self.weight, self.point_ids,
+                         ("ServoTarget.goal", "ServoTarget.weight", "ServoTarget.point_ids"))
 
 
 Frame = Literal["camera", "ee", "base"]
