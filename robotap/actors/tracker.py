@@ -68,9 +68,8 @@ class TrackerActor(Actor):
         self._warn.warn(kind, msg, *args)
 
     def _activate(self, stage_index: int) -> None:
+        """Run stage `stage_index`'s query set (callers check `_query_problem` first)."""
         stage = self.plan.stages[stage_index]
-        if not isinstance(stage, ServoStage | ForceStage):
-            raise ValueError(f"stage {stage_index} ({stage.name}) has no query set to track")
         self.tracker.set_queries(stage.segment.features)
         self._ids = stage.segment.arrays().point_ids
         self.active_stage = stage_index
