@@ -8,12 +8,14 @@ One demo = one `.npz` file (NumPy zip, DEFLATE-compressed) holding two members:
   `NDArray`s), one entry per frame for every per-step field.
 
 Files are written to a temporary name in the same folder and renamed (atomic); a file that
-is truncated or corrupt raises `DemoFormatError` naming the file.
+is truncated or corrupt raises `DemoFormatError` naming the file, and so does one over the
+size caps below (checked before anything is decompressed: a small file can hold a zip bomb).
 """
 
 from __future__ import annotations
 
 import io
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +26,11 @@ from robotap.arrays import NDArray, pack, unpack
 from robotap.atomic import atomic_path
 
 FORMAT_VERSION = 1
+
+# A 5-minute demo at 10 Hz and 640x480 is 2.8 GB of frames; the paper's are under a minute.
+MAX_DEMO_FILE_BYTES = 4 << 30
+MAX_FRAMES_BYTES = 8 << 30      # decompressed, what np.load would allocate
+MAX_METADATA_BYTES = 256 << 20
 
 
 class DemoFormatError(ValueError):
@@ -149,11 +156,20 @@ def write_demo(path: str | Path, demo: Demo) -> Path:
 def read_demo(path: str | Path) -> Demo:
     """Read and validate a demo; DemoFormatError (naming `path`) if truncated or malformed."""
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise DemoFormatError(f"demo file {path}: not a regular file")
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_DEMO_FILE_BYTES + 1)
     except FileNotFoundError:
         raise DemoFormatError(f"demo file {path}: no such file") from None
+    except OSError as e:
+        raise DemoFormatError(f"demo file {path}: cannot read: {e.strerror or e}") from None
+    if len(data) > MAX_DEMO_FILE_BYTES:
+        raise DemoFormatError(f"demo file {path}: over the {MAX_DEMO_FILE_BYTES} byte cap "
+                              "(robotap.demo_format.MAX_DEMO_FILE_BYTES)")
     try:
+        _check_member_sizes(data, path)
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             if "frames" not in z.files or "metadata" not in z.files:
                 raise DemoFormatError(
@@ -185,13 +201,35 @@ def read_demo(path: str | Path) -> Demo:
     return demo
 
 
+def _check_member_sizes(data: bytes, path: Path) -> None:
+    """DemoFormatError if a member would decompress past its cap. zipfile never returns more
+    than a member's declared size, so the declared sizes bound what np.load allocates."""
+    caps = {"frames.npy": MAX_FRAMES_BYTES, "metadata.npy": MAX_METADATA_BYTES}
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        for info in zf.infolist():
+            cap = caps.get(info.filename, 0)
+            if info.file_size > cap:
+                raise DemoFormatError(
+                    f"demo file {path}: member {info.filename!r} decompresses to "
+                    f"{info.file_size} bytes, over its {cap} byte cap" if cap else
+                    f"demo file {path}: unexpected member {info.filename!r} "
+                    "(a robotap demo holds frames and metadata only)")
+
+
 def read_demo_metadata(path: str | Path) -> DemoMetadata:
     """A demo's metadata without decoding its frames; DemoFormatError (naming `path`)."""
     path = Path(path)
     try:
+        with zipfile.ZipFile(path) as zf:
+            info = zf.getinfo("metadata.npy")
+            if info.file_size > MAX_METADATA_BYTES:
+                raise DemoFormatError(f"demo file {path}: metadata decompresses to "
+                                      f"{info.file_size} bytes, over {MAX_METADATA_BYTES}")
         with np.load(path, allow_pickle=False) as z:
             meta_bytes = z["metadata"].tobytes()
         return msgspec.msgpack.decode(meta_bytes, type=DemoMetadata)
+    except DemoFormatError:
+        raise
     except FileNotFoundError:
         raise DemoFormatError(f"demo file {path}: no such file") from None
     except Exception as e:  # noqa: BLE001 - any corruption is the file's fault, named

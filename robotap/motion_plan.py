@@ -404,13 +404,25 @@ def save_plan(path: str | os.PathLike[str], plan: MotionPlan) -> Path:
     return p
 
 
+# Plans are 1-4 MB (1536 points, 6 demos, 40 frames); this leaves room for TAPIR features and
+# long demos while keeping a wrong path (a video, /dev/zero) out of memory.
+MAX_PLAN_BYTES = 256 << 20
+
+
 def load_plan(path: str | os.PathLike[str]) -> MotionPlan:
-    """Read and check a plan written by `save_plan`; raises `PlanFileError` naming the file."""
+    """Read and check a plan written by `save_plan`; raises `PlanFileError` naming the file
+    (also for one over `MAX_PLAN_BYTES` or that is not a regular file)."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        if not p.is_file() and p.exists():
+            raise PlanFileError(f"{p}: not a regular file, cannot be a motion plan")
+        with open(p, "rb") as fh:
+            data = fh.read(MAX_PLAN_BYTES + 1)
     except OSError as exc:
         raise PlanFileError(f"{p}: cannot read motion plan: {exc.strerror or exc}") from None
+    if len(data) > MAX_PLAN_BYTES:
+        raise PlanFileError(f"{p}: over {MAX_PLAN_BYTES} bytes, not a robotap motion plan "
+                            "(robotap.motion_plan.MAX_PLAN_BYTES)")
     return decode_plan(data, source=str(p))
 
 

@@ -27,6 +27,7 @@ from robotap.motion_plan import (
     encode_plan,
     load_plan,
     make_servo_segment,
+    plan_digest,
     save_plan,
     summary_path,
     validate_plan,
@@ -221,3 +222,50 @@ def test_a_plan_with_a_nan_goal_does_not_load_even_with_a_valid_digest(tmp_path)
                                                 hashlib.sha256(payload).hexdigest(), payload))
     with pytest.raises(PlanFileError, match="not finite"):
         decode_plan(data, source="poisoned.plan")
+
+
+def test_an_oversized_file_or_a_device_is_not_read_whole(tmp_path, monkeypatch):
+    import robotap.motion_plan as mp
+    path = tmp_path / "big.plan"
+    save_plan(path, _plan())
+    monkeypatch.setattr(mp, "MAX_PLAN_BYTES", 64)
+    with pytest.raises(PlanFileError, match=r"big\.plan: over 64 bytes"):
+        load_plan(path)
+    monkeypatch.undo()
+    with pytest.raises(PlanFileError, match="not a regular file"):
+        load_plan("/dev/zero")
+
+
+def test_a_thousand_corruptions_give_plan_errors_never_anything_else(tmp_path):
+    # Bit flips, overwrites, truncations and insertions of a real plan file: each load either
+    # returns the plan or raises PlanFileError naming the file; none passes with other content.
+    path = tmp_path / "good.plan"
+    save_plan(path, _plan())
+    good = path.read_bytes()
+    original = load_plan(path)
+    rng = np.random.default_rng(2)
+    refused = 0
+    bad = tmp_path / "bad.plan"
+    for _ in range(1000):
+        b = bytearray(good)
+        kind = rng.integers(4)
+        if kind == 0:
+            for _ in range(int(rng.integers(1, 4))):
+                b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+        elif kind == 1:
+            i = int(rng.integers(len(b) - 16))
+            b[i:i + 16] = rng.bytes(16)
+        elif kind == 2:
+            b = b[: int(rng.integers(len(b)))]
+        else:
+            i = int(rng.integers(len(b)))
+            b[i:i] = rng.bytes(int(rng.integers(1, 32)))
+        bad.write_bytes(bytes(b))
+        try:
+            loaded = load_plan(bad)
+        except PlanFileError as exc:
+            assert "bad.plan" in str(exc)
+            refused += 1
+        else:
+            assert plan_digest(loaded) == plan_digest(original)
+    assert refused >= 990, refused

@@ -4,9 +4,7 @@ join, a peer whose certificate is valid but not among `[bus.access] publishers` 
 reads but cannot move the arm, and the authorised brain can. The same with user/password."""
 
 import asyncio
-import shutil
 import socket
-import subprocess
 
 import numpy as np
 import pytest
@@ -21,33 +19,11 @@ from robotap.bus import ZenohBus
 from robotap.bus.config import BusAccess, BusAuth, BusConfig, BusTls
 from robotap.clock import MonotonicClock
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
-                                reason="openssl is needed to make the test certificates")
-
 
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def certs(tmp_path_factory):
-    """A CA and certificates for robot, brain, viewer (docs/security.md's commands)."""
-    d = tmp_path_factory.mktemp("certs")
-
-    def run(*args):
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
-
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
-        "-days", "2", "-subj", "/CN=robotap-test-ca")
-    for name in ("robot", "brain", "viewer"):
-        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
-            f"{name}.csr", "-subj", f"/CN={name}")
-        (d / f"{name}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
-            "-CAcreateserial", "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
-    return d
 
 
 class RecordingArm:

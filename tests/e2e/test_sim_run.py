@@ -89,8 +89,8 @@ def test_pick_place_episode_end_to_end(world):
     assert not list((root / "runs").rglob("*.partial"))
 
 
-def split_config(root: Path, base: Path, seed: int) -> Path:
-    cfg = root / f"split_{seed}.toml"
+def split_config(root: Path, base: Path, seed: int, bus: str = "", name: str = "") -> Path:
+    cfg = root / f"split_{seed}{name}.toml"
     cfg.write_text(textwrap.dedent(f"""
         include = ["{base}"]
         [sim]
@@ -103,18 +103,35 @@ def split_config(root: Path, base: Path, seed: int) -> Path:
         heartbeat_timeout_s = 1.0
         [sequencer]
         tracks_timeout_s = 10.0   # a loaded CI machine can stall the sim process for seconds
-    """))
+    """) + bus)
     return cfg
 
 
-def test_two_processes_on_loopback_run_an_episode(world):
+def secure_bus(certs: Path, name: str) -> str:
+    """`[bus.tls]` and `[bus.access]` for one identity, as docs/security.md's worked example."""
+    return textwrap.dedent(f"""
+        [bus.tls]
+        root_ca_certificate = "{certs / 'ca.pem'}"
+        certificate = "{certs / f'{name}.pem'}"
+        private_key = "{certs / f'{name}.key'}"
+        [bus.access]
+        publishers = ["robot", "brain"]
+        readers = ["viewer"]
+    """)
+
+
+def test_two_processes_on_loopback_run_an_episode_under_mtls(world, certs):
+    """The authorised split run: robot and brain on mutual TLS with access control (the
+    setting for two hosts; tests/bus/test_bus_security.py shows that others cannot join or
+    move the arm)."""
     root, base, code, _ = world
     assert code == 0
-    cfg = split_config(root, base, 2000)
-    ep = free_endpoint()
-    robot = runtime(cfg, "--only", DEVICES, "--listen", ep)
+    robot_cfg = split_config(root, base, 2000, secure_bus(certs, "robot"), "_robot")
+    brain_cfg = split_config(root, base, 2000, secure_bus(certs, "brain"), "_brain")
+    ep = free_endpoint().replace("tcp/127.0.0.1", "tls/localhost")
+    robot = runtime(robot_cfg, "--only", DEVICES, "--listen", ep)
     time.sleep(1.0)
-    brain = runtime(cfg, "--only", BRAIN, "--connect", ep)
+    brain = runtime(brain_cfg, "--only", BRAIN, "--connect", ep)
     try:
         out, _ = robot.communicate(timeout=300)
         brain_out, _ = brain.communicate(timeout=60)

@@ -73,3 +73,27 @@ def test_a_thousand_corruptions_give_demo_errors_never_anything_else(tmp_path):
             assert "bad.npz" in str(exc)
             outcomes["refused"] += 1
     assert outcomes["refused"] > 500, outcomes
+
+
+def test_a_zip_bomb_is_refused_before_it_is_decompressed(tmp_path, monkeypatch):
+    # A member whose declared size is over the cap: refused from the zip directory, never
+    # allocated (the cap is lowered so that the test file stays small).
+    import robotap.demo_format as df
+    path = write_demo(tmp_path / "bomb.npz", _demo(t=8))
+    monkeypatch.setattr(df, "MAX_FRAMES_BYTES", 1000)
+    with pytest.raises(DemoFormatError, match=r"bomb.npz: member 'frames.npy' decompresses to \d+ bytes, over its 1000 byte cap"):
+        read_demo(path)
+    monkeypatch.setattr(df, "MAX_DEMO_FILE_BYTES", 100)
+    with pytest.raises(DemoFormatError, match=r"bomb.npz: over the 100 byte cap"):
+        read_demo(path)
+
+
+def test_extra_members_and_non_files_are_refused(tmp_path):
+    import zipfile
+    path = write_demo(tmp_path / "extra.npz", _demo())
+    with zipfile.ZipFile(path, "a") as zf:
+        zf.writestr("payload.npy", b"x" * 10)
+    with pytest.raises(DemoFormatError, match=r"extra.npz: unexpected member 'payload.npy'"):
+        read_demo(path)
+    with pytest.raises(DemoFormatError, match="not a regular file"):
+        read_demo(tmp_path)
