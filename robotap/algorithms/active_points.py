@@ -14,7 +14,7 @@ per-task rows; `auto_thresholds` picks each from the distribution it thresholds.
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal, get_args
 
 import msgspec
 import numpy as np
@@ -61,6 +61,9 @@ def _row(g, f, s, ig, cdv, aer, mc, sps, k, d) -> PlanThresholds:
 
 
 # The paper's table, "Summary of all of the parameters tuned while processing the demos".
+PresetName = Literal["apple_on_jello", "juggling_stack", "four_object_puzzle", "lego_stack",
+                     "tapir_to_robot_v2", "gluing", "gear_on_grid", "pass_butter"]
+
 PRESETS: dict[str, PlanThresholds] = {
     "apple_on_jello": _row(0.04, 8, 0.5, 0.5, 30, 0.01, 0.5, 0.2, 4, 20),
     "juggling_stack": _row(0.13, 10, 0.4, 0.3, 20, 0.0005, 0.8, 0.5, 5, 30),
@@ -71,6 +74,7 @@ PRESETS: dict[str, PlanThresholds] = {
     "gear_on_grid": _row(0.41, 40, 0.5, 0.5, 30, 0.01, 0.5, 0.7, 10, 20),
     "pass_butter": _row(0.15, 10, 0.8, 0.1, 60, 0.01, 0.5, 0.5, 5, 30),
 }
+assert set(PRESETS) == set(get_args(PresetName)), "PresetName must name every row"
 
 
 class PickedThreshold(msgspec.Struct, frozen=True):

@@ -384,4 +384,8 @@ def planning_settings(params: PlanningSection) -> dict:
     `task_config["planning"]`; the sim runtime rebuilds a plan made with others)."""
     settings = msgspec.to_builtins(params)
     settings.pop("cache_dir", None)  # where the caches live does not change the plan
+    # A setting added later, at its default, is left out: plans made before it existed (with
+    # that same behaviour) are not rebuilt and keep their digests.
+    if settings.get("final_clusters") is None:
+        settings.pop("final_clusters", None)
     return settings

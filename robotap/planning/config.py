@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from robotap.algorithms.active_points import PlanThresholds
+from robotap.algorithms.active_points import PlanThresholds, PresetName
 from robotap.algorithms.clustering.params import ClusterParams
 from robotap.planning.dense_tracking import DenseTrackingParams
 
@@ -44,13 +44,19 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # paper selection: the clustering and the thresholds (None: picked automatically from
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6
+    # K_fin: after splitting to max_clusters, delete over-segmented clusters down to this many
+    # (the reference's schedule; its public demo 12 -> 7). None: no deletion, K_fin = K_max,
+    # measured best on the sim demos (docs/extensions.md). Deletion needs K_fin >= 3.
+    final_clusters: Annotated[int, msgspec.Meta(ge=3, le=16)] | None = None
     # Sized for minutes, not hours, on a CPU (docs/planning.md has the measurements): every
     # 4th frame of ~1300, the network fitted to 768 points (the rest assigned to its
     # motions), 100 steps a phase, a 300-step refit, the better of 2 restarts.
     cluster: ClusterParams = ClusterParams(
         steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
         restarts=2, frame_stride=4, max_points=768)
-    thresholds: PlanThresholds | None = None
+    # A PlanThresholds table, a row of the paper's table by name ("lego_stack", "gluing", ...:
+    # `active_points.PRESETS`), or None for `auto`.
+    thresholds: PlanThresholds | PresetName | None = None
     # An extension (`select_active_points(consistent_bank=...)`): drop the voted clusters'
     # points that the first pass saw contradict the stage (still while visible, or ending
     # at scattered places across demos).
@@ -76,3 +82,8 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     stage_queries: Literal["dense", "segment_start"] = "segment_start"
     # segment_start: look for that frame in the first this fraction of the segment.
     stage_query_window: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.25
+
+    def __post_init__(self) -> None:
+        if self.final_clusters is not None and self.final_clusters > self.max_clusters:
+            raise ValueError(f"final_clusters = {self.final_clusters} exceeds max_clusters = "
+                             f"{self.max_clusters} (clusters are deleted after the splits)")

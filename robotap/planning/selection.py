@@ -46,8 +46,11 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
     from robotap.algorithms.clustering.fit import cluster_tracks
 
     starts = np.cumsum([0] + [t.shape[1] for t in dense.tracks[:-1]])
+    schedule = (params.max_clusters, params.cluster, params.seed)
+    if params.final_clusters is not None:  # keeps the keys of caches made before K_fin existed
+        schedule += (params.final_clusters,)
     key = hashlib.sha256(tracks.tobytes() + visible.tobytes() + repr(
-        (params.max_clusters, params.cluster, params.seed)).encode()).hexdigest()[:24]
+        schedule).encode()).hexdigest()[:24]
     cached = cache_dir / f"clusters_{key}.npz" if cache_dir is not None else None
     if cached is not None and cached.exists():
         with np.load(cached) as z:
@@ -58,7 +61,8 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
             if not need_motions:  # a cache from before the motions were kept
                 return z["labels"], z["errors"], None
     result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
-                            params.seed, episode_starts=starts)
+                            params.seed, episode_starts=starts,
+                            final_clusters=params.final_clusters)
     labels, errors, m = np.asarray(result.labels), np.asarray(result.errors), result.motions
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
@@ -72,12 +76,14 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
 def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection,
                    clustered_points: int | None = None) -> Selector:
     """The paper's selection over `dense`; clustered_points: see `cluster_dense`."""
-    from robotap.algorithms.active_points import select_active_points
+    from robotap.algorithms.active_points import PRESETS, select_active_points
 
     h, w = demos[0].frames.shape[1:3]
     labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir),
                                    clustered_points)
     thresholds = params.thresholds if params.thresholds is not None else "auto"
+    if isinstance(thresholds, str) and thresholds != "auto":
+        thresholds = PRESETS[thresholds]
 
     def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:
         # [D, L, N, ...] blocks -> the [D, N, L, ...] layout of select_active_points.

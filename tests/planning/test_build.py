@@ -165,3 +165,24 @@ def test_stage_points_are_queried_where_their_segment_starts():
         np.testing.assert_array_equal(q[:, 0], start)
         np.testing.assert_array_equal(q[:, 1], ids)
         np.testing.assert_array_equal(q[:, 2], ids)
+
+
+def test_cluster_deletion_and_named_threshold_rows_are_settings():
+    import msgspec
+
+    from robotap.algorithms.active_points import PRESETS
+    from robotap.planning.build import planning_settings
+    from robotap.planning.selection import paper_selector  # noqa: F401 - resolves the names
+
+    # K_fin: unset (no deletion) leaves the recorded settings as they were before it existed,
+    # so older plans keep their digests; set, it is recorded and rebuilds them.
+    assert "final_clusters" not in planning_settings(PlanningSection())
+    assert planning_settings(PlanningSection(final_clusters=4))["final_clusters"] == 4
+    with pytest.raises(ValueError, match="final_clusters = 9 exceeds max_clusters = 6"):
+        PlanningSection(final_clusters=9)
+    with pytest.raises(msgspec.ValidationError):
+        msgspec.convert({"final_clusters": 2}, PlanningSection)  # deletion needs K_fin >= 3
+    named = msgspec.convert({"thresholds": "gluing"}, PlanningSection)
+    assert PRESETS[named.thresholds].closest_k == 5
+    with pytest.raises(msgspec.ValidationError, match="thresholds"):
+        msgspec.convert({"thresholds": "lego"}, PlanningSection)
