@@ -149,7 +149,8 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     tracker than the one configured now (a plan's query features are the tracker's own), with
     other `[planning]` settings, or older than one of its demos."""
     from robotap.motion_plan import PlanFileError, load_plan, save_plan
-    from robotap.planning.build import build_plan_from_files, planning_settings
+    from robotap.planning.build import planning_settings
+    from robotap.sim.plan_inputs import build_plan_for
 
     path = plan_path(cfg)
     built_at = path.stat().st_mtime if path.exists() else None
@@ -173,7 +174,7 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
                       f"({', '.join(f'planning.{k}' for k in changed)})", flush=True)
             else:
                 return plan, path, False
-    plan = build_plan_from_files(demo_paths, cfg)
+    plan = build_plan_for(demo_paths, cfg)
     save_plan(path, plan)
     return plan, path, True
 

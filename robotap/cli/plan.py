@@ -99,7 +99,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     from robotap.config_loader import ConfigError, load_config
     from robotap.demo_format import DemoFormatError, list_demos
     from robotap.motion_plan import save_plan, summary_path
-    from robotap.planning.build import PlanBuildError, build_plan_from_files
+    from robotap.planning.build import PlanBuildError
+    from robotap.sim.plan_inputs import build_plan_for
 
     try:
         cfg = load_config(args.config, RuntimeConfig, args.overrides)
@@ -110,7 +111,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         raise InputError(f"--demos {args.demos}: no demo files (*.npz)")
     t0 = time.monotonic()
     try:
-        plan = build_plan_from_files(demos, cfg)
+        plan = build_plan_for(demos, cfg)
     except (PlanBuildError, DemoFormatError, ValueError) as exc:
         raise InputError(str(exc)) from None
     path = save_plan(args.out, plan)

@@ -13,6 +13,7 @@ the stage moves, from the sim's ground truth; a reference to measure `paper` aga
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -321,22 +322,20 @@ def _stage_name(s: int, segments: PlanSegments, n: int) -> str:
     return f"finish {s}"
 
 
-def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
-                          progress: bool = True) -> MotionPlan:
-    """Read demos, track, select and assemble, with the runtime config's tracker and planning
-    settings (`[tracker]`, `[planning]`)."""
-    from tqdm import tqdm
+# Makes a stage selector from the demos and their dense tracks (the paper's selection by
+# default; the simulator passes its ground-truth selection for evaluation).
+SelectorFactory = Callable[[list[Demo], DenseTracks], Selector]
 
-    from robotap.tracking.factory import make_tracker
+
+def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: Tracker,
+                          selector_for: SelectorFactory | None = None,
+                          progress: bool = True) -> MotionPlan:
+    """Read demos, track them with `tracker`, select and assemble, with the runtime config's
+    planning settings (`[planning]`). selector_for: None = the paper's selection."""
+    from tqdm import tqdm
 
     demos = [read_demo(p) for p in demo_paths]
     names = [Path(p).stem for p in demo_paths]
-    world = None
-    if cfg.tracker.backend == "oracle" or cfg.planning.selection == "ground_truth":
-        from robotap.drivers.sim.devices import SimWorld
-
-        world = SimWorld.create(cfg.sim)
-    tracker = make_tracker(cfg.tracker, world)
     if hasattr(tracker, "register_demo"):
         for demo in demos:
             tracker.register_demo(demo)
@@ -354,10 +353,8 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig,
     dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors)
 
     def selector(tracks: DenseTracks) -> Selector:
-        if cfg.planning.selection == "ground_truth":
-            from robotap.sim.reference_selection import ground_truth_selector
-
-            return ground_truth_selector(world, demos, tracks, cfg.planning)
+        if selector_for is not None:
+            return selector_for(demos, tracks)
         from robotap.planning.selection import paper_selector
 
         # The extra queries join the first clustering's clusters rather than refit it.

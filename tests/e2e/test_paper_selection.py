@@ -75,6 +75,6 @@ def test_paper_selection_puts_each_stage_on_its_object(tmp_path):
         assert chosen.size >= cfg.planning.min_points, (s, select.report[s])
         assert on.mean() >= 0.9, (s, on.mean(), select.report[s])
     # The whole build (densify, assign the extra points, targets) on the same caches.
-    plan = build_plan_from_files(paths, cfg, progress=False)
+    plan = build_plan_from_files(paths, cfg, tracker, progress=False)
     assert plan.task_config["planning"]["selection"] == "paper"
     assert sum(type(st).__name__ == "ServoStage" for st in plan.stages) >= 2
