@@ -91,9 +91,8 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
     A demo recorded from another scene, sim config or script revision (its metadata's
     `generator`) is moved to `<demos_dir>/stale/<its digest>/` and recorded again: a plan
     built from it would teach the robot a scene that no longer exists."""
-    from tqdm import tqdm
-
     from robotap.demo_format import DemoFormatError, list_demos, read_demo_metadata, write_demo
+    from robotap.progress import Progress
     from robotap.sim.demonstrator import episode_to_demo, generator_signature, run_episode
     from robotap.sim.physics import build_world
     from robotap.sim.tasks import make_task
@@ -124,8 +123,10 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
         return have[: cfg.episodes.demos]
     seed = cfg.episodes.demo_seed
     written = list(have)
-    bar = tqdm(total=cfg.episodes.demos, initial=len(have), desc=f"recording {cfg.sim.task} demos",
-               unit="demo", file=sys.stdout, disable=None)
+    # A demo takes tens of seconds: off a terminal, a line for each.
+    bar = Progress(cfg.episodes.demos, f"recording {cfg.sim.task} demos", "demos",
+                   stream=sys.stdout, every_s=0.0)
+    bar.update(len(have), "already recorded" if have else "")
     tries = 0
     while len(written) < cfg.episodes.demos:
         path = folder / f"{cfg.sim.task}_{seed:04d}.npz"
@@ -134,7 +135,7 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
             tries += 1
             if result.success:
                 written.append(write_demo(path, episode_to_demo(result, physics)))
-                bar.update(1)
+                bar.update(len(written), f"seed {seed}")
             if tries > 3 * cfg.episodes.demos:
                 raise RuntimeError(f"the scripted demonstrator failed {tries - len(written)} "
                                    f"times on {cfg.sim.task}; no plan can be built")

@@ -28,9 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.demos < 1:
         print(f"robotap-record: --demos must be >= 1, got {args.demos}", file=sys.stderr)
         return 2
-    from tqdm import tqdm
-
     import robotap.sim  # noqa: F401  (headless GL before mujoco)
+    from robotap.progress import Progress
     from robotap.sim.config import load_sim_config
     from robotap.sim.demonstrator import episode_to_demo, run_episode
     from robotap.sim.physics import build_world
@@ -44,17 +43,19 @@ def main(argv: list[str] | None = None) -> int:
     task = make_task(cfg.task)
     physics = build_world(cfg, task.add_objects)
     written, failed = [], []
-    bar = tqdm(range(args.demos), desc=f"recording {cfg.task}", unit="demo")
-    for i in bar:
+    bar = Progress(args.demos, f"recording {cfg.task}", "demos", every_s=0.0)
+    for i in range(args.demos):
         seed = cfg.seed + i
         result = run_episode(physics, task, seed, render=True)
         if not result.success:
             failed.append(seed)
             if not args.keep_failures:
+                bar.update(i + 1, f"seed {seed} failed")
                 continue
         path = write_demo(args.out / f"{cfg.task}_{seed:04d}.npz", episode_to_demo(result, physics))
         written.append(path)
-        bar.set_postfix({k: f"{v:.1f}" for k, v in result.score.items()})
+        bar.update(i + 1, ", ".join(f"{k} {v:.1f}" for k, v in result.score.items()))
+    bar.close()
     physics.close()
     print(f"wrote {len(written)} demos to {args.out}" +
           (f"; episodes failed for seeds {failed}" if failed else ""))

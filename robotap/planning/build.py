@@ -332,20 +332,17 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
                           progress: bool = True) -> MotionPlan:
     """Read demos, track them with `tracker`, select and assemble, with the runtime config's
     planning settings (`[planning]`). selector_for: None = the paper's selection."""
-    from tqdm import tqdm
+    from robotap.progress import Progress
 
     demos = [read_demo(p) for p in demo_paths]
     names = [Path(p).stem for p in demo_paths]
     if hasattr(tracker, "register_demo"):
         for demo in demos:
             tracker.register_demo(demo)
-    bar = tqdm(total=sum(len(d) for d in demos), desc="tracking demos", unit="frame",
-               disable=None if progress else True, mininterval=1.0)
+    bar = Progress(sum(len(d) for d in demos), "tracking demos", "frames", enabled=progress)
 
     def report(done: int, total: int, label: str) -> None:
-        bar.n = done
-        bar.set_postfix_str(label)
-        bar.refresh()
+        bar.update(done, label)
 
     cache = Path(cfg.planning.cache_dir)
     segments = plan_segments(demos, names, cfg.planning)
@@ -358,19 +355,20 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         from robotap.planning.selection import paper_selector
 
         # The extra queries join the first clustering's clusters rather than refit it.
-        return paper_selector(tracks, demos, cfg.planning, clustered_points)
+        return paper_selector(tracks, demos, cfg.planning, clustered_points, progress)
 
     clustered_points = len(dense.queries)
 
+    bar.close()
     select = selector(dense)
     extra = densify_queries(demos, segments, dense, select, cfg.planning)
     if len(extra):
-        bar.reset(total=sum(len(d) for d in demos))
-        bar.set_description("tracking extra points")
+        bar = Progress(sum(len(d) for d in demos), f"tracking {len(extra)} extra points",
+                       "frames", enabled=progress)
         dense = merge_dense(dense, track_demos(demos, tracker, cfg.planning.dense, cache,
                                                report, queries=extra, anchors=anchors))
+        bar.close()
         select = selector(dense)
-    bar.close()
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
                       {"gripper_open": cfg.planning.gripper_open,
                        "planning": planning_settings(cfg.planning)}, segments)

@@ -17,22 +17,24 @@ from robotap.planning.dense_tracking import DenseTracks
 
 
 def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: PlanningSection,
-                  cache_dir: Path | None = None, clustered_points: int | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  cache_dir: Path | None = None, clustered_points: int | None = None,
+                  progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """labels [N] int (-1 = unassigned) and errors [N] of every tracked point, clustering the
     demos as one long sequence (the paper: "t indexes both time and demos"). Cached.
 
     clustered_points: cluster only the first this many points (those of an earlier call, whose
     clustering the cache then holds) and assign the others to those clusters' motions
     (`assign_to_clusters`): the plan builder's extra queries do not pay for a second fit, and
-    the first points keep their labels."""
+    the first points keep their labels. progress: report each clustering phase
+    (`robotap.progress`)."""
     from robotap.algorithms.clustering import assign_to_clusters
 
     tracks = np.concatenate(dense.tracks, axis=1)
     visible = np.concatenate(dense.visible, axis=1) > 0.5
     n = len(tracks) if clustered_points is None else min(int(clustered_points), len(tracks))
     labels, errors, motions = _cluster_cached(tracks[:n], visible[:n], dense, image_size, params,
-                                              cache_dir, need_motions=n < len(tracks))
+                                              cache_dir, need_motions=n < len(tracks),
+                                              progress=progress)
     if n == len(tracks):
         return labels, errors
     rest = assign_to_clusters(motions, tracks[n:], visible[n:], params.cluster)
@@ -41,7 +43,7 @@ def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: Plann
 
 def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
                     image_size: tuple[int, int], params: PlanningSection,
-                    cache_dir: Path | None, need_motions: bool = True):
+                    cache_dir: Path | None, need_motions: bool = True, progress: bool = False):
     from robotap.algorithms.clustering import ClusterMotions
     from robotap.algorithms.clustering.fit import cluster_tracks
 
@@ -60,9 +62,16 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
                 return z["labels"], z["errors"], motions
             if not need_motions:  # a cache from before the motions were kept
                 return z["labels"], z["errors"], None
-    result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
-                            params.seed, episode_starts=starts,
-                            final_clusters=params.final_clusters)
+    from robotap.progress import Progress
+
+    with Progress(0, f"clustering {len(tracks)} points", "phases", enabled=progress) as shown:
+        def report(done: int, total: int, note: str) -> None:
+            shown.total = total
+            shown.update(done, note)
+
+        result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
+                                params.seed, episode_starts=starts,
+                                final_clusters=params.final_clusters, progress=report)
     labels, errors, m = np.asarray(result.labels), np.asarray(result.errors), result.motions
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)
@@ -74,13 +83,13 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
 
 
 def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection,
-                   clustered_points: int | None = None) -> Selector:
-    """The paper's selection over `dense`; clustered_points: see `cluster_dense`."""
+                   clustered_points: int | None = None, progress: bool = False) -> Selector:
+    """The paper's selection over `dense`; clustered_points, progress: see `cluster_dense`."""
     from robotap.algorithms.active_points import PRESETS, select_active_points
 
     h, w = demos[0].frames.shape[1:3]
     labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir),
-                                   clustered_points)
+                                   clustered_points, progress)
     thresholds = params.thresholds if params.thresholds is not None else "auto"
     if isinstance(thresholds, str) and thresholds != "auto":
         thresholds = PRESETS[thresholds]

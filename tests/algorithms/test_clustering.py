@@ -112,7 +112,7 @@ def test_frame_stride_keeps_every_episodes_first_frame(monkeypatch):
     # starting at 0 and 3 of the kept frames.
     seen = {}
 
-    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed, on_phase=None):
         seen["padded"] = padded
         return np.zeros((num_kept, k_fin)), None
 
@@ -134,7 +134,7 @@ def test_restarts_keep_the_fit_with_the_lowest_error(monkeypatch):
     bad = np.array([[20.0, 25.0], [20.0, 25.0], [30.0, 9.0]])
     seeds = []
 
-    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed, on_phase=None):
         seeds.append(seed)
         return (good if seed == 6 else bad), None
 
@@ -167,7 +167,7 @@ def test_points_beyond_max_points_join_the_motion_that_explains_them(monkeypatch
     x, y = (x + trans[:, truth, 0].T) / depth, (y + trans[:, truth, 1].T) / depth
     tracks = 100 * np.stack([x, y], -1) + 50 + rng.normal(0, 0.2, (44, t, 2))
 
-    def fake_fit(padded, num_kept, k_max, k_fin, params, seed):
+    def fake_fit(padded, num_kept, k_max, k_fin, params, seed, on_phase=None):
         # The motions in [0, 1] image units (x / 100 + 0.5 = (X + tx + 0.5 depth) / depth),
         # padded to the frame bucket as the network's are.
         cos, sin, tr = motions
@@ -210,10 +210,17 @@ def test_recovers_rigid_bodies_on_a_generated_scene():
     # merged optimum (ARI 0.73) on this project's AVX2 AMD EPYC (2026-12-17), where seeds 0,
     # 2 and 3 give 1.00, 0.95 and 0.99. So: 3 of 4 fit seeds recover the bodies, and the
     # first that does is checked in detail.
-    aris, good = [], None
+    aris, good, reports = [], None, []
     for seed in range(4):
         result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 4, params,
-                                seed=seed, final_clusters=3)
+                                seed=seed, final_clusters=3,
+                                progress=(lambda *r: reports.append(r)) if seed == 0 else None)
+        if seed == 0:  # one report per phase: a first fit, 3 splits, 1 deletion
+            assert [r[:2] for r in reports] == [(k, 5) for k in range(1, 6)]
+            assert [r[2] for r in reports] == [
+                "restart 1/1: first fit, 1 cluster", "restart 1/1: split to 2 clusters",
+                "restart 1/1: split to 3 clusters", "restart 1/1: split to 4 clusters",
+                "restart 1/1: deleted to 3 clusters"]
         assert result.num_clusters == 3 and result.sum_errors.shape == (256, 3)
         kept = result.labels >= 0
         assert kept.mean() > 0.95

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -239,6 +240,7 @@ def cluster_tracks(
     *,
     final_clusters: int | None = None,
     episode_starts: np.ndarray | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
 ) -> ClusterResult:
     """Rigid-motion segmentation of point tracks by reprojection error (paper Sec. "Clustering").
 
@@ -252,6 +254,8 @@ def cluster_tracks(
         smoothing conv does not reach across demo boundaries.
     seed: drives initialisation, fork noise and the penalty noise (the same seed gives the
         same result on the same machine).
+    progress: called after each phase with (phases done, phases in all, what just ran), over
+        all restarts (a phase is `steps_per_phase` compiled steps: minutes for big problems).
     """
     params = params or ClusterParams()
     tracks = np.asarray(tracks, dtype=np.float32)
@@ -307,9 +311,16 @@ def cluster_tracks(
     frame_mask = (np.arange(t) < t_in).astype(np.float32)
     padded = (points, vis, layout, point_mask, frame_mask)
 
+    phases = (2 * k_max - k_fin - 1) + int(params.fit_first) + int(bool(params.refine_steps or k_max == 1))
     best = None
     for r in range(params.restarts):
-        errors_all, motions = _fit_once(padded, num_fit, k_max, k_fin, params, seed + r)
+        def on_phase(done: int, label: str, r: int = r) -> None:
+            if progress is not None:
+                progress(r * phases + done, params.restarts * phases,
+                         f"restart {r + 1}/{params.restarts}: {label}")
+
+        errors_all, motions = _fit_once(padded, num_fit, k_max, k_fin, params, seed + r,
+                                        on_phase)
         if num_fit < kept.size:
             rest = _fit_points_to_motions(
                 jnp.asarray(normalised[num_fit:]), jnp.asarray(seen[num_fit:]), *motions,
@@ -397,7 +408,8 @@ def assign_to_clusters(
 
 
 def _fit_once(
-    padded: tuple, num_kept: int, k_max: int, k_fin: int, params: ClusterParams, seed: int
+    padded: tuple, num_kept: int, k_max: int, k_fin: int, params: ClusterParams, seed: int,
+    on_phase: Callable[[int, str], None] = lambda done, label: None,
 ) -> tuple[np.ndarray, tuple[jax.Array, jax.Array, jax.Array]]:
     """One fit from `seed`: split to k_max, delete to k_fin.
 
@@ -445,6 +457,7 @@ def _fit_once(
         return net | {"point_head": jnp.asarray(point_head),
                       "transform_head": jnp.asarray(transform_head)}
 
+    done = 0
     if params.fit_first:
         state, _, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
@@ -452,6 +465,8 @@ def _fit_once(
         )
         net = remake_forks(dict(state[0]), *heads_to_numpy(state[0]))
         state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+        done += 1
+        on_phase(done, "first fit, 1 cluster")
 
     for _ in range(k_max - 1):  # split phases: K -> K + 1 at the end of each
         state, ema, _ = _run_phase(
@@ -471,6 +486,8 @@ def _fit_once(
         active[new] = True
         # Adam restarts after a split; the BN statistics and the step count carry on.
         state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+        done += 1
+        on_phase(done, f"split to {int(active.sum())} clusters")
 
     while active.sum() > k_fin:  # delete phases: K -> K - 1 at the end of each
         k = int(active.sum())
@@ -483,6 +500,8 @@ def _fit_once(
         active[int(np.argmin(ema))] = False
         # Adam keeps its moments after a deletion (the deleted slot's are simply unused).
         state = (state[0], state[1], state[2], state[3], state[4], jnp.float32(0.0))
+        done += 1
+        on_phase(done, f"deleted to {int(active.sum())} clusters")
 
     if params.refine_steps or k_max == 1:
         # Plain fit of the final clusters (not in the reference, whose last deletion lands on
@@ -492,6 +511,8 @@ def _fit_once(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **(static | {"steps": params.refine_steps or params.steps_per_phase}),
         )
+        done += 1
+        on_phase(done, "refit of the final clusters")
 
     errors_all = np.asarray(
         _evaluate(
