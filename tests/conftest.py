@@ -43,3 +43,28 @@ def certs(tmp_path_factory) -> Path:
         run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
             "-CAcreateserial", "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")
     return d
+
+
+def _corrupt(good: bytes, rng) -> bytes:
+    """One random corruption of a file's bytes: 1-3 bit flips, a 16-byte overwrite, a
+    truncation or an insertion of 1-31 bytes (the file-corruption suites)."""
+    b = bytearray(good)
+    kind = rng.integers(4)
+    if kind == 0:
+        for _ in range(int(rng.integers(1, 4))):
+            b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
+    elif kind == 1:
+        i = int(rng.integers(len(b) - 16))
+        b[i:i + 16] = rng.bytes(16)
+    elif kind == 2:
+        b = b[: int(rng.integers(len(b)))]
+    else:
+        i = int(rng.integers(len(b)))
+        b[i:i] = rng.bytes(int(rng.integers(1, 32)))
+    return bytes(b)
+
+
+@pytest.fixture
+def corrupt():
+    """`corrupt(data, rng) -> bytes`: see `_corrupt`."""
+    return _corrupt

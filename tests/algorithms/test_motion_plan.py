@@ -236,7 +236,7 @@ def test_an_oversized_file_or_a_device_is_not_read_whole(tmp_path, monkeypatch):
         load_plan("/dev/zero")
 
 
-def test_a_thousand_corruptions_give_plan_errors_never_anything_else(tmp_path):
+def test_a_thousand_corruptions_give_plan_errors_never_anything_else(tmp_path, corrupt):
     # Bit flips, overwrites, truncations and insertions of a real plan file: each load either
     # returns the plan or raises PlanFileError naming the file; none passes with other content.
     path = tmp_path / "good.plan"
@@ -247,20 +247,7 @@ def test_a_thousand_corruptions_give_plan_errors_never_anything_else(tmp_path):
     refused = 0
     bad = tmp_path / "bad.plan"
     for _ in range(1000):
-        b = bytearray(good)
-        kind = rng.integers(4)
-        if kind == 0:
-            for _ in range(int(rng.integers(1, 4))):
-                b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
-        elif kind == 1:
-            i = int(rng.integers(len(b) - 16))
-            b[i:i + 16] = rng.bytes(16)
-        elif kind == 2:
-            b = b[: int(rng.integers(len(b)))]
-        else:
-            i = int(rng.integers(len(b)))
-            b[i:i] = rng.bytes(int(rng.integers(1, 32)))
-        bad.write_bytes(bytes(b))
+        bad.write_bytes(corrupt(good, rng))
         try:
             loaded = load_plan(bad)
         except PlanFileError as exc:

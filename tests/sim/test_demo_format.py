@@ -43,7 +43,7 @@ def test_mismatched_lengths_rejected(tmp_path):
         write_demo(tmp_path / "bad.npz", bad)
 
 
-def test_a_thousand_corruptions_give_demo_errors_never_anything_else(tmp_path):
+def test_a_thousand_corruptions_give_demo_errors_never_anything_else(tmp_path, corrupt):
     # Bit flips, byte overwrites, truncations and insertions of a real demo file: each read
     # either returns a valid demo or raises DemoFormatError naming the file.
     path = write_demo(tmp_path / "good.npz", _demo(t=8))
@@ -52,20 +52,7 @@ def test_a_thousand_corruptions_give_demo_errors_never_anything_else(tmp_path):
     outcomes = {"valid": 0, "refused": 0}
     bad = tmp_path / "bad.npz"
     for _ in range(1000):
-        b = bytearray(good)
-        kind = rng.integers(4)
-        if kind == 0:
-            for _ in range(int(rng.integers(1, 4))):
-                b[int(rng.integers(len(b)))] ^= 1 << int(rng.integers(8))
-        elif kind == 1:
-            i = int(rng.integers(len(b) - 16))
-            b[i:i + 16] = rng.bytes(16)
-        elif kind == 2:
-            b = b[: int(rng.integers(len(b)))]
-        else:
-            i = int(rng.integers(len(b)))
-            b[i:i] = rng.bytes(int(rng.integers(1, 32)))
-        bad.write_bytes(bytes(b))
+        bad.write_bytes(corrupt(good, rng))
         try:
             read_demo(bad)
             outcomes["valid"] += 1
