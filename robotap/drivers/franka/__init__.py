@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from robotap.drivers.frames import Extrinsics
 from robotap.drivers.franka.config import FrankaConfig
-from robotap.drivers.franka.frames import Extrinsics
 
 __all__ = ["Extrinsics", "FrankaArm", "FrankaConfig", "FrankyBackend"]
 _HEAVY = {"FrankaArm": "robotap.drivers.franka.arm", "FrankyBackend": "robotap.drivers.franka.arm"}

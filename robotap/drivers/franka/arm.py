@@ -27,29 +27,17 @@ call that finds it, and stays latched: `command_velocity` refuses motion until `
 
 from __future__ import annotations
 
-import logging
 import time
-from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import numpy as np
 
 from robotap.drivers.errors import ArmFault
+from robotap.drivers.frames import invert
 from robotap.drivers.franka.config import FrankaConfig
-from robotap.drivers.franka.faults import FrozenStateWatch, arm_fault
-from robotap.drivers.franka.frames import (
-    base_twist_to_camera,
-    camera_twist_to_base,
-    expand_twist,
-    invert,
-    limit_twist,
-    matrix_to_quat,
-)
-from robotap.drivers.franka.worker import BindingFailure, BindingWorker
-from robotap.drivers.protocols import ArmState
-
-log = logging.getLogger(__name__)
-T = TypeVar("T")
+from robotap.drivers.franka.faults import arm_fault
+from robotap.drivers.state_watch import FrozenStateWatch
+from robotap.drivers.velocity_arm import VelocityArm
 
 
 class FrankaBackend(Protocol):
@@ -144,40 +132,15 @@ class FrankyBackend:
         self.robot = None
 
 
-class FrankaArm:
+class FrankaArm(VelocityArm):
     """The `Arm` protocol on a Franka. `async with FrankaArm(cfg) as arm:`."""
 
     def __init__(self, config: FrankaConfig, backend: FrankaBackend | None = None,
                  call_timeout_s: float = 2.0) -> None:
-        self.config = config
-        self.dof = config.dof
-        self.device = f"franka at {config.host}"
-        self.backend = backend if backend is not None else FrankyBackend()
-        self._worker = BindingWorker(self.device, call_timeout_s, "franka")
+        super().__init__(config, backend if backend is not None else FrankyBackend(),
+                         f"franka at {config.host}", call_timeout_s, "franka")
         self.t_flange_cam = config.camera.matrix()
-        self.t_tool_cam: np.ndarray | None = None
-        self.max_linear_speed = config.max_linear_speed  # m/s, after connect() also <= robot's
-        self.max_angular_speed = config.max_angular_speed
-        self.fault: ArmFault | None = None
-        self.teaching = False
-        self.commands = 0
-        self.clipped = 0
-
-    async def __aenter__(self) -> FrankaArm:
-        await self.connect()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.disconnect()
-
-    async def connect(self) -> None:
-        self.fault = None
-        self._worker.start()
-        try:
-            await self._connect()
-        except BaseException:
-            await self._worker.close()
-            raise
+        # max_linear_speed, max_angular_speed: after connect() also <= the robot's.
 
     async def _connect(self) -> None:
         await self._call(lambda: self.backend.connect(self.config), "connect")
@@ -191,41 +154,10 @@ class FrankaArm:
         self.max_linear_speed = min(self.config.max_linear_speed, lin * factor)
         self.max_angular_speed = min(self.config.max_angular_speed, ang * factor)
 
-    async def disconnect(self) -> None:
-        if not self._worker.running:
-            return
-        try:
-            if self.fault is None and not self.teaching:
-                await self.stop()
-        finally:
-            await self._worker.close(self.backend.close)
-
-    # -- Arm protocol ---------------------------------------------------------------------
-    async def command_velocity(self, velocity: np.ndarray) -> None:
-        if self.fault is not None:
-            raise self.fault
-        if self.teaching:
-            raise ArmFault(self.device, "velocity command while in teaching mode",
-                           "robot_mode", True)
-        twist = expand_twist(velocity, self.dof)
-        limited, scale = limit_twist(twist, self.max_linear_speed, self.max_angular_speed)
-        if scale < 1.0:
-            self.clipped += 1
-        await self._call(lambda: self._send(limited), "command velocity")
-        self.commands += 1
-
     async def stop(self) -> None:
         if self.fault is not None or not self._worker.running:
             return  # a faulted robot has stopped itself; nothing to send
         await self._call(lambda: self._send(np.zeros(6)), "stop")
-
-    async def read(self) -> ArmState:
-        t_ns, t_base_tool, tool_twist = await self._call(self._read_state, "read state")
-        t_tool_cam = self._tool_cam()
-        t_base_cam = t_base_tool @ t_tool_cam
-        velocity = base_twist_to_camera(tool_twist, t_base_tool[:3, :3], t_tool_cam)
-        return ArmState(t_base_cam[:3, 3].copy(), matrix_to_quat(t_base_cam[:3, :3]),
-                        velocity, t_ns)
 
     # -- beyond the protocol --------------------------------------------------------------
     async def set_teaching(self, enabled: bool) -> None:
@@ -250,36 +182,8 @@ class FrankaArm:
             raise self.fault
         await self._call(self.backend.poll, "poll")
 
-    # -- worker thread --------------------------------------------------------------------
-    def _tool_cam(self) -> np.ndarray:
-        if self.t_tool_cam is None:
-            raise ArmFault(self.device, "not connected (call connect() first)", "connection")
-        return self.t_tool_cam
-
-    def _send(self, twist_cam: np.ndarray) -> None:
-        self.backend.poll()
-        r_base_tool = self.backend.tool_pose()[:3, :3]
-        twist_base = camera_twist_to_base(twist_cam, r_base_tool, self._tool_cam())
+    def _send_base(self, twist_base: np.ndarray) -> None:
         self.backend.send_velocity(twist_base, self.config.hold_s)
 
-    def _read_state(self) -> tuple[int, np.ndarray, np.ndarray]:
-        self.backend.poll()
-        return time.monotonic_ns(), self.backend.tool_pose(), self.backend.tool_twist()
-
-    async def _call(self, fn: Callable[[], T], what: str, latch: bool = True) -> T:
-        try:
-            result = await self._worker.call(fn, what)
-        except ArmFault as fault:  # the binding hung
-            if latch:
-                self.fault = fault
-            raise
-        if not isinstance(result, BindingFailure):
-            return result
-        error = result.error
-        if isinstance(error, ValueError | TypeError):
-            raise error  # our own bad argument, not a robot fault
-        fault = arm_fault(error, self.device)
-        if latch:
-            self.fault = fault
-            log.error("%s", fault)
-        raise fault from (error if error is not fault else None)
+    def _fault_from(self, error: BaseException) -> ArmFault:
+        return arm_fault(error, self.device)

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from robotap.drivers.franka.frames import Extrinsics
+from robotap.drivers.frames import Extrinsics
 
 Positive = Annotated[float, msgspec.Meta(gt=0)]
 Factor = Annotated[float, msgspec.Meta(gt=0, le=1)]

@@ -14,30 +14,17 @@ Teaching: `set_teaching(True)` puts the arm in freedrive (teachMode).
 
 from __future__ import annotations
 
-import logging
 import time
-from collections.abc import Callable
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import numpy as np
 
 from robotap.drivers.errors import ArmFault
-from robotap.drivers.franka.faults import FrozenStateWatch
-from robotap.drivers.franka.frames import (
-    base_twist_to_camera,
-    camera_twist_to_base,
-    expand_twist,
-    limit_twist,
-    matrix_to_quat,
-    transform,
-)
-from robotap.drivers.franka.worker import BindingFailure, BindingWorker
-from robotap.drivers.protocols import ArmState
+from robotap.drivers.frames import transform
+from robotap.drivers.state_watch import FrozenStateWatch
 from robotap.drivers.ur.config import URConfig
 from robotap.drivers.ur.faults import safety_fault, ur_fault
-
-log = logging.getLogger(__name__)
-T = TypeVar("T")
+from robotap.drivers.velocity_arm import VelocityArm
 
 
 def rotation_vector_to_matrix(rv: np.ndarray) -> np.ndarray:
@@ -140,71 +127,24 @@ class RtdeBackend:
             self.receive.disconnect()
 
 
-class URArm:
+class URArm(VelocityArm):
     """The `Arm` protocol on a UR. `async with URArm(cfg) as arm:`."""
+
+    teaching_name = "teaching (freedrive) mode"
 
     def __init__(self, config: URConfig, backend: URBackend | None = None,
                  call_timeout_s: float = 1.0) -> None:
-        self.config = config
-        self.dof = config.dof
-        self.device = f"ur at {config.host}"
-        self.backend = backend if backend is not None else RtdeBackend()
+        super().__init__(config, backend if backend is not None else RtdeBackend(),
+                         f"ur at {config.host}", call_timeout_s, "ur")
         self.t_tool_cam = config.camera.matrix()  # TCP = flange (tcp_at_flange)
-        self.fault: ArmFault | None = None
-        self.teaching = False
-        self.commands = 0
-        self.clipped = 0
-        self._worker = BindingWorker(self.device, call_timeout_s, "ur")
 
-    async def __aenter__(self) -> URArm:
-        await self.connect()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.disconnect()
-
-    async def connect(self) -> None:
-        self.fault = None
-        self._worker.start()
-        try:
-            await self._call(lambda: self.backend.connect(self.config), "connect")
-        except BaseException:
-            await self._worker.close()
-            raise
-
-    async def disconnect(self) -> None:
-        if not self._worker.running:
-            return
-        try:
-            if self.fault is None and not self.teaching:
-                await self.stop()
-        finally:
-            await self._worker.close(self.backend.close)
-
-    async def command_velocity(self, velocity: np.ndarray) -> None:
-        if self.fault is not None:
-            raise self.fault
-        if self.teaching:
-            raise ArmFault(self.device, "velocity command while in teaching (freedrive) mode",
-                           "robot_mode", True)
-        twist, scale = limit_twist(expand_twist(velocity, self.dof),
-                                   self.config.max_linear_speed, self.config.max_angular_speed)
-        if scale < 1.0:
-            self.clipped += 1
-        await self._call(lambda: self._send(twist), "command velocity")
-        self.commands += 1
+    async def _connect(self) -> None:
+        await self._call(lambda: self.backend.connect(self.config), "connect")
 
     async def stop(self) -> None:
         if self.fault is not None or not self._worker.running:
             return
         await self._call(self.backend.stop, "stop")
-
-    async def read(self) -> ArmState:
-        t_ns, t_base_tool, tool_twist = await self._call(self._read_state, "read state")
-        t_base_cam = t_base_tool @ self.t_tool_cam
-        velocity = base_twist_to_camera(tool_twist, t_base_tool[:3, :3], self.t_tool_cam)
-        return ArmState(t_base_cam[:3, 3].copy(), matrix_to_quat(t_base_cam[:3, :3]),
-                        velocity, t_ns)
 
     async def set_teaching(self, enabled: bool) -> None:
         """Freedrive for kinesthetic demos (`read()` keeps working); commands refused."""
@@ -221,28 +161,8 @@ class URArm:
         self.fault = None
         await self._call(self.backend.poll, "poll")
 
-    def _send(self, twist_cam: np.ndarray) -> None:
-        self.backend.poll()
-        twist_base = camera_twist_to_base(twist_cam, self.backend.tool_pose()[:3, :3],
-                                          self.t_tool_cam)
+    def _send_base(self, twist_base: np.ndarray) -> None:
         self.backend.send_velocity(twist_base)
 
-    def _read_state(self) -> tuple[int, np.ndarray, np.ndarray]:
-        self.backend.poll()
-        return time.monotonic_ns(), self.backend.tool_pose(), self.backend.tool_twist()
-
-    async def _call(self, fn: Callable[[], T], what: str) -> T:
-        try:
-            result = await self._worker.call(fn, what)
-        except ArmFault as fault:
-            self.fault = fault
-            raise
-        if not isinstance(result, BindingFailure):
-            return result
-        error = result.error
-        if isinstance(error, ValueError | TypeError):
-            raise error
-        fault = ur_fault(error, self.device)
-        self.fault = fault
-        log.error("%s", fault)
-        raise fault from (error if error is not fault else None)
+    def _fault_from(self, error: BaseException) -> ArmFault:
+        return ur_fault(error, self.device)

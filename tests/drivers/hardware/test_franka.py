@@ -12,9 +12,7 @@ import pytest
 
 from robotap import messages as m
 from robotap.drivers.errors import ArmFault, protective_stop
-from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig
-from robotap.drivers.franka.faults import FrozenStateWatch, arm_fault, error_flags
-from robotap.drivers.franka.frames import (
+from robotap.drivers.frames import (
     base_twist_to_camera,
     camera_twist_to_base,
     expand_twist,
@@ -23,7 +21,10 @@ from robotap.drivers.franka.frames import (
     quat_to_matrix,
     transform,
 )
+from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig
+from robotap.drivers.franka.faults import arm_fault, error_flags
 from robotap.drivers.protocols import Arm
+from robotap.drivers.state_watch import FrozenStateWatch
 
 DOWN = np.diag([1.0, -1.0, -1.0])  # tool z pointing at the table (Franka's home pose)
 

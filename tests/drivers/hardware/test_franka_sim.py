@@ -18,8 +18,8 @@ from franky_sim import SimulationServer  # noqa: E402
 from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: E402
 
 from robotap.drivers.errors import ArmFault, protective_stop  # noqa: E402
+from robotap.drivers.frames import quat_to_matrix  # noqa: E402
 from robotap.drivers.franka import Extrinsics, FrankaArm, FrankaConfig  # noqa: E402
-from robotap.drivers.franka.frames import quat_to_matrix  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from robotap.drivers.errors import ArmFault
+from robotap.drivers.frames import matrix_to_quat, quat_to_matrix, transform
 from robotap.drivers.franka import Extrinsics
-from robotap.drivers.franka.frames import matrix_to_quat, quat_to_matrix, transform
 from robotap.drivers.protocols import Arm
 from robotap.drivers.ur import URArm, URConfig
 from robotap.drivers.ur.arm import pose_to_matrix, rotation_vector_to_matrix
