@@ -25,8 +25,8 @@ import numpy as np
 
 from robotap.drivers.basler.config import BaslerCameraConfig
 from robotap.drivers.errors import DeviceDisconnected
+from robotap.drivers.latest_frame import LatestFrameCamera
 from robotap.drivers.opencv.calibration import load_calibration, undistort_maps
-from robotap.drivers.opencv.latest import LatestFrame
 from robotap.drivers.protocols import Frame
 
 log = logging.getLogger(__name__)
@@ -56,22 +56,15 @@ def list_basler_cameras() -> list[dict[str, str]]:
             for d in pylon.TlFactory.GetInstance().EnumerateDevices()]
 
 
-class BaslerCamera:
+class BaslerCamera(LatestFrameCamera):
     """The `Camera` protocol on a Basler camera. `async with BaslerCamera(cfg) as cam:`."""
 
     def __init__(self, config: BaslerCameraConfig) -> None:
-        self.config = config
-        self.device = f"basler camera {config.serial or '(first found)'}"
+        super().__init__(config, f"basler camera {config.serial or '(first found)'}")
         self.width, self.height = config.width, config.height
         self.camera_matrix: np.ndarray | None = None
         self._cam: Any = None
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
-        self._latest = LatestFrame(self.device)
-        self._last_seq = 0
-        self._running = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.delivered = 0
-        self.dropped = 0
         self.failed_grabs = 0
 
     async def __aenter__(self) -> BaslerCamera:
@@ -125,17 +118,6 @@ class BaslerCamera:
                 cam.Close()
             except Exception as e:  # an unplugged camera cannot be closed cleanly
                 log.debug("%s: close: %s", self.device, e)
-
-    async def read(self) -> Frame:
-        if self._thread is None:
-            raise DeviceDisconnected(self.device, "not open (call open() first)")
-        timeout_s = (self.config.frame_timeout_s if self._last_seq else
-                     max(self.config.frame_timeout_s, self.config.first_frame_timeout_s))
-        frame, seq = await self._latest.next_after(self._last_seq, timeout_s)
-        self.dropped += seq - self._last_seq - 1
-        self._last_seq = seq
-        self.delivered += 1
-        return frame
 
     # -- set-up ---------------------------------------------------------------------------
     def _configure(self, cam: Any) -> None:

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 
 from robotap.drivers.errors import CameraStalled, DeviceDisconnected
+from robotap.drivers.latest_frame import LatestFrameCamera
 from robotap.drivers.opencv.calibration import load_calibration, undistort_maps
 from robotap.drivers.opencv.config import OpenCVCameraConfig
-from robotap.drivers.opencv.latest import LatestFrame
 from robotap.drivers.protocols import Frame
 
 log = logging.getLogger(__name__)
@@ -39,13 +39,12 @@ def is_video_file(source: int | str) -> bool:
     return isinstance(source, str) and Path(source).suffix.lower() in _VIDEO_SUFFIXES
 
 
-class OpenCVCamera:
+class OpenCVCamera(LatestFrameCamera):
     """The `Camera` protocol on cv2.VideoCapture. `async with OpenCVCamera(cfg) as cam:`;
     `open()`/`close()` for explicit control. `width`/`height` are the delivered size."""
 
     def __init__(self, config: OpenCVCameraConfig) -> None:
-        self.config = config
-        self.device = f"opencv camera {config.source!r}"
+        super().__init__(config, f"opencv camera {config.source!r}")
         self.is_file = is_video_file(config.source)
         self.width = config.width or 0
         self.height = config.height or 0
@@ -53,12 +52,6 @@ class OpenCVCamera:
         self.camera_matrix: np.ndarray | None = None  # after undistortion, if calibrated
         self._cap: cv2.VideoCapture | None = None
         self._maps: tuple[np.ndarray, np.ndarray] | None = None
-        self._latest = LatestFrame(self.device)
-        self._last_seq = 0
-        self._running = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.delivered = 0
-        self.dropped = 0  # captured frames no read() returned (superseded by newer ones)
 
     async def __aenter__(self) -> OpenCVCamera:
         await asyncio.to_thread(self.open)  # opening a device can take a second
@@ -135,16 +128,6 @@ class OpenCVCamera:
         cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
 
     # -- protocol -------------------------------------------------------------------------
-    async def read(self) -> Frame:
-        if self._thread is None:
-            raise DeviceDisconnected(self.device, "not open (call open() first)")
-        timeout_s = (self.config.frame_timeout_s if self._last_seq else
-                     max(self.config.frame_timeout_s, self.config.first_frame_timeout_s))
-        frame, seq = await self._latest.next_after(self._last_seq, timeout_s)
-        self.dropped += seq - self._last_seq - 1
-        self._last_seq = seq
-        self.delivered += 1
-        return frame
 
     # -- capture thread -------------------------------------------------------------------
     def _capture(self) -> None:

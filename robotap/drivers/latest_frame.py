@@ -12,7 +12,7 @@ import asyncio
 import threading
 import time
 
-from robotap.drivers.errors import CameraStalled, DriverError
+from robotap.drivers.errors import CameraStalled, DeviceDisconnected, DriverError
 from robotap.drivers.protocols import Frame
 
 
@@ -75,3 +75,33 @@ class LatestFrame:
 def _wake(fut: asyncio.Future[None]) -> None:
     if not fut.done():
         fut.set_result(None)
+
+
+class LatestFrameCamera:
+    """What cameras with a capture thread share (Basler, OpenCV): the thread `publish()`es
+    into `_latest`, `read()` hands over the newest frame. Counts: `delivered` frames
+    returned, `dropped` frames captured that no `read()` returned (superseded by newer).
+
+    config: has `frame_timeout_s` and `first_frame_timeout_s` (the first frame of a camera
+    just started may take longer: exposure, negotiation)."""
+
+    def __init__(self, config, device: str) -> None:
+        self.config = config
+        self.device = device
+        self._latest = LatestFrame(device)
+        self._last_seq = 0
+        self._running = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.delivered = 0
+        self.dropped = 0
+
+    async def read(self) -> Frame:
+        if self._thread is None:
+            raise DeviceDisconnected(self.device, "not open (call open() first)")
+        timeout_s = (self.config.frame_timeout_s if self._last_seq else
+                     max(self.config.frame_timeout_s, self.config.first_frame_timeout_s))
+        frame, seq = await self._latest.next_after(self._last_seq, timeout_s)
+        self.dropped += seq - self._last_seq - 1
+        self._last_seq = seq
+        self.delivered += 1
+        return frame
