@@ -16,6 +16,7 @@ import msgspec
 import numpy as np
 
 from robotap.arrays import NDArray, pack, unpack
+from robotap.motion_plan import StageKind
 
 NonNegInt = Annotated[int, msgspec.Meta(ge=0)]
 # A plan stage index (-1: none). The schema bounds it; whether it exists in the plan is the
@@ -269,7 +270,7 @@ Outcome = Literal["running", "succeeded", "failed", "idle"]
 class StageStatus(Message, frozen=True, kw_only=True):
     stage: StageIndex
     name: Text
-    kind: Text
+    kind: StageKind | Literal[""]  # the plan's tag of the stage; "" once the plan is done
     phase: str = ""
     demo: int = -1
     demo_frame: int = -1

@@ -163,6 +163,14 @@ class ConstantMotionStage(msgspec.Struct, frozen=True, kw_only=True, forbid_unkn
 
 Stage = ServoStage | GripperStage | ForceStage | ConstantMotionStage
 
+# A stage's kind: its tag in the plan file, and what StageStatus.kind carries on the bus.
+StageKind = Literal["servo", "gripper", "force", "constant_motion"]
+
+
+def stage_kind(stage: Stage) -> StageKind:
+    """The plan's tag of `stage` (msgspec's tag of its Struct type)."""
+    return type(stage).__struct_config__.tag
+
 
 class MotionPlan(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
     """format_version: `FORMAT_VERSION` of the code that wrote it.
@@ -427,7 +435,6 @@ def load_plan(path: str | os.PathLike[str]) -> MotionPlan:
 
 
 def _stage_row(i: int, stage: Stage) -> list[str]:
-    kind = type(stage).__name__
     timeout = getattr(stage, "timeout_s", None)
     if isinstance(stage, (ServoStage, ForceStage)):
         d, t, n = stage.segment.shape
@@ -441,8 +448,7 @@ def _stage_row(i: int, stage: Stage) -> list[str]:
         vel = ", ".join(f"{x:+.3f}" for x in stage.velocity)
         detail = f"{stage.frame} twist ({vel}) for {stage.duration_s:g} s"
         timeout = stage.duration_s
-    kind = {"ServoStage": "servo", "GripperStage": "gripper", "ForceStage": "force",
-            "ConstantMotionStage": "constant_motion"}[kind]
+    kind = stage_kind(stage)
     return [str(i), kind, stage.name, detail, "default" if timeout is None else f"{timeout:g} s"]
 
 

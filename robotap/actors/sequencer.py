@@ -27,7 +27,13 @@ from robotap.algorithms.stage_machine import (
 )
 from robotap.arrays import pack
 from robotap.log_limits import RateLimitedLog
-from robotap.motion_plan import ConstantMotionStage, ForceStage, GripperStage, MotionPlan
+from robotap.motion_plan import (
+    ConstantMotionStage,
+    ForceStage,
+    GripperStage,
+    MotionPlan,
+    stage_kind,
+)
 
 # Loop passes the sequencer gives the servo -> arm chain before stepping the stage machine
 # (measured in the sim at 320x240: 1 pass p99 6.0-7.0 ms, 4 passes 3.7-3.8 ms).
@@ -124,7 +130,7 @@ class SequencerActor(Actor):
         stage = self.plan.stages[i]
         self.publish(topics.STAGE_STATUS, m.StageStatus(
             stamp_ns=self.now_ns(), source=self.name, stage=i, name=stage.name,
-            kind=type(stage).__name__, outcome="failed", reason=reason))
+            kind=stage_kind(stage), outcome="failed", reason=reason))
 
     def _tracks_fit(self, tracks: m.PointTracks) -> bool:
         """Whether `tracks` are of a servo/force stage of this plan with its number of points;

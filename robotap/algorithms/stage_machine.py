@@ -55,6 +55,8 @@ from robotap.motion_plan import (
     GripperStage,
     MotionPlan,
     ServoStage,
+    StageKind,
+    stage_kind,
     validate_plan,
 )
 
@@ -283,7 +285,7 @@ class StageStatusOut(msgspec.Struct, frozen=True, kw_only=True):
 
     index: int
     name: str
-    kind: str
+    kind: StageKind | Literal[""]  # "" once the plan is done
     phase: str
     demo_index: int = -1
     frame_index: int = -1
@@ -320,12 +322,6 @@ def camera_twist_from_action(action: np.ndarray) -> np.ndarray:
     """The camera's twist in its own frame for a servo action-frame command ([4] or [6]): the
     action frame of `jacobian.py` is the negated camera twist, so this is `-action`."""
     return -np.asarray(action, dtype=np.float64)
-
-
-def stage_kind(stage: object) -> str:
-    """The plan's tag of a stage: servo, force, gripper, constant_motion."""
-    return {ServoStage: "servo", ForceStage: "force", GripperStage: "gripper",
-            ConstantMotionStage: "constant_motion"}[type(stage)]
 
 
 class _Segment:

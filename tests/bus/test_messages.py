@@ -92,3 +92,16 @@ def test_non_finite_twists_and_force_commands_do_not_travel():
         dec.decode(msgspec.msgpack.encode({"stamp_ns": 0, "twist": [0, float("inf"), 0, 0]}))
     with pytest.raises(ValueError, match="not finite"):
         m.ForceCommand(stamp_ns=0, active=True, vz=float("nan"))
+
+
+def test_a_stage_status_carries_the_plans_stage_kind_only():
+    from typing import get_args
+
+    from robotap.motion_plan import StageKind
+    for kind in (*get_args(StageKind), ""):
+        msg = m.StageStatus(stamp_ns=1, source="sequencer", stage=0, name="reach 0", kind=kind)
+        assert msgspec.msgpack.decode(msgspec.msgpack.encode(msg), type=m.StageStatus).kind == kind
+    bad = msgspec.msgpack.encode({"stamp_ns": 1, "source": "s", "stage": 0, "name": "x",
+                                  "kind": "ServoStage"})
+    with pytest.raises(msgspec.ValidationError, match="kind"):
+        msgspec.msgpack.decode(bad, type=m.StageStatus)
