@@ -35,6 +35,7 @@ from robotap.algorithms.synthetic_scenes import (
     make_rigid_scene,
     make_servo_demos,
 )
+from robotap.tracking.protocol import RecordedStateTracker
 
 
 def _demos(num: int, frames: int, rate: float, seed: int) -> dict[str, DemoSignals]:
@@ -101,7 +102,7 @@ def bench_tracking(config: str, points: int = 1000, frames: int = 300, num_demos
 
         world = SimWorld.create(cfg.sim)
     tracker = make_tracker(cfg.tracker, world)
-    if hasattr(tracker, "register_demo"):
+    if isinstance(tracker, RecordedStateTracker):
         for demo in demos:
             tracker.register_demo(demo)
     queries = sample_queries(demos, DenseTrackingParams(points=points, query_frames=8))

@@ -30,6 +30,7 @@ from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import cluster_dense
 from robotap.sim.reference_selection import query_bodies, stage_bodies
 from robotap.tracking.factory import make_tracker
+from robotap.tracking.protocol import RecordedStateTracker
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [p.stem for p in paths]
     world = SimWorld.create(cfg.sim)
     tracker = make_tracker(cfg.tracker, world)
-    if hasattr(tracker, "register_demo"):
+    if isinstance(tracker, RecordedStateTracker):
         for demo in demos:
             tracker.register_demo(demo)
     cache = Path(cfg.planning.cache_dir)

@@ -39,7 +39,7 @@ import numpy as np
 from robotap.algorithms.tapvid_metrics import visible_from_logits
 from robotap.atomic import atomic_path
 from robotap.tracking.classical import ClassicalTracker, logits_from_visibility
-from robotap.tracking.protocol import Tracker
+from robotap.tracking.protocol import LogitTracker, OfflineTracker, Tracker
 from robotap.tracking.video_io import VideoReadError, read_video
 
 TAPIR_MODULE = "robotap.tracking.tapir_backend"
@@ -106,22 +106,18 @@ def track_video(
     expected_dist_logits [N, T] float32. `progress(k)` is called after every k frames.
     """
     if mode == "offline":
-        offline = getattr(tracker, "track_offline", None)
-        if offline is None:
+        if not isinstance(tracker, OfflineTracker):
             raise CliError(f"backend {tracker.name!r} has no offline mode; use --mode online")
-        tracks, occ, expd = offline(frames, queries)
+        tracks, occ, expd = tracker.track_offline(frames, queries)
         if progress is not None:
             progress(frames.shape[0])
     elif mode == "online":
         tracker.set_queries(tracker.query_features(frames, queries))
-        step_logits = getattr(tracker, "step_logits", None)
-        step_with_logits = getattr(tracker, "step_with_logits", None)
+        with_logits = isinstance(tracker, LogitTracker)
         points, occ_list, expd_list = [], [], []
         for frame in frames:
-            if step_logits is not None:
-                p, o, e = step_logits(frame)
-            elif step_with_logits is not None:
-                p, _, o, e = step_with_logits(frame)
+            if with_logits:
+                p, o, e = tracker.step_logits(frame)
             else:
                 p, visibility = tracker.step(frame)
                 o, e = logits_from_visibility(visibility)

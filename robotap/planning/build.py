@@ -50,7 +50,12 @@ from robotap.planning.dense_tracking import (
     merge_dense,
     track_demos,
 )
-from robotap.tracking.protocol import Tracker, concat_features, subset_features
+from robotap.tracking.protocol import (
+    RecordedStateTracker,
+    Tracker,
+    concat_features,
+    subset_features,
+)
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -336,7 +341,7 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
 
     demos = [read_demo(p) for p in demo_paths]
     names = [Path(p).stem for p in demo_paths]
-    if hasattr(tracker, "register_demo"):
+    if isinstance(tracker, RecordedStateTracker):
         for demo in demos:
             tracker.register_demo(demo)
     bar = Progress(sum(len(d) for d in demos), "tracking demos", "frames", enabled=progress)

@@ -17,7 +17,13 @@ import numpy as np
 
 from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
-from robotap.tracking.protocol import QueryFeatures, Tracker, concat_features, subset_features
+from robotap.tracking.protocol import (
+    QueryFeatures,
+    Tracker,
+    VideoTracker,
+    concat_features,
+    subset_features,
+)
 
 
 class DenseTrackingParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -121,7 +127,7 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     total = sum(len(demo.frames) for demo in demos)
     done = 0
     tracks, visible = [], []
-    by_video = hasattr(tracker, "track_video")
+    by_video = isinstance(tracker, VideoTracker)
     if by_video and anchors is None:
         anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
     for d, demo in enumerate(demos):

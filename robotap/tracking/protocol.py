@@ -13,7 +13,8 @@ import numpy as np
 
 from robotap.query_features import QueryFeatures, concat_features, subset_features
 
-__all__ = ["QueryFeatures", "Tracker", "concat_features", "subset_features"]
+__all__ = ["LogitTracker", "OfflineTracker", "QueryFeatures", "RecordedStateTracker",
+           "Tracker", "VideoTracker", "concat_features", "subset_features"]
 
 
 @runtime_checkable
@@ -42,4 +43,41 @@ class Tracker(Protocol):
         frame: [H, W, 3] uint8.
         Returns points [N, 2] float32 (x, y) pixels of `frame`, visibility [N] float32 in [0, 1].
         """
+        ...
+
+
+# What some trackers can do beyond `Tracker`: each ability one Protocol, checked with
+# isinstance where it is used (runtime_checkable checks the method's presence).
+
+@runtime_checkable
+class LogitTracker(Protocol):
+    def step_logits(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As `Tracker.step`, with TAPIR's logits instead of a visibility: points [N, 2]
+        float32 (x, y) px, occlusion_logits [N], expected_dist_logits [N] (for TAP-Vid)."""
+        ...
+
+
+@runtime_checkable
+class VideoTracker(Protocol):
+    def track_video(self, frames: np.ndarray, features: QueryFeatures, starts: np.ndarray,
+                    own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Track a recorded video [T, H, W, 3], each point from its start frame `starts` [N]
+        forward and backward (own [N] bool: the point was queried in this video). Returns
+        points [N, T, 2] and visibility [N, T]."""
+        ...
+
+
+@runtime_checkable
+class OfflineTracker(Protocol):
+    def track_offline(self, frames: np.ndarray, queries: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Whole-video tracking: tracks [N, T, 2], occlusion and expected_dist logits [N, T]."""
+        ...
+
+
+@runtime_checkable
+class RecordedStateTracker(Protocol):
+    def register_demo(self, demo) -> None:
+        """Learn what the tracker needs of a recorded demo beyond its frames (the sim
+        oracle: the physics state of every frame)."""
         ...

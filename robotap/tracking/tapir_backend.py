@@ -201,11 +201,16 @@ class TapirTracker:
 
     def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Returns points [N, 2] float32 (x, y) pixels of `frame`, visibility [N] in [0, 1]."""
-        tracks, vis, _, _ = self.step_with_logits(frame)
+        tracks, vis, _, _ = self._step_all(frame)
         return tracks, vis
 
-    def step_with_logits(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """As `step`, plus the occlusion and expected_dist logits [N] (for evaluation)."""
+    def step_logits(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`LogitTracker`: points [N, 2], occlusion and expected_dist logits [N]."""
+        tracks, _, occ, expd = self._step_all(frame)
+        return tracks, occ, expd
+
+    def _step_all(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points, visibility, occlusion and expected_dist logits of one step."""
         if self._state is None or self._query is None:
             raise RuntimeError("step before set_queries")
         frame = np.asarray(frame)

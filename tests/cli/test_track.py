@@ -117,7 +117,7 @@ def test_offline_needs_a_backend_that_has_it(clip):
 
 def test_tapir_backend_is_built_from_the_checkpoint(tmp_path, clip, inputs, monkeypatch):
     # The CLI's seam to the TAPIR backend, without JAX: a stand-in module offering
-    # TapirTracker.from_checkpoint and step_with_logits, as robotap.tracking.tapir_backend does.
+    # TapirTracker.from_checkpoint and step_logits, as robotap.tracking.tapir_backend does.
     import sys
     import types
 
@@ -141,9 +141,9 @@ def test_tapir_backend_is_built_from_the_checkpoint(tmp_path, clip, inputs, monk
         def set_queries(self, features):
             pass
 
-        def step_with_logits(self, frame):
+        def step_logits(self, frame):
             n = len(self.q)
-            return (self.q[:, [2, 1]], np.ones(n), np.full(n, -3.0), np.full(n, 2.0))
+            return (self.q[:, [2, 1]], np.full(n, -3.0), np.full(n, 2.0))
 
     module = types.ModuleType("fake_tapir_backend")
     module.TapirTracker = FakeTapir
