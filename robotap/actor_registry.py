@@ -106,6 +106,8 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
             from robotap.drivers.sim.devices import SimWorld
 
             world = SimWorld.create(cfg.sim)
+            if cfg.sim.realtime:  # another process, or a person, is on the wall clock
+                world.clock.pace_realtime()
         res.world = world
         res.camera, res.arm = world.camera, world.arm
         res.gripper, res.force_torque = world.gripper, world.force_torque

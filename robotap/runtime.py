@@ -145,7 +145,7 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
         ctx = ActorContext(bus, clock)
         devices.release_stop = devices.release_stop or asyncio.Event()
         actors: list[Actor] = [build_actor(name, ctx, cfg, devices) for name in actor_names]
-        sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer",))
+        sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer", "recorder"))
         sup.install_signal_handlers(release_stop=devices.release_stop)
         seen: dict = {}
         background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0)),

@@ -2,21 +2,26 @@
 ("we move the robot via the Franka cuff ... we used a keyboard to open and close the gripper").
 
 At every camera frame while recording it samples the arm state (`Arm.read()`), the newest
-gripper state and wrench, and keeps them with the frame; keys (from a terminal, or any
-`keys` async iterator in tests) drive it:
+gripper state and wrench, and keeps them with the frame; single keys (a terminal in raw
+mode: no Enter; any `keys` async iterator in tests) drive it:
 
     r  start / stop a recording (stop writes the demo)     g  toggle the gripper
     x  discard the current recording                       q  quit
 
-Demos are written in robotap's demo format (`robotap/demo_format.py`, atomic), the same
-files the simulated recorder writes, as `<out_dir>/<task>_<NNNN>.npz`.
+While a recording runs the arm is in its teaching mode (`TeachableArm.set_teaching`: the
+Franka's guiding mode, the UR's freedrive), so the person moves it by hand; it leaves
+teaching mode when the recording stops, is discarded, or the recorder ends. A state line
+(`display`) says what is going on. Demos are written in robotap's demo format
+(`robotap/demo_format.py`, atomic), the same files the simulated recorder writes, as
+`<out_dir>/<task>_<NNNN>.npz`, on a worker thread: the camera keeps being read meanwhile.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import sys
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import msgspec
@@ -26,7 +31,7 @@ from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
 from robotap.demo_format import Demo, list_demos, make_metadata, write_demo
-from robotap.drivers.protocols import Arm
+from robotap.drivers.protocols import Arm, TeachableArm
 
 
 class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -41,14 +46,39 @@ class RecorderConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 async def terminal_keys() -> AsyncIterator[str]:
-    """Single characters typed on stdin (one per line if stdin is not a terminal)."""
+    """Keys typed on stdin: on a terminal one at a time as pressed (cbreak mode, restored at
+    the end); otherwise (a pipe, a script) the characters of each line."""
     loop = asyncio.get_running_loop()
-    while True:
-        line = await loop.run_in_executor(None, sys.stdin.readline)
-        if not line:
-            return
-        for ch in line.strip():
+    if not sys.stdin.isatty():
+        while True:
+            line = await loop.run_in_executor(None, sys.stdin.readline)
+            if not line:
+                return
+            for ch in line.strip():
+                yield ch
+    import termios
+    import tty
+
+    fd = sys.stdin.fileno()
+    saved = termios.tcgetattr(fd)
+    try:
+        tty.setcbreak(fd)
+        while True:
+            ch = await loop.run_in_executor(None, sys.stdin.read, 1)
+            if not ch:
+                return
             yield ch
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def print_state(line: str) -> None:
+    """The recorder's state line: rewritten in place on a terminal, one line each otherwise."""
+    if sys.stdout.isatty():
+        sys.stdout.write("\r\x1b[2K" + line)
+    else:
+        sys.stdout.write(line + "\n")
+    sys.stdout.flush()
 
 
 class RecorderActor(Actor):
@@ -56,16 +86,21 @@ class RecorderActor(Actor):
     outputs = (topics.GRIPPER_COMMAND,)
 
     def __init__(self, name: str, ctx: ActorContext, arm: Arm, cfg: RecorderConfig,
-                 keys: AsyncIterator[str] | None = None) -> None:
+                 keys: AsyncIterator[str] | None = None,
+                 display: Callable[[str], None] | None = print_state) -> None:
         super().__init__(name, ctx)
         self.arm = arm
         self.cfg = cfg
         self.keys = keys
+        self.display = display
         self.recording = False
+        self.teaching = False
         self.gripper_closed = False
         self.written: list[Path] = []
         self._rows: list[tuple] = []
         self._frames: list[np.ndarray] = []
+        self._shown_at = -1  # frame count at the last state line while recording
+        self._last_line = ""
 
     async def run(self) -> None:
         gripper = self.subscribe(topics.GRIPPER_STATE)
@@ -82,6 +117,7 @@ class RecorderActor(Actor):
         pump_task = asyncio.create_task(pump())
         sel = Select(self.clock, frame=frames, key=_QueueInbox(key_queue))
         self.log.info("recorder ready: r = start/stop, g = gripper, x = discard, q = quit")
+        self._show()
         try:
             while True:
                 got = await sel.wait()
@@ -91,19 +127,27 @@ class RecorderActor(Actor):
                     key = got["key"]
                     if key is None or key == "q":
                         if self.recording:
-                            self._finish()
+                            await self._finish()
                         return
-                    self._on_key(key)
+                    await self._on_key(key)
         finally:
             sel.close()
             pump_task.cancel()
+            # Never leave the arm limp: teaching off whatever ended the recorder.
+            if self.teaching:
+                with contextlib.suppress(Exception):
+                    await self._set_teaching(False)
+            if self.display is not None:
+                self.display(f"recorder done: {len(self.written)} demos written")
 
-    def _on_key(self, key: str) -> None:
+    async def _on_key(self, key: str) -> None:
         if key == "r":
             if self.recording:
-                self._finish()
+                await self._finish()
             else:
+                await self._set_teaching(True)
                 self.recording, self._rows, self._frames = True, [], []
+                self._shown_at = -1
                 self.log.info("recording started")
         elif key == "g":
             self.gripper_closed = not self.gripper_closed
@@ -112,13 +156,43 @@ class RecorderActor(Actor):
                 stamp_ns=self.now_ns(), source=self.name, action="width", width_m=width))
         elif key == "x" and self.recording:
             self.recording, self._rows, self._frames = False, [], []
+            await self._set_teaching(False)
             self.log.info("recording discarded")
+        self._show()
+
+    async def _set_teaching(self, enabled: bool) -> None:
+        if isinstance(self.arm, TeachableArm):
+            await self.arm.set_teaching(enabled)
+        elif enabled:
+            self.log.warning("the arm has no teaching mode: move it by its own means")
+        self.teaching = enabled
+
+    def _show(self) -> None:
+        if self.display is None:
+            return
+        grip = "closed" if self.gripper_closed else "open"
+        if self.recording:
+            n = len(self._frames)
+            seconds = (self._rows[-1][0] - self._rows[0][0]) / 1e9 if len(self._rows) > 1 else 0.0
+            line = (f"REC {self.cfg.task} demo {self._next_index()}: {n} frames, {seconds:.1f} s, "
+                    f"gripper {grip}, teaching {'on' if self.teaching else 'off'} | "
+                    "r stop + save, x discard, g gripper")
+        else:
+            line = (f"ready: {len(self.written)} demos written to {self.cfg.out_dir}, gripper "
+                    f"{grip} | r record, g gripper, q quit")
+        if line != self._last_line:
+            self._last_line = line
+            self.display(line)
+
+    def _next_index(self) -> int:
+        out = Path(self.cfg.out_dir)
+        return len(list_demos(out)) if out.exists() else 0
 
     async def _sample(self, frame: m.CameraFrame, grip: m.GripperState | None,
                       wrench: m.Wrench | None) -> None:
         if len(self._frames) >= self.cfg.max_frames:
             self.log.warning("max_frames reached: stopping the recording")
-            self._finish()
+            await self._finish()
             return
         state = await self.arm.read()
         self._frames.append(np.array(frame.image()))
@@ -127,21 +201,30 @@ class RecorderActor(Actor):
             np.asarray(state.velocity, float),
             grip.opening if grip else np.nan, grip.width_m if grip else np.nan,
             np.array([*wrench.force, *wrench.torque]) if wrench else np.full(6, np.nan)))
+        if len(self._frames) - self._shown_at >= 10:  # about a line a second at 10 Hz
+            self._shown_at = len(self._frames)
+            self._show()
 
-    def _finish(self) -> None:
+    async def _finish(self) -> None:
         self.recording = False
-        if not self._frames:
+        await self._set_teaching(False)
+        rows, frames, self._rows, self._frames = self._rows, self._frames, [], []
+        if not frames:
+            self._show()
             return
-        t, pose, vel, opening, width, wr = (np.asarray(c) for c in zip(*self._rows, strict=True))
+        t, pose, vel, opening, width, wr = (np.asarray(c) for c in zip(*rows, strict=True))
         dt = np.diff(t) / 1e9
         hz = float(1.0 / np.median(dt)) if dt.size else 10.0
         meta = make_metadata(self.cfg.task, hz, t, pose, vel, opening, width, wr, source="robot")
-        out = Path(self.cfg.out_dir)
-        index = len(list_demos(out)) if out.exists() else 0
-        path = write_demo(out / f"{self.cfg.task}_{index:04d}.npz", Demo(meta, np.stack(self._frames)))
+        path = Path(self.cfg.out_dir) / f"{self.cfg.task}_{self._next_index():04d}.npz"
+        if self.display is not None:
+            self.display(f"writing {path} ({len(frames)} frames) ...")
+        # Compressing minutes of frames takes seconds: off the event loop, so the camera and
+        # the other actors on this loop keep running.
+        await asyncio.to_thread(write_demo, path, Demo(meta, np.stack(frames)))
         self.written.append(path)
-        self.log.info("wrote %s (%d frames)", path, len(self._frames))
-        self._rows, self._frames = [], []
+        self.log.info("wrote %s (%d frames)", path, len(frames))
+        self._show()
 
 
 class _QueueInbox:

@@ -79,6 +79,15 @@ class Arm(Protocol):
 
 
 @runtime_checkable
+class TeachableArm(Protocol):
+    """An arm a person can move by hand (kinesthetic teaching: Franka guiding mode, UR
+    freedrive, the sim's hand); velocity commands are refused while it is on."""
+
+    async def set_teaching(self, enabled: bool) -> None:
+        ...
+
+
+@runtime_checkable
 class Gripper(Protocol):
     max_width: float  # m
 

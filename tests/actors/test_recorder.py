@@ -60,3 +60,66 @@ async def test_keys_record_a_demo_in_the_demo_format_and_toggle_the_gripper(tmp_
     np.testing.assert_allclose(demo.array("wrench")[:, 2], -0.8)
     [grip] = bus.sent(topics.GRIPPER_COMMAND)
     assert grip.width_m == 0.0  # first toggle closes
+
+
+class TeachArm(PoseArm):
+    """An arm with a teaching mode that records when it is switched."""
+
+    def __init__(self, clock):
+        super().__init__(clock)
+        self.modes = []
+
+    async def set_teaching(self, enabled):
+        self.modes.append(enabled)
+
+
+async def test_the_arm_is_taught_only_while_a_recording_runs_and_the_state_is_shown(tmp_path):
+    bus, clock = FakeBus(), FakeClock()
+    keys: asyncio.Queue = asyncio.Queue()
+
+    async def key_stream():
+        while (k := await keys.get()) is not None:
+            yield k
+
+    lines = []
+    arm = TeachArm(clock)
+    actor = RecorderActor("recorder", ActorContext(bus, clock), arm,
+                          RecorderConfig(out_dir=str(tmp_path), task="teach"), key_stream(),
+                          display=lines.append)
+    task = await start(actor)
+
+    async def frames(n):
+        for seq in range(n):
+            t = clock.now_ns()
+            img = np.full((8, 8, 3), seq, np.uint8)
+            bus.publish(topics.CAMERA_FRAME, m.CameraFrame.from_image(
+                img, frame_seq=seq, capture_ns=t, stamp_ns=t))
+            await clock.advance(100 * MS)
+
+    async def key(k):
+        await keys.put(k)
+        for _ in range(20):  # the key reaches the actor, a written demo reaches the disk
+            await clock.advance(0)
+            await asyncio.sleep(0.01)
+
+    await key("r")
+    assert arm.modes == [True] and actor.teaching
+    await frames(12)
+    await key("x")  # discarded: teaching off, nothing written
+    assert arm.modes == [True, False] and not actor.written
+    await key("r")
+    await frames(3)
+    await key("r")  # saved: teaching off, one demo
+    assert arm.modes == [True, False, True, False]
+    assert [p.name for p in actor.written] == ["teach_0000.npz"]
+    assert read_demo(actor.written[0]).frames.shape[0] == 3
+    await key("r")  # a recording still running when the recorder quits: saved, arm released
+    await frames(2)
+    await keys.put("q")
+    await asyncio.wait_for(task, 2)
+    assert arm.modes[-1] is False and len(actor.written) == 2
+    # About a line a second while recording (every 10th frame at 10 Hz), each line once.
+    assert any(line.startswith("REC teach demo 0: 9 frames, 0.8 s") for line in lines), lines
+    assert all(a != b for a, b in zip(lines, lines[1:])), lines
+    assert lines[-1] == "recorder done: 2 demos written"
+    assert any(line.startswith("writing ") for line in lines)

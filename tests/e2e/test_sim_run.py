@@ -59,7 +59,7 @@ def world(tmp_path_factory):
         path = "{root}/pick_place.plan"
         [episodes]
         count = 1
-        demos = 2
+        demos = 4
         demos_dir = "{root}/demos"
         max_seconds = 45
     """))
@@ -73,15 +73,15 @@ def test_pick_place_episode_end_to_end(world):
     assert code == 0, out[-4000:]
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["task"] == "pick_place" and summary["episodes"] == 1
-    # The plan ran to its end and the cube, which started 10-30 cm away, is on the pad.
-    # (Whether it is within the task's 15 mm is the success rate's business, measured by the
-    # demo over 20 episodes, not a fixed test: with 2 demos at 320x240 it lands 10-22 mm off.)
+    # The plan ran to its end and the cube, which started 10-30 cm away, is on the pad within
+    # the task's 15 mm (4 demos at 320x240: 0.4, 1.6 and 1.9 mm on seeds 1000-1002).
     assert "plan succeeded (all" in out, out[-3000:]
-    assert summary["placement_error_mm_median"] < 40.0, out[-3000:]
+    assert summary["successes"] == 1, out[-3000:]
+    assert summary["placement_error_mm_median"] < 15.0, out[-3000:]
     assert summary["latency_ms_p99"] is not None
     assert summary["score_medians"]["placement_error_mm"] == summary["placement_error_mm_median"]
     assert (root / "pick_place.plan").exists()
-    assert len(list((root / "demos").glob("*.npz"))) == 2
+    assert len(list((root / "demos").glob("*.npz"))) == 4
     [rrd] = list((root / "runs").rglob("episode_01000.rrd"))
     entities = {str(c.entity_path) for c in RrdReader(rrd).stream().to_chunks()}
     assert {"/camera/image", "/camera/points", "/camera/goals", "/camera/motion", "/stage",
@@ -141,7 +141,7 @@ def test_two_processes_on_loopback_run_an_episode_under_mtls(world, certs):
                 p.kill()
     assert robot.returncode == 0, out[-4000:]
     summary = json.loads(out.strip().splitlines()[-1])
-    assert summary["placement_error_mm_median"] < 40.0, out[-4000:] + brain_out[-2000:]
+    assert summary["placement_error_mm_median"] < 15.0, out[-4000:] + brain_out[-2000:]
     assert "plan succeeded" in brain_out, brain_out[-3000:]
     # The robot side measured latency across the process boundary from message stamps.
     assert summary["latency_ms_p99"] is not None

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from robotap.drivers.errors import ArmFault
 from robotap.drivers.protocols import ArmState, Frame
 from robotap.sim import robot
 from robotap.sim.clock import SimClock
@@ -86,14 +87,32 @@ class SimCamera:
 
 
 class SimArm:
-    """The 4-DoF (x, y, z, rz) wrist. A 6-vector command is accepted if wx = wy = 0."""
+    """The 4-DoF (x, y, z, rz) wrist. A 6-vector command is accepted if wx = wy = 0.
+
+    Teaching mode (`set_teaching`) refuses velocity commands, as the real arms do; the
+    simulated person's hand then moves the wrist (`hand_velocity`)."""
 
     dof = 4
 
     def __init__(self, world: SimWorld) -> None:
         self.world = world
+        self.teaching = False
+
+    async def set_teaching(self, enabled: bool) -> None:
+        if enabled:
+            await self.stop()
+        self.teaching = enabled
+
+    def hand_velocity(self, velocity: np.ndarray) -> None:
+        """The person's hand moving the wrist in teaching mode: [4] m/s, rad/s."""
+        if not self.teaching:
+            raise ArmFault("sim arm", "moved by hand outside teaching mode", "robot_mode", True)
+        self.world.physics.set_ee_velocity(np.asarray(velocity, dtype=float))
 
     async def command_velocity(self, velocity: np.ndarray) -> None:
+        if self.teaching:
+            raise ArmFault("sim arm", "velocity command while in teaching mode", "robot_mode",
+                           True)
         v = np.asarray(velocity, dtype=float)
         if v.shape == (6,):
             if abs(v[3]) > 1e-12 or abs(v[4]) > 1e-12:
