@@ -120,6 +120,6 @@ async def test_the_arm_is_taught_only_while_a_recording_runs_and_the_state_is_sh
     assert arm.modes[-1] is False and len(actor.written) == 2
     # About a line a second while recording (every 10th frame at 10 Hz), each line once.
     assert any(line.startswith("REC teach demo 0: 9 frames, 0.8 s") for line in lines), lines
-    assert all(a != b for a, b in zip(lines, lines[1:])), lines
+    assert all(a != b for a, b in zip(lines, lines[1:], strict=False)), lines
     assert lines[-1] == "recorder done: 2 demos written"
     assert any(line.startswith("writing ") for line in lines)
