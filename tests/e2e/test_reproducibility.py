@@ -80,7 +80,7 @@ def small_task(tmp_path_factory):
         first_seed = 1000
         demos = 2
         demos_dir = "{root}/demos"
-        max_seconds = 25
+        max_seconds = 12
         [monitor]
         sink = "none"
     """))
