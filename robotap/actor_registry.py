@@ -21,6 +21,7 @@ from robotap.actors.recorder import RecorderActor
 from robotap.actors.sequencer import SequencerActor
 from robotap.actors.servo import ServoActor
 from robotap.actors.tracker import TrackerActor
+from robotap.clock import Clock
 from robotap.config import DevicesSection, RuntimeConfig
 from robotap.motion_plan import MotionPlan, load_plan
 
@@ -33,7 +34,13 @@ class Resources:
     arm: Any = None
     gripper: Any = None
     force_torque: Any = None
-    world: Any = None  # the SimWorld when devices.backend == "sim"
+    world: Any = None  # the SimWorld when devices.backend == "sim" (the oracle tracker reads it)
+    # The devices' own timeline when they are simulated (time is the physics time; the
+    # runtime drives it with the actors); None: the wall clock.
+    clock: Clock | None = None
+    # Simulated seconds between a frame's capture and its tracks (`sim.perception_latency_s`);
+    # 0 on hardware, where the latency is real.
+    perception_latency_s: float | str = 0.0
     plan: MotionPlan | None = None
     tracker: Any = None
     # Set by the local operator (SIGUSR1 to this process) to release a protective stop.
@@ -69,8 +76,8 @@ ACTORS: dict[str, Builder] = {
                                            cfg.control.limits, cfg.arm.dof,
                                            release=r.release_stop),
     "tracker": lambda n, ctx, cfg, r: TrackerActor(
-        n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.world is None,
-        latency_s=cfg.sim.perception_latency_s if r.world is not None else 0.0),
+        n, ctx, _need(r, "tracker", n), _need(r, "plan", n), in_thread=r.clock is None,
+        latency_s=r.perception_latency_s),
     "sequencer": lambda n, ctx, cfg, r: SequencerActor(
         n, ctx, _need(r, "plan", n), cfg.control, cfg.sequencer),
     "servo": lambda n, ctx, cfg, r: ServoActor(
@@ -108,7 +115,8 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
             world = SimWorld.create(cfg.sim)
             if cfg.sim.realtime:  # another process, or a person, is on the wall clock
                 world.clock.pace_realtime()
-        res.world = world
+        res.world, res.clock = world, world.clock
+        res.perception_latency_s = cfg.sim.perception_latency_s
         res.camera, res.arm = world.camera, world.arm
         res.gripper, res.force_torque = world.gripper, world.force_torque
     if names & NEEDS_PLAN:

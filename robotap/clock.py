@@ -9,7 +9,7 @@ import asyncio
 import heapq
 import itertools
 import time
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 
 class Clock(Protocol):
@@ -19,6 +19,15 @@ class Clock(Protocol):
 
     async def sleep_until(self, t_ns: int) -> None:
         """Return once `now_ns() >= t_ns`."""
+        ...
+
+
+@runtime_checkable
+class DrivenClock(Clock, Protocol):
+    """A timeline that moves only while `run()` drives it (a simulator's physics): the process
+    that owns it runs `run()` beside its actors."""
+
+    async def run(self) -> None:
         ...
 
 

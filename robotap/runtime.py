@@ -20,7 +20,7 @@ from robotap.actors.base import Actor, ActorContext, Select
 from robotap.actors.supervisor import Supervisor
 from robotap.bus import FakeBus
 from robotap.bus.base import Bus
-from robotap.clock import Clock, MonotonicClock
+from robotap.clock import Clock, DrivenClock, MonotonicClock
 from robotap.config import RuntimeConfig
 from robotap.drivers.errors import DriverError
 from robotap.drivers.hardware import open_hardware
@@ -133,9 +133,9 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
 
 async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
                clock: Clock | None, stop_on_protective_stop: bool) -> RunReport:
-    # In simulation time is the physics time: the world's clock paces every actor.
-    sim_clock = devices.world.clock if devices.world is not None else None
-    clock = clock or sim_clock or MonotonicClock()
+    # Simulated devices bring their own timeline (the physics time), which paces every actor.
+    driven = devices.clock if isinstance(devices.clock, DrivenClock) else None
+    clock = clock or devices.clock or MonotonicClock()
     try:
         bus = await open_bus(cfg)
     except RuntimeError as exc:
@@ -150,8 +150,8 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
         seen: dict = {}
         background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0)),
                       asyncio.create_task(watch_outcome(bus, sup, seen, stop_on_protective_stop))]
-        if sim_clock is not None and clock is sim_clock:
-            background.append(asyncio.create_task(sim_clock.run()))
+        if driven is not None and clock is driven:
+            background.append(asyncio.create_task(driven.run()))
         try:
             reason = await sup.run(cfg.runtime.duration_s)
         finally:

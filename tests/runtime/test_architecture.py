@@ -15,4 +15,4 @@ def test_the_import_contracts_hold():
     exe = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or "lint-imports"
     p = subprocess.run([exe, "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
-    assert "4 kept, 0 broken" in p.stdout
+    assert "5 kept, 0 broken" in p.stdout
