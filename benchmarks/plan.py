@@ -3,11 +3,14 @@
 `robotap-bench plan [--settings K,N,T ...] [--seeds S ...] [--steps-per-phase 100]
     [--restarts 2] [--refine-steps 300] [--track-config configs/sim_pick_place.toml]`
 Clustering runs on synthetic rigid scenes (body 0 = static world under a moving camera,
-K-1 moving objects, 0.5 px noise, occlusions), split up to K + extra clusters, then deleted
-down to K (over-segmenting then deleting is markedly more reliable than splitting to K),
-then refitted; the best of `--restarts` fits is kept (`ClusterParams.restarts`).
-Tracking: 1000 query points through 6 demos x 300 frames with the config's tracker backend
-(the recorded sim demos, each played forwards then backwards to make 300 frames; no cache).
+K-1 moving objects, 0.5 px noise, occlusions) with the plan builder's schedule by default
+(`--schedule planner`: split to `planning.max_clusters` = 6 whatever K is, delete none, the
+planner's refit and restarts): the scores are ARI against the bodies (which counts a body
+cut in two against it) and purity (the share of points in a cluster whose majority body is
+theirs: what the cluster votes need). `--schedule reference` splits to K + 2 and deletes
+back to K (knowing K, which the planner does not).
+Tracking: 1000 query points through the 6 demos of the config with its tracker backend, as
+the plan builder tracks them (`track_demos` with the phase anchors; no cache).
 Segmentation: 6 demos x 300 frames (gripper + force events, alignment of every segment).
 Selection: one servo segment of 6 demos x 1000 points x 100 aligned samples, lego_stack
 preset and auto.
@@ -35,6 +38,7 @@ from robotap.algorithms.synthetic_scenes import (
     make_rigid_scene,
     make_servo_demos,
 )
+from robotap.planning.config import PlanningSection
 from robotap.tracking.protocol import RecordedStateTracker
 
 
@@ -77,18 +81,19 @@ def bench_selection() -> tuple[float, float, float]:
             float(np.mean(demos.labels[auto.indices] == TARGET_BODY)))
 
 
-def bench_tracking(config: str, points: int = 1000, frames: int = 300, num_demos: int = 6
+def bench_tracking(config: str, points: int = 1000, num_demos: int = 6
                    ) -> tuple[float | None, str]:
-    """Seconds to track `points` queries through `num_demos` x `frames` frames of the sim
-    demos of `config` with its tracker backend, and what was tracked (or why not)."""
+    """Seconds to track `points` queries through the `num_demos` sim demos of `config` with
+    its tracker backend, the way the plan builder does (nothing cached), and what was
+    tracked (or why not)."""
     from pathlib import Path
 
     from robotap.config import RuntimeConfig
     from robotap.config_loader import load_config
     from robotap.demo_format import list_demos, read_demo
-    from robotap.planning.dense_tracking import DenseTrackingParams, sample_queries
+    from robotap.planning.build import plan_segments, segment_anchors
+    from robotap.planning.dense_tracking import DenseTrackingParams, track_demos
     from robotap.tracking.factory import make_tracker
-    from robotap.tracking.protocol import concat_features, subset_features
 
     cfg = load_config(config, RuntimeConfig, [])
     folder = Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
@@ -105,25 +110,25 @@ def bench_tracking(config: str, points: int = 1000, frames: int = 300, num_demos
     if isinstance(tracker, RecordedStateTracker):
         for demo in demos:
             tracker.register_demo(demo)
-    queries = sample_queries(demos, DenseTrackingParams(points=points, query_frames=8))
+    # As the plan builder tracks them: `track_demos` with the segments' phase anchors (the
+    # classical tracker then tracks each recorded video from each point's start frame).
+    segments = plan_segments(demos, [p.stem for p in paths], cfg.planning)
+    params = DenseTrackingParams(points=points, query_frames=8)
     start = time.perf_counter()
-    features = concat_features([
-        tracker.query_features(demo.frames, queries[queries[:, 0] == d][:, 1:4])
-        for d, demo in enumerate(demos)])
-    chunk = getattr(tracker, "max_queries", None) or features.count
-    for demo in demos:
-        # Forwards then backwards until `frames` frames: a continuous 300-frame video.
-        cycle = np.r_[np.arange(len(demo.frames)), np.arange(len(demo.frames) - 2, 0, -1)]
-        order = np.resize(cycle, frames)
-        for lo in range(0, features.count, chunk):
-            idx = np.arange(lo, min(lo + chunk, features.count))
-            tracker.set_queries(features if chunk >= features.count
-                                else subset_features(features, idx))
-            for t in order:
-                tracker.step(demo.frames[t])
+    dense = track_demos(demos, tracker, params, None, anchors=segment_anchors(segments, demos))
     elapsed = time.perf_counter() - start
-    return elapsed, (f"{cfg.tracker.backend} tracker, {features.count} points, {num_demos} x "
-                     f"{frames} frames of {demos[0].frames.shape[2]}x{demos[0].frames.shape[1]}")
+    frames_total = sum(len(d.frames) for d in demos)
+    return elapsed, (f"{cfg.tracker.backend} tracker, {len(dense.queries)} points, {num_demos} "
+                     f"demos, {frames_total} frames of "
+                     f"{demos[0].frames.shape[2]}x{demos[0].frames.shape[1]}, as the plan builder")
+
+
+def purity(truth: np.ndarray, labels: np.ndarray) -> float:
+    """Share of points whose cluster's majority body is their own ([N] ints each)."""
+    agree = 0
+    for c in np.unique(labels):
+        agree += np.bincount(truth[labels == c]).max()
+    return agree / max(len(labels), 1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--steps-per-phase", type=int, default=100)
     parser.add_argument("--loss-frames", type=int, default=64)
-    parser.add_argument("--extra-clusters", type=int, default=2)
+    parser.add_argument("--schedule", choices=["planner", "reference"], default="planner",
+                        help="planner: split to planning.max_clusters, delete none; reference: "
+                             "split to K + 2, delete to K")
     parser.add_argument("--restarts", type=int, default=2)
     parser.add_argument("--refine-steps", type=int, default=300)
     parser.add_argument("--max-points", type=int, default=0,
@@ -155,24 +162,28 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             scene = make_rigid_scene(k, n, t, seed)
             start = time.perf_counter()
-            result = cluster_tracks(scene.tracks, scene.visible, scene.image_size,
-                                    k + args.extra_clusters, params,
-                                    seed=seed, final_clusters=k)
+            k_max, k_fin = ((PlanningSection().max_clusters, None) if args.schedule == "planner"
+                            else (k + 2, k))
+            result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, k_max,
+                                    params, seed=seed, final_clusters=k_fin)
             elapsed = time.perf_counter() - start
             kept = result.labels >= 0
             ari = adjusted_rand_index(scene.labels[kept], result.labels[kept])
-            rows.append((k, n, t, seed, elapsed, ari, float(kept.mean())))
-            print(f"cluster K={k} N={n} T={t} seed={seed}: {elapsed:7.1f} s  ARI {ari:.3f}  "
-                  f"kept {kept.mean():.2f}", flush=True)
+            pure = purity(scene.labels[kept], result.labels[kept])
+            rows.append((k, n, t, seed, elapsed, ari, float(kept.mean()), pure))
+            print(f"cluster K={k} N={n} T={t} seed={seed} ({k_max} -> {k_fin or k_max}): "
+                  f"{elapsed:7.1f} s  ARI {ari:.3f}  purity {pure:.3f}  kept {kept.mean():.2f}",
+                  flush=True)
 
     print()
     print(f"{'step':<34}{'seconds':>10}")
     print(f"{'segmentation + alignment (6x300)':<34}{segment_s:>10.4f}   ({num_segments} segments/demo)")
     print(f"{'selection (6 demos x 1000 pts)':<34}{select_s:>10.4f}   "
           f"(on target: preset {preset_share:.2f}, auto {auto_share:.2f})")
-    print(f"\n{'K':>2} {'N':>5} {'T':>4} {'seed':>4} {'seconds':>8} {'ARI':>6}")
-    for k, n, t, seed, elapsed, ari, _ in rows:
-        print(f"{k:>2} {n:>5} {t:>4} {seed:>4} {elapsed:>8.1f} {ari:>6.3f}")
+    print(f"\nclustering, {args.schedule} schedule")
+    print(f"{'K':>2} {'N':>5} {'T':>4} {'seed':>4} {'seconds':>8} {'ARI':>6} {'purity':>6}")
+    for k, n, t, seed, elapsed, ari, _, pure in rows:
+        print(f"{k:>2} {n:>5} {t:>4} {seed:>4} {elapsed:>8.1f} {ari:>6.3f} {pure:>6.3f}")
     print(json.dumps({
         "bench": "plan",
         "track_s": None if track_s is None else round(track_s, 2),
@@ -180,10 +191,12 @@ def main(argv: list[str] | None = None) -> int:
         "segment_s": round(segment_s, 5),
         "cluster_s": round(float(np.mean([r[4] for r in rows])), 2) if rows else None,
         "select_s": round(select_s, 4),
+        "cluster_schedule": args.schedule,
         "cluster_ari_mean": round(float(np.mean([r[5] for r in rows])), 4) if rows else None,
+        "cluster_purity_mean": round(float(np.mean([r[7] for r in rows])), 4) if rows else None,
         "cluster_runs": [
             {"K": r[0], "N": r[1], "T": r[2], "seed": r[3], "seconds": round(r[4], 2),
-             "ari": round(r[5], 4)} for r in rows
+             "ari": round(r[5], 4), "purity": round(r[7], 4)} for r in rows
         ],
         "select_on_target_preset": round(preset_share, 4),
         "select_on_target_auto": round(auto_share, 4),

@@ -141,9 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("bf16 vs float32 tracks, 128 q x 6 frames", f"max {dev.max():.2f} px, median {np.median(dev):.3f} px"))
         result["bf16_max_dev_px"] = round(float(dev.max()), 4)
         result["bf16_median_dev_px"] = round(float(np.median(dev)), 4)
-    state_mb = 4 * 12 * 128 * (512 + 2048) * 2 * 4 / 1e6
+    # The causal state as the tracker holds it after 128 queries (every array of its pytree).
+    tracker.set_queries(tracker.query_features(video[:1], q128))
+    state_mb = sum(np.asarray(leaf).nbytes for leaf in jax.tree_util.tree_leaves(tracker._state)) / 1e6
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    rows.append(("causal state, 128 queries", f"{state_mb:.0f} MB"))
+    rows.append(("causal state, 128 queries (measured)", f"{state_mb:.0f} MB"))
     rows.append(("peak RSS of this process", f"{peak:.0f} MB"))
     rows.append(("load average (1 min; other work on this CPU)", f"{os.getloadavg()[0]:.2f}"))
     rows.append(("device", f"{jax.devices()[0].device_kind} ({jax.default_backend()}), {os.cpu_count()} cpus"))
