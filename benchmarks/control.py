@@ -24,7 +24,7 @@ import numpy as np
 from robotap.algorithms.jacobian import image_jacobian, normalize_points, orthogonalize_jacobian
 from robotap.algorithms.limits import ControlLimits, clamp_velocity
 from robotap.algorithms.point_cloud_camera import move_camera, project_points
-from robotap.algorithms.point_selection import select_active_points
+from robotap.algorithms.point_selection import select_servo_points
 from robotap.algorithms.servo import ServoLaw, ServoParams, servo_step, servo_velocity
 
 SIZE = (480, 640)
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         return run
 
     full = ServoParams()
-    sel = select_active_points(p, vis, g, gvis, full.selection)
+    sel = select_servo_points(p, vis, g, gvis, full.selection)
     p_uv = normalize_points(p[sel.mask], SIZE)
     g_uv = normalize_points(g[sel.mask], SIZE)
     velocity = servo_velocity(p, vis, g, gvis, SIZE, full).velocity
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
          time_us(controller_step(ServoParams(law=ServoLaw(orthogonalize=False)), prev), args.iters)),
         ("step: 6-DoF", time_us(controller_step(ServoParams(law=ServoLaw(dof=6)), prev6), args.iters)),
         ("part: point selection",
-         time_us(lambda: select_active_points(p, vis, g, gvis, full.selection), args.iters)),
+         time_us(lambda: select_servo_points(p, vis, g, gvis, full.selection), args.iters)),
         ("part: J⊥ of p (and of g)",
          time_us(lambda: orthogonalize_jacobian(image_jacobian(p_uv, 4)), args.iters)),
         ("part: servo law (2 J⊥ + solves)", time_us(lambda: servo_step(p_uv, g_uv), args.iters)),

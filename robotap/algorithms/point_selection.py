@@ -14,7 +14,7 @@ from typing import Annotated, NamedTuple
 import msgspec
 import numpy as np
 
-__all__ = ["PointSelectionParams", "PointSelection", "select_active_points", "similarity_inliers"]
+__all__ = ["PointSelectionParams", "PointSelection", "select_servo_points", "similarity_inliers"]
 
 
 class PointSelectionParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -56,7 +56,7 @@ class PointSelection(NamedTuple):
     reason: str
 
 
-def select_active_points(
+def select_servo_points(
     current_points: np.ndarray,
     current_visibility: np.ndarray,
     target_points: np.ndarray,
@@ -78,7 +78,7 @@ def select_active_points(
     n = vis_c.shape[0]
     if vis_t.shape != (n,) or cur.shape != (n, 2) or tgt.shape != (n, 2):
         raise ValueError(
-            "select_active_points: shapes disagree: current_points "
+            "select_servo_points: shapes disagree: current_points "
             f"{cur.shape}, current_visibility {vis_c.shape}, target_points {tgt.shape}, "
             f"target_visibility {vis_t.shape} (expected [N, 2], [N], [N, 2], [N])"
         )

@@ -30,7 +30,7 @@ from robotap.algorithms.jacobian import (
 from robotap.algorithms.point_selection import (
     PointSelection,
     PointSelectionParams,
-    select_active_points,
+    select_servo_points,
 )
 
 __all__ = [
@@ -207,7 +207,7 @@ def servo_velocity(
     """
     dof = params.law.dof
     zeros = np.zeros(dof)
-    selection = select_active_points(
+    selection = select_servo_points(
         points, visibility, goal_points, goal_visibility, params.selection
     )
     if selection.reason:
