@@ -24,6 +24,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +39,20 @@ _BIG = 1e10  # stands for "not a candidate": finite, so no inf - inf in masked s
 _SPLIT, _DELETE, _FIT = 0, 1, 2  # objectives of a phase
 # Z range outside which the depth penalty acts: the reference's, or the depth clamp's own.
 _PENALTY_RANGES = {"reference": (0.5, 2.0), "clamp": (-0.5, 1.0)}
+
+
+class FitState(NamedTuple):
+    """The optimiser's state between phases (a pytree: it is the `lax.scan` carry).
+
+    net: the networks' parameters; opt_state: Adam's; bn: batch-norm statistics; key: PRNG;
+    step: global step count; since_event: steps since the last split / delete (warm-up)."""
+
+    net: Any
+    opt_state: Any
+    bn: Any
+    key: jax.Array
+    step: jax.Array
+    since_event: jax.Array
 
 
 class ClusterMotions(msgspec.Struct, frozen=True):
@@ -140,10 +155,10 @@ def _run_phase(
     loss_frames: int,
     penalty_range: tuple[float, float],
     point_fit: float,
-) -> tuple[tuple, jax.Array, jax.Array]:
+) -> tuple[FitState, jax.Array, jax.Array]:
     """`steps` optimiser steps of the split (mode 0), delete (1) or plain fit (2) objective.
 
-    state: (params, opt_state, bn, key, global_step, steps_since_event).
+    state: a `FitState`.
     data: (points [N,T,2], vis [N,T], encoding [N,384] or None, layout [E,L], point_mask [N],
            frame_mask [T]).
     keep_best: L, how many of the best deletions the delete loss averages.
@@ -183,7 +198,7 @@ def _run_phase(
         return loss, (jnp.where(mode == 0, split, delete), new_bn)
 
     def step(carry, _):
-        (params, opt_state, bn, key, gstep, since), ema = carry
+        (params, opt_state, bn, key, gstep, since), ema = carry  # a FitState
         key, sub = jax.random.split(key)
         (loss, (cand, bn)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, bn, sub)
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -195,7 +210,7 @@ def _run_phase(
         mult = jnp.minimum(1.0, (since + 1.0) / warmup) * decay
         params = optax.apply_updates(params, jax.tree.map(lambda u: u * mult, updates))
         ema = ema_decay * ema + (1.0 - ema_decay) * cand
-        return ((params, opt_state, bn, key, gstep + 1, since + 1), ema), loss
+        return (FitState(params, opt_state, bn, key, gstep + 1, since + 1), ema), loss
 
     ema0 = jnp.zeros((num_slots,), jnp.float32)
     (state, ema), losses = jax.lax.scan(step, (state, ema0), None, length=steps)
@@ -434,7 +449,7 @@ def _fit_once(
     opt = _optimizer(params.learning_rate, params.clip_norm)
     bn = model.init_bn_stats()
     # Before the first event the warm-up counter starts high: no warm-up (SPEC 10).
-    state = (net, opt.init(net), bn, key, jnp.int32(0), jnp.float32(1000.0))
+    state = FitState(net, opt.init(net), bn, key, jnp.int32(0), jnp.float32(1000.0))
     active = np.zeros(slots, bool)
     active[0] = True
     penalty = _PENALTY_RANGES[params.depth_penalty]
@@ -463,8 +478,8 @@ def _fit_once(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **static,
         )
-        net = remake_forks(dict(state[0]), *heads_to_numpy(state[0]))
-        state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+        net = remake_forks(dict(state.net), *heads_to_numpy(state.net))
+        state = state._replace(net=net, opt_state=opt.init(net), since_event=jnp.float32(0.0))
         done += 1
         on_phase(done, "first fit, 1 cluster")
 
@@ -476,7 +491,7 @@ def _fit_once(
         ema = np.where(active, np.asarray(ema), np.inf)
         j = int(np.argmin(ema))
         new = int(np.flatnonzero(~active)[0])
-        net = dict(state[0])
+        net = dict(state.net)
         point_head, transform_head = heads_to_numpy(net)
         point_head[0][:, j] = point_head[1][:, j]
         point_head[0][:, new] = point_head[2][:, j]
@@ -485,7 +500,7 @@ def _fit_once(
         net = remake_forks(net, point_head, transform_head)
         active[new] = True
         # Adam restarts after a split; the BN statistics and the step count carry on.
-        state = (net, opt.init(net), state[2], state[3], state[4], jnp.float32(0.0))
+        state = state._replace(net=net, opt_state=opt.init(net), since_event=jnp.float32(0.0))
         done += 1
         on_phase(done, f"split to {int(active.sum())} clusters")
 
@@ -499,14 +514,14 @@ def _fit_once(
         ema = np.where(active, np.asarray(ema), np.inf)
         active[int(np.argmin(ema))] = False
         # Adam keeps its moments after a deletion (the deleted slot's are simply unused).
-        state = (state[0], state[1], state[2], state[3], state[4], jnp.float32(0.0))
+        state = state._replace(since_event=jnp.float32(0.0))
         done += 1
         on_phase(done, f"deleted to {int(active.sum())} clusters")
 
     if params.refine_steps or k_max == 1:
         # Plain fit of the final clusters (not in the reference, whose last deletion lands on
         # its last step): lets the survivors absorb the deleted clusters' points.
-        state = (state[0], opt.init(state[0]), *state[2:5], jnp.float32(0.0))
+        state = state._replace(opt_state=opt.init(state.net), since_event=jnp.float32(0.0))
         state, _, _ = _run_phase(
             state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
             jnp.float32(max(total, 1)), **(static | {"steps": params.refine_steps or params.steps_per_phase}),
@@ -516,11 +531,11 @@ def _fit_once(
 
     errors_all = np.asarray(
         _evaluate(
-            state[0], state[2], data, focal=params.focal_length,
+            state.net, state.bn, data, focal=params.focal_length,
             train_centroids=params.train_centroids, penalty_range=penalty,
         )
     )[:num_kept][:, active]
-    cos, sin, trans = _motions(state[0], state[2], data[3], data[5])
+    cos, sin, trans = _motions(state.net, state.bn, data[3], data[5])
     keep = jnp.asarray(np.flatnonzero(active))
     return errors_all, (cos[:, keep], sin[:, keep], trans[:, keep])
 
