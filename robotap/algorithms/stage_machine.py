@@ -626,11 +626,17 @@ class StageMachine:
             state, now, camera_twist_from_action(action), "camera", "", status,
             servo_target=ServoTargetOut(used=mask, **target_out), force=force_out)
         if done:
-            state_out = self._advance(state_out)
-            outputs = msgspec.structs.replace(
-                outputs, outcome=state_out.outcome, reason=state_out.reason,
-                query_stage=self.query_stage(state_out.stage_index))
+            return self._advance_after(state_out, outputs)
         return state_out, outputs
+
+    def _advance_after(self, state: MachineState, outputs: StepOutputs
+                       ) -> tuple[MachineState, StepOutputs]:
+        """The stage just finished with this step's `outputs`: move to the next stage, and
+        say so in the outputs (outcome, reason, which query set the tracker needs next)."""
+        state = self._advance(state)
+        return state, msgspec.structs.replace(
+            outputs, outcome=state.outcome, reason=state.reason,
+            query_stage=self.query_stage(state.stage_index))
 
     def _lost(self, state: MachineState, now: float, stage: ServoStage | ForceStage,
               reason: str, target: ServoTargetOut) -> tuple[MachineState, StepOutputs]:
@@ -675,10 +681,7 @@ class StageMachine:
         state_out, outputs = self._finish(state, now, np.zeros(self.dof), "camera", "", status,
                                           gripper=command)
         if reached or stopped:
-            state_out = self._advance(state_out)
-            outputs = msgspec.structs.replace(
-                outputs, outcome=state_out.outcome, reason=state_out.reason,
-                query_stage=self.query_stage(state_out.stage_index))
+            return self._advance_after(state_out, outputs)
         return state_out, outputs
 
     def _motion_step(
@@ -690,8 +693,5 @@ class StageMachine:
         requested = np.zeros(self.dof) if done else np.asarray(stage.velocity, dtype=np.float64)
         state_out, outputs = self._finish(state, now, requested, stage.frame, "", status)
         if done:
-            state_out = self._advance(state_out)
-            outputs = msgspec.structs.replace(
-                outputs, outcome=state_out.outcome, reason=state_out.reason,
-                query_stage=self.query_stage(state_out.stage_index))
+            return self._advance_after(state_out, outputs)
         return state_out, outputs
