@@ -46,6 +46,10 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # the sim (320x240, 2 episodes): 0.005 (Python's default) p50 1.96 ms, p99 4.51 ms;
     # 0.0005 p50 1.96, p99 4.91 ms (more switches interleave the monitor into the chain).
     gil_switch_interval_s: Annotated[float, msgspec.Meta(gt=0.0, le=0.1)] = 0.005
+    # Log every message this process publishes or receives, lossless, to `bus.log` in the
+    # run's folder (`robotap/runlog.py`; `robotap-replay` re-runs actors against it). Frames
+    # are most of it: 0.9 MB each at 640x480, 9 MB/s at 10 Hz.
+    bus_log: bool = False
 
     def __post_init__(self) -> None:
         if len(set(self.actors)) != len(self.actors):

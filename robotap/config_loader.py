@@ -209,3 +209,13 @@ def load_config(path: str | Path, schema: type[T], overrides: list[str] = ()) ->
         key, value = _parse_override(item)
         layered.merge(_nest(key, value), f"--set {item}")
     return decode_layers(layered, schema)
+
+
+def load_config_data(data: dict, origin: str, schema: type[T], overrides: list[str] = ()) -> T:
+    """As `load_config` for a config already read (a run's effective `config.json`)."""
+    layered = _Layered()
+    layered.merge(data, origin)
+    for item in overrides:
+        key, value = _parse_override(item)
+        layered.merge(_nest(key, value), f"--set {item}")
+    return decode_layers(layered, schema)

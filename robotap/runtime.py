@@ -141,6 +141,12 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
     except RuntimeError as exc:
         raise StartupError(str(exc)) from exc
     t0 = time.monotonic()
+    bus_log = None
+    if cfg.runtime.bus_log:
+        from robotap.runlog import RunLogWriter
+
+        bus_log = RunLogWriter(devices.run_dir / "bus.log")
+        bus.add_tap(lambda topic, msg: bus_log.write(topic.key, clock.now_ns(), bus.encode(msg)))
     try:
         ctx = ActorContext(bus, clock)
         devices.release_stop = devices.release_stop or asyncio.Event()
@@ -171,3 +177,5 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
             plan_reason=seen.get("plan_reason", ""))
     finally:
         await bus.close()
+        if bus_log is not None:
+            bus_log.close()

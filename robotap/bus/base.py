@@ -134,6 +134,25 @@ class Bus(ABC):
         self._subs: dict[str, list[Subscription[Any]]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._warn = RateLimitedLog(log)
+        self._taps: list[Callable[[Topic[Any], Any], None]] = []
+
+    def add_tap(self, tap: Callable[[Topic[Any], Any], None]) -> None:
+        """Call `tap(topic, msg)` for every message this process publishes or receives from
+        another process (the bus log, `robotap.runlog`), on the loop, before delivery."""
+        self._taps.append(tap)
+
+    def _tap(self, topic: Topic[Any], msg: Any) -> None:
+        for tap in self._taps:
+            try:
+                tap(topic, msg)
+            except Exception as exc:  # noqa: BLE001 - a logger must never break delivery
+                self._warn.warn(f"tap:{topic.key}", "bus tap failed on %s: %s: %s",
+                                topic.key, type(exc).__name__, exc)
+
+    def _dispatch_remote(self, topic: Topic[T], msg: T) -> None:
+        """Deliver a message that came from another process."""
+        self._tap(topic, msg)
+        self._dispatch(topic, msg)
 
     def full_key(self, key: str) -> str:
         return f"robotap/{self.namespace}/{key}"
@@ -193,6 +212,8 @@ class Bus(ABC):
             raise TypeError(f"publish on {topic.key}: got {type(msg).__name__}, "
                             f"topic carries {topic.type.__name__}")
         self._counters.of(topic.key).published += 1
+        if self._taps:
+            self._tap(topic, msg)
         self._deliver_local(topic, msg)
         self._put(topic, msg)
 

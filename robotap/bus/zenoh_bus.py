@@ -145,7 +145,7 @@ class ZenohBus(Bus):
 
     def _declare_subscriber(self, topic: Topic[Any]) -> None:
         loop = self._loop_or_running()
-        dispatch = self._dispatch
+        dispatch = self._dispatch_remote
         decode = self._decode_or_count
 
         stats = self._counters.of(topic.key)

@@ -27,6 +27,7 @@ def headline_run(tmp_path_factory):
         include = ["{REPO}/configs/sim_pick_place.toml"]
         [runtime]
         runs_dir = "{root}/runs"
+        bus_log = true
         [sim]
         camera_width = 320
         camera_height = 240
@@ -62,3 +63,28 @@ def test_the_headline_path_succeeds_within_the_tasks_threshold(headline_run):
         assert outcome["success"], (seed, outcome, p.stdout[-3000:])
         assert outcome["plan_outcome"] == "succeeded", outcome
         assert outcome["score"]["placement_error_mm"] < 15.0, outcome
+
+
+def test_a_replay_of_the_run_is_identical_and_a_changed_gain_shows(headline_run):
+    # The run logged every message (runtime.bus_log); re-running the tracker, the sequencer
+    # and the servo against what they received reproduces every message they sent, byte for
+    # byte; with another servo gain the servo's commands differ from the first one on.
+    root, p = headline_run
+    assert p.returncode == 0
+    [episode] = (root / "runs").rglob(f"episode_{SEEDS[0]:05d}")
+
+    def replay(*extra):
+        return subprocess.run([sys.executable, "-m", "robotap.cli.replay", str(episode),
+                               "--only", "tracker,sequencer,servo", *extra], cwd=REPO,
+                              env=ENV, capture_output=True, text=True, timeout=600)
+
+    same = replay()
+    assert same.returncode == 0, same.stdout[-3000:] + same.stderr[-3000:]
+    result = json.loads(same.stdout.strip().splitlines()[-1])
+    assert result["identical"] and result["topics"]["servo/command"]["recorded"] > 100
+    assert all(t["recorded"] == t["replayed"] == t["agreeing_prefix"]
+               for t in result["topics"].values())
+    changed = replay("--set", "control.servo.gains.translation=0.1")
+    assert changed.returncode == 1, changed.stdout[-3000:] + changed.stderr[-3000:]
+    servo = json.loads(changed.stdout.strip().splitlines()[-1])["topics"]["servo/command"]
+    assert servo["agreeing_prefix"] < servo["recorded"]
