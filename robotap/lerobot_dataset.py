@@ -1,0 +1,288 @@
+"""robotap demos as a LeRobotDataset v3.0, and back (`robotap-dataset export|import`).
+
+The layout is LeRobot's v3.0 one (`meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
+`meta/episodes/chunk-000/file-000.parquet`, `data/chunk-000/file-000.parquet`), written with
+pyarrow. Frames are an `image` feature (`observation.images.wrist`: PNG per frame in the data
+parquet, LeRobot's lossless image storage), because a point tracker's query features depend on
+exact pixels: an exported-then-imported demo equals the original bit for bit, and so does a
+plan built from it. Every per-step field of robotap's demo is a feature of its own dtype
+(`observation.ee_pose` float64 [7], `observation.wrench` [6], `action` = the commanded
+velocity where there is one, ...), plus the conventional `observation.state` (ee_pose and the
+gripper opening, float32) for LeRobot's own tools; each episode's full robotap metadata
+(seed, intrinsics, generator, the simulator's states) rides in the episodes table as a
+`robotap.metadata` msgpack column, ignored by anyone else.
+
+Importing a dataset robotap did not write takes its frames from an image feature and its
+gripper opening from a named feature (`--gripper KEY[:INDEX]`); video features need PyAV,
+which robotap does not depend on (the error says so).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from robotap.demo_format import Demo, DemoMetadata, make_metadata
+
+CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+TASKS_PATH = "meta/tasks.parquet"
+IMAGE_KEY = "observation.images.wrist"
+META_COLUMN = "robotap.metadata"
+
+# robotap per-step field -> (feature key, names of its columns)
+_FIELDS = {
+    "ee_pose": ("observation.ee_pose", ["x", "y", "z", "qw", "qx", "qy", "qz"]),
+    "ee_velocity": ("observation.ee_velocity", ["vx", "vy", "vz", "wx", "wy", "wz"]),
+    "gripper_opening": ("observation.gripper_opening", ["opening"]),
+    "gripper_width": ("observation.gripper_width", ["width_m"]),
+    "wrench": ("observation.wrench", ["fx", "fy", "fz", "tx", "ty", "tz"]),
+    "timestamps_ns": ("robotap.timestamp_ns", ["t_ns"]),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset robotap cannot read or write (message names the file and what is wrong)."""
+
+
+def _png(frame: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(frame[..., ::-1]))
+    if not ok:
+        raise DatasetError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _unpng(data: bytes, where: str) -> np.ndarray:
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{where}: not a PNG/JPEG image")
+    return img[..., ::-1]
+
+
+def _stats(values: np.ndarray) -> dict:
+    v = values.reshape(len(values), -1).astype(np.float64)
+    return {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
+            "std": v.std(0).tolist(), "count": [len(v)]}
+
+
+def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") -> Path:
+    """Write `demos` as a LeRobotDataset v3.0 in `out` (a new or empty folder)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise DatasetError(f"{out}: not empty; export into a new folder")
+    if not demos:
+        raise DatasetError("no demos to export")
+    h, w = demos[0].frames.shape[1:3]
+    if any(d.frames.shape[1:3] != (h, w) for d in demos):
+        raise DatasetError("demos of different image sizes cannot share one image feature")
+    fps = float(demos[0].metadata.control_hz)
+    tasks = sorted({d.metadata.task for d in demos})
+    columns: dict[str, list] = {k: [] for k in (
+        IMAGE_KEY, "observation.state", "action", "timestamp", "frame_index", "episode_index",
+        "index", "task_index", *(key for key, _ in _FIELDS.values()))}
+    episodes: dict[str, list] = {k: [] for k in (
+        "episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+        "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index",
+        "meta/episodes/file_index", META_COLUMN)}
+    action_dim = max((d.array("commanded_velocity").shape[1] for d in demos
+                      if d.metadata.commanded_velocity is not None), default=4)
+    index = 0
+    for e, demo in enumerate(demos):
+        meta, t = demo.metadata, len(demo)
+        ts = demo.array("timestamps_ns")
+        pose, opening = demo.array("ee_pose"), demo.array("gripper_opening")
+        action = (demo.array("commanded_velocity") if meta.commanded_velocity is not None
+                  else np.full((t, action_dim), np.nan))
+        for k in range(t):
+            columns[IMAGE_KEY].append({"bytes": _png(demo.frames[k]), "path": None})
+            columns["observation.state"].append(
+                np.r_[pose[k], opening[k]].astype(np.float32).tolist())
+            columns["action"].append(np.asarray(action[k], np.float64).tolist())
+            columns["timestamp"].append(float((ts[k] - ts[0]) / 1e9))
+            columns["frame_index"].append(k)
+            columns["episode_index"].append(e)
+            columns["index"].append(index + k)
+            columns["task_index"].append(tasks.index(meta.task))
+            for name, (key, _) in _FIELDS.items():
+                columns[key].append(np.atleast_1d(demo.array(name)[k]).tolist())
+        episodes["episode_index"].append(e)
+        episodes["tasks"].append([meta.task])
+        episodes["length"].append(t)
+        episodes["data/chunk_index"].append(0)
+        episodes["data/file_index"].append(0)
+        episodes["dataset_from_index"].append(index)
+        episodes["dataset_to_index"].append(index + t)
+        episodes["meta/episodes/chunk_index"].append(0)
+        episodes["meta/episodes/file_index"].append(0)
+        # The whole robotap metadata, so that the import is exact (the data table holds the
+        # per-step fields too, for everyone else).
+        episodes[META_COLUMN].append(msgspec.msgpack.encode(meta))
+        index += t
+
+    float_list = {key: pa.list_(pa.float64()) for key, _ in _FIELDS.values()}
+    float_list["robotap.timestamp_ns"] = pa.list_(pa.int64())
+    schema = pa.schema([
+        (IMAGE_KEY, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+        ("observation.state", pa.list_(pa.float32())), ("action", pa.list_(pa.float64())),
+        ("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
+        ("index", pa.int64()), ("task_index", pa.int64()),
+        *((k, float_list[k]) for k, _ in _FIELDS.values()),
+    ])
+    data_file = out / DATA_PATH.format(chunk_index=0, file_index=0)
+    data_file.parent.mkdir(parents=True)
+    pq.write_table(pa.table(columns, schema=schema), data_file)
+    ep_file = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_file.parent.mkdir(parents=True)
+    pq.write_table(pa.table(episodes), ep_file)
+    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}),
+                   out / TASKS_PATH)
+
+    features = {
+        IMAGE_KEY: {"dtype": "image", "shape": [int(h), int(w), 3],
+                    "names": ["height", "width", "channel"]},
+        "observation.state": {"dtype": "float32", "shape": [8],
+                              "names": [*_FIELDS["ee_pose"][1], "gripper_opening"]},
+        "action": {"dtype": "float64", "shape": [action_dim],
+                   "names": ["vx", "vy", "vz", "wz"] if action_dim == 4 else None},
+        **{key: {"dtype": "int64" if name == "timestamps_ns" else "float64",
+                 "shape": [len(names)], "names": names}
+           for name, (key, names) in _FIELDS.items()},
+        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+        "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+        "index": {"dtype": "int64", "shape": [1], "names": None},
+        "task_index": {"dtype": "int64", "shape": [1], "names": None},
+    }
+    info = {
+        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
+        "total_episodes": len(demos), "total_frames": index, "total_tasks": len(tasks),
+        "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
+        "fps": int(round(fps)), "splits": {"train": f"0:{len(demos)}"},
+        "data_path": DATA_PATH, "video_path": None, "features": features,
+    }
+    (out / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
+    stats = {IMAGE_KEY: _image_stats(demos)}
+    for name, (key, _) in _FIELDS.items():
+        stats[key] = _stats(np.concatenate([np.atleast_2d(d.array(name).T).T for d in demos]))
+    (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=4) + "\n")
+    return out
+
+
+def _image_stats(demos: list[Demo]) -> dict:
+    """Per-channel statistics in [0, 1], shaped [3, 1, 1] as LeRobot keeps them."""
+    pix = np.concatenate([d.frames[:: max(1, len(d) // 20)].reshape(-1, 3) for d in demos]) / 255.0
+    as_c11 = lambda v: [[[float(x)]] for x in v]  # noqa: E731
+    return {"min": as_c11(pix.min(0)), "max": as_c11(pix.max(0)), "mean": as_c11(pix.mean(0)),
+            "std": as_c11(pix.std(0)), "count": [len(pix)]}
+
+
+def import_lerobot(root: Path, image_key: str | None = None,
+                   gripper: str | None = None) -> list[Demo]:
+    """The episodes of a LeRobotDataset v3.0 as robotap demos.
+
+    image_key: the wrist-camera feature (default: robotap's, else the only image feature);
+    gripper: `KEY[:INDEX]`, the feature (and column) holding the gripper opening in [0, 1]
+    for datasets robotap did not write (robotap's own carry theirs)."""
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{info_path}: not a LeRobot dataset ({exc})") from None
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3."):
+        raise DatasetError(f"{info_path}: codebase_version {version!r}; robotap reads v3.x "
+                           "(convert v2 datasets with LeRobot's converter first)")
+    features = info.get("features", {})
+    images = [k for k, f in features.items() if f.get("dtype") == "image"]
+    videos = [k for k, f in features.items() if f.get("dtype") == "video"]
+    key = image_key or (IMAGE_KEY if IMAGE_KEY in images else (images[0] if len(images) == 1
+                                                               else None))
+    if key is None or key not in features:
+        if videos and (image_key in videos or (image_key is None and not images)):
+            raise DatasetError(f"{root}: the camera is a video feature ({', '.join(videos)}); "
+                               "decoding it needs PyAV (pip install av), which robotap does "
+                               "not install: re-export with image features")
+        raise DatasetError(f"{root}: choose the wrist camera with --image-key among the image "
+                           f"features {images}")
+    if features[key].get("dtype") == "video":
+        raise DatasetError(f"{root}: {key} is a video feature; decoding it needs PyAV "
+                           "(pip install av), which robotap does not install")
+    ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    data_files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
+    if not ep_files or not data_files:
+        raise DatasetError(f"{root}: no meta/episodes or data parquet files")
+    try:
+        episodes = [row for f in ep_files for row in pq.read_table(f).to_pylist()]
+        data = [pq.read_table(f) for f in data_files]
+    except Exception as exc:  # noqa: BLE001 - any parquet damage is the dataset's, named
+        raise DatasetError(f"{root}: unreadable parquet ({type(exc).__name__}: {exc})") from None
+    import pyarrow as pa
+
+    table = pa.concat_tables(data)
+    cols = set(table.column_names)
+    tasks = {}
+    if (root / TASKS_PATH).exists():
+        t = pq.read_table(root / TASKS_PATH).to_pylist()
+        tasks = {r["task_index"]: r.get("task") or r.get("__index_level_0__", "task") for r in t}
+    index_col = np.asarray(table.column("index").to_numpy()) if "index" in cols else None
+    demos = []
+    for ep in sorted(episodes, key=lambda r: r["episode_index"]):
+        lo, hi = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+        rows = (np.flatnonzero((index_col >= lo) & (index_col < hi)) if index_col is not None
+                else np.arange(lo, hi))
+        part = table.take(pa.array(rows))
+        where = f"{root} episode {ep['episode_index']}"
+        frames = np.stack([_unpng(v["bytes"], where) for v in part.column(key).to_pylist()])
+        blob = ep.get(META_COLUMN)
+        if blob is not None:
+            meta = msgspec.msgpack.decode(blob, type=DemoMetadata)
+        else:
+            meta = _foreign_metadata(part, ep, tasks, float(info.get("fps", 10)), gripper, where)
+        demos.append(Demo(meta, frames))
+    return demos
+
+
+def _foreign_metadata(part, ep: dict, tasks: dict, fps: float, gripper: str | None,
+                      where: str) -> DemoMetadata:
+    """Metadata for a dataset robotap did not write: time from `timestamp`, the gripper from
+    `gripper`, nothing else known (poses unknown: zeros; no force: NaN)."""
+    if gripper is None:
+        raise DatasetError(f"{where}: not written by robotap; say which feature is the gripper "
+                           "opening with --gripper KEY[:INDEX] (0 closed .. 1 open)")
+    gkey, _, gidx = gripper.partition(":")
+    if gkey not in part.column_names:
+        raise DatasetError(f"{where}: no feature {gkey!r} (features: {part.column_names})")
+    g = np.asarray(part.column(gkey).to_pylist(), dtype=np.float64)
+    g = g[:, int(gidx or 0)] if g.ndim == 2 else g
+    t = len(g)
+    ts = np.asarray(part.column("timestamp").to_pylist(), np.float64) if (
+        "timestamp" in part.column_names) else np.arange(t) / fps
+    task_ids = ep.get("tasks") or [tasks.get(0, "task")]
+    return make_metadata(
+        str(task_ids[0]), fps, np.round(ts * 1e9).astype(np.int64), np.tile(
+            [0, 0, 0, 1, 0, 0, 0], (t, 1)), np.zeros((t, 6)), np.clip(g, 0, 1),
+        np.full(t, np.nan), np.full((t, 6), np.nan), source="lerobot")
+
+
+def demo_bytes_equal(a: Demo, b: Demo) -> bool:
+    """Frames and metadata equal, bit for bit."""
+    return (a.frames.shape == b.frames.shape and bool(np.array_equal(a.frames, b.frames))
+            and msgspec.msgpack.encode(a.metadata) == msgspec.msgpack.encode(b.metadata))
+
+
+__all__ = ["DatasetError", "demo_bytes_equal", "export_lerobot", "import_lerobot"]
