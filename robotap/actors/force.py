@@ -12,6 +12,7 @@ from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext
 from robotap.algorithms.force_control import ForceParams, force_p_control
+from robotap.algorithms.jacobian import camera_twist_from_action
 
 
 class ForceActor(Actor):
@@ -39,6 +40,6 @@ class ForceActor(Actor):
             self._was_active = True
             self.publish(topics.FORCE_COMMAND, m.ForceCommand(
                 stamp_ns=self.now_ns(), source=self.name, active=True,
-                vz=-cmd.vz,  # action frame (+z away from the scene) -> camera frame
+                vz=camera_twist_from_action(cmd.vz),  # +z away from the scene -> camera
                 target_n=phase.target_n, measured_n=measured,
                 within_tolerance=cmd.within_tolerance, stage=phase.stage))

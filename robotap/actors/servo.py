@@ -14,6 +14,7 @@ import numpy as np
 from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
+from robotap.algorithms.jacobian import camera_twist_from_action
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
@@ -68,7 +69,7 @@ class ServoActor(Actor):
                        f"{points.shape[0]} tracked points, {goal.shape[0]} goal points")
             return
         result = servo_velocity(points, vis, goal, weight, self.image_size, self.params)
-        twist = (-result.velocity).tolist()  # action frame -> camera twist
+        twist = camera_twist_from_action(result.velocity).tolist()
         self._send(twist, tracks.capture_ns, tracks.frame_seq, result.reason or "servo")
 
     def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:

@@ -148,3 +148,12 @@ def orthogonalize_jacobian(jac: np.ndarray) -> np.ndarray:
     if jac.shape[0]:
         out[:, :, 2:] -= jac[:, :, 2:].mean(axis=0)
     return out
+
+
+def camera_twist_from_action(action):
+    """The camera twist an action asks for. The action frame of the Jacobian above is the
+    negated camera twist (points move opposite to the camera), so this is `-action`:
+    [dof] array -> [dof] array, or one component (a force P-controller's vz) -> float."""
+    if np.ndim(action) == 0:
+        return -float(action)
+    return -np.asarray(action, dtype=np.float64)

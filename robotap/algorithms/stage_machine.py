@@ -38,6 +38,7 @@ from robotap.algorithms.force_control import (
     apply_force_override,
     force_p_control,
 )
+from robotap.algorithms.jacobian import camera_twist_from_action
 from robotap.algorithms.limits import ClampReport, ControlLimits, clamp_velocity
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.algorithms.targets import (
@@ -316,12 +317,6 @@ class StepOutputs(msgspec.Struct, frozen=True, kw_only=True):
     status: StageStatusOut
     outcome: Outcome = "running"
     reason: str = ""
-
-
-def camera_twist_from_action(action: np.ndarray) -> np.ndarray:
-    """The camera's twist in its own frame for a servo action-frame command ([4] or [6]): the
-    action frame of `jacobian.py` is the negated camera twist, so this is `-action`."""
-    return -np.asarray(action, dtype=np.float64)
 
 
 class _Segment:

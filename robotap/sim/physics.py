@@ -13,11 +13,11 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
+from robotap.demo_format import CameraIntrinsics
 from robotap.sim import robot, textures
 from robotap.sim.config import SimConfig
 from robotap.sim.rendering import CameraRenders
@@ -89,16 +89,8 @@ def build_world(config: SimConfig, add_objects: Callable[[mujoco.MjSpec], None])
     return Physics(model, config)
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integer + 0.5 edges)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
+# The sim's pinhole is the demo format's (one type for the schema and the simulator).
+Intrinsics = CameraIntrinsics
 
 
 class Physics:
