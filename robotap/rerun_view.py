@@ -18,6 +18,7 @@ by default (`rerun --connect rerun+http://127.0.0.1:PORT/proxy`), or a remote vi
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -49,6 +50,9 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+log = logging.getLogger(__name__)
+
+
 class RerunLog:
     """A recording stream with robotap's entities. Not thread-safe: one thread logs."""
 
@@ -57,6 +61,7 @@ class RerunLog:
         self.rec = rr.RecordingStream(application_id)
         self.final_path: Path | None = None
         self.partial_path: Path | None = None
+        self.viewer = None  # the web viewer child (sink "web")
         sinks = []
         if cfg.sink == "file":
             path = Path(cfg.path)
@@ -66,6 +71,12 @@ class RerunLog:
             sinks.append(rr.FileSink(str(self.partial_path)))
         elif cfg.sink == "serve":
             sinks.append(rr.GrpcServerSink(bind_ip=cfg.bind_ip, port=cfg.port))
+        elif cfg.sink == "web":
+            from robotap.web_viewer import serve_web
+
+            self.viewer = serve_web(cfg.bind_ip, cfg.web_port, cfg.port)
+            log.info("watch this run in a browser: %s", self.viewer.url)
+            sinks.append(rr.GrpcSink(self.viewer.grpc_url))
         elif cfg.sink == "connect":
             if not cfg.connect:
                 raise ValueError("monitor.sink = 'connect' needs monitor.connect = 'rerun+http://HOST:PORT/proxy'")
@@ -115,6 +126,8 @@ class RerunLog:
             return None
         self.rec.flush()
         rr.disconnect(recording=self.rec)
+        if self.viewer is not None:
+            self.viewer.close()
         if self.partial_path is not None and self.partial_path.exists():
             os.replace(self.partial_path, self.final_path)
             return self.final_path
