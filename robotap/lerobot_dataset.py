@@ -115,8 +115,10 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
             columns["episode_index"].append(e)
             columns["index"].append(index + k)
             columns["task_index"].append(tasks.index(meta.task))
-            for name, (key, _) in _FIELDS.items():
-                columns[key].append(np.atleast_1d(demo.array(name)[k]).tolist())
+            for name, (key, names) in _FIELDS.items():
+                value = np.atleast_1d(demo.array(name)[k]).tolist()
+                # LeRobot reads a feature of shape [1] as a scalar column.
+                columns[key].append(value[0] if len(names) == 1 else value)
         episodes["episode_index"].append(e)
         episodes["tasks"].append([meta.task])
         episodes["length"].append(t)
@@ -131,11 +133,14 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
         episodes[META_COLUMN].append(msgspec.msgpack.encode(meta))
         index += t
 
-    float_list = {key: pa.list_(pa.float64()) for key, _ in _FIELDS.values()}
-    float_list["robotap.timestamp_ns"] = pa.list_(pa.int64())
+    # Fixed-size lists for vectors and scalars for [1], as LeRobot (HF datasets) types them.
+    float_list = {key: (pa.float64() if len(names) == 1 else pa.list_(pa.float64(), len(names)))
+                  for key, names in _FIELDS.values()}
+    float_list["robotap.timestamp_ns"] = pa.int64()
     schema = pa.schema([
         (IMAGE_KEY, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
-        ("observation.state", pa.list_(pa.float32())), ("action", pa.list_(pa.float64())),
+        ("observation.state", pa.list_(pa.float32(), 8)),
+        ("action", pa.list_(pa.float64(), action_dim)),
         ("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
         ("index", pa.int64()), ("task_index", pa.int64()),
         *((k, float_list[k]) for k, _ in _FIELDS.values()),
@@ -146,8 +151,7 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
     ep_file = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_file.parent.mkdir(parents=True)
     pq.write_table(pa.table(episodes), ep_file)
-    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": tasks}),
-                   out / TASKS_PATH)
+    pq.write_table(_tasks_table(tasks), out / TASKS_PATH)
 
     features = {
         IMAGE_KEY: {"dtype": "image", "shape": [int(h), int(w), 3],
@@ -178,6 +182,27 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
         stats[key] = _stats(np.concatenate([np.atleast_2d(d.array(name).T).T for d in demos]))
     (out / "meta" / "stats.json").write_text(json.dumps(stats, indent=4) + "\n")
     return out
+
+
+def _tasks_table(tasks: list[str]):
+    """meta/tasks.parquet as LeRobot writes it with pandas: the task strings are the index
+    (the `__index_level_0__` column, named so by the pandas metadata), `task_index` a column."""
+    import pyarrow as pa
+
+    pandas_meta = {
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": None}],
+        "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.0"}
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "__index_level_0__": pa.array(tasks, pa.string())})
+    return table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
 
 
 def _image_stats(demos: list[Demo]) -> dict:
@@ -238,7 +263,8 @@ def import_lerobot(root: Path, image_key: str | None = None,
     tasks = {}
     if (root / TASKS_PATH).exists():
         t = pq.read_table(root / TASKS_PATH).to_pylist()
-        tasks = {r["task_index"]: r.get("task") or r.get("__index_level_0__", "task") for r in t}
+        tasks = {r["task_index"]: r.get("task") or r.get("__index_level_0__") or "task"
+                 for r in t}
     index_col = np.asarray(table.column("index").to_numpy()) if "index" in cols else None
     demos = []
     for ep in sorted(episodes, key=lambda r: r["episode_index"]):
