@@ -100,6 +100,7 @@ class RecorderActor(Actor):
         self._rows: list[tuple] = []
         self._frames: list[np.ndarray] = []
         self._shown_at = -1  # frame count at the last state line while recording
+        self._missing: list[str] = []  # device states the last sample had no value of
         self._last_line = ""
 
     async def run(self) -> None:
@@ -177,6 +178,8 @@ class RecorderActor(Actor):
             line = (f"REC {self.cfg.task} demo {self._next_index()}: {n} frames, {seconds:.1f} s, "
                     f"gripper {grip}, teaching {'on' if self.teaching else 'off'} | "
                     "r stop + save, x discard, g gripper")
+            if self._missing:
+                line += f" | no {' or '.join(self._missing)} state yet (recorded as NaN)"
         else:
             line = (f"ready: {len(self.written)} demos written to {self.cfg.out_dir}, gripper "
                     f"{grip} | r record, g gripper, q quit")
@@ -195,6 +198,9 @@ class RecorderActor(Actor):
             await self._finish()
             return
         state = await self.arm.read()
+        # Recorded as NaN, and said on the state line: a demo without the gripper's state
+        # cannot be cut into stages (wait for the devices before pressing r).
+        self._missing = [name for name, v in (("gripper", grip), ("F/T", wrench)) if v is None]
         self._frames.append(np.array(frame.image()))
         self._rows.append((
             frame.capture_ns, np.concatenate([state.position, state.quaternion]),
