@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -54,13 +55,24 @@ class WebViewer:
         return f"http://{self.bind_ip}:{self.web_port}/?url={urllib.parse.quote(self.grpc_url)}"
 
     def close(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
+        """Stop the server and everything it started: the `rerun` entry point runs the viewer
+        binary as a child, so the whole process group goes (terminating only the parent left
+        the binary serving, at half a core, after the run)."""
+        for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
             try:
-                self.process.wait(5)
+                os.killpg(self.process.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                self.process.wait(wait_s)
             except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
+                continue
+            # The leader is gone; its children may not be yet.
+            try:
+                os.killpg(self.process.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
 
 
 def serve_web(bind_ip: str = "127.0.0.1", web_port: int = 0, grpc_port: int = 0,
@@ -72,7 +84,9 @@ def serve_web(bind_ip: str = "127.0.0.1", web_port: int = 0, grpc_port: int = 0,
     env = {**os.environ, "RERUN_ANALYTICS": "0"}  # nothing leaves this machine
     cmd = [rerun_executable(), "--serve-web", "--bind", bind_ip, "--port", str(grpc_port),
            "--web-viewer-port", str(web_port), *[str(f) for f in files]]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    # Its own process group, so that `close` can stop the binary the entry point spawns.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                            start_new_session=True)
     viewer = WebViewer(proc, bind_ip, web_port, grpc_port)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -6,6 +6,7 @@ active points on its goal frames). Prints the URL and serves until Ctrl-C."""
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import tempfile
 import time
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, DemoFormatError, PlanFileError) as exc:
             print(f"robotap-view: {exc}", file=sys.stderr)
             return 2
+        # SIGTERM (a service manager, a test) ends the wait like Ctrl-C, so that the server's
+        # process group is stopped too.
+        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
         viewer = serve_web(args.bind, args.port, files=files)
         print(f"robotap-view: open {viewer.url}", flush=True)
         try:

@@ -42,7 +42,13 @@ def _serve(path: Path, *extra: str):
     return p, match.group(1), int(match.group(2))
 
 
+def _rerun_servers() -> set[int]:
+    out = subprocess.run(["pgrep", "-f", "rerun --serve-web"], capture_output=True, text=True)
+    return {int(x) for x in out.stdout.split()}
+
+
 def test_a_demo_is_served_on_loopback_only(tmp_path):
+    before = _rerun_servers()
     p, url, port = _serve(_demo(tmp_path), "--seconds", "20")
     try:
         with urllib.request.urlopen(url, timeout=5) as r:
@@ -55,6 +61,12 @@ def test_a_demo_is_served_on_loopback_only(tmp_path):
     finally:
         p.terminate()
         p.wait(10)
+    # Stopping robotap-view stops the server it started (the rerun binary included).
+    for _ in range(50):
+        if not (_rerun_servers() - before):
+            break
+        time.sleep(0.1)
+    assert not (_rerun_servers() - before), "rerun --serve-web left running"
 
 
 def test_remote_binding_needs_allow_remote(tmp_path):
@@ -112,3 +124,17 @@ def test_the_monitor_web_sink_serves_the_live_stream_on_loopback(tmp_path):
     finally:
         log.close()
     assert log.viewer.process.poll() is not None  # the child goes with the monitor
+    assert not _live_in_group(log.viewer.process.pid)  # and so does everything it started
+
+
+def _live_in_group(pgid: int) -> list[int]:
+    """Processes of group `pgid` still running (zombies, already dead, do not count)."""
+    live = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            live.append(int(stat.parent.name))
+    return live
