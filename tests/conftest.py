@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import socket
 import subprocess
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -68,3 +69,33 @@ def _corrupt(good: bytes, rng) -> bytes:
 def corrupt():
     """`corrupt(data, rng) -> bytes`: see `_corrupt`."""
     return _corrupt
+
+
+def write_teaching_config(folder: Path, extra_recorder: str = "") -> Path:
+    """A record config on the simulated devices (as `configs/<robot>_record.toml` on the
+    hardware ones): camera, gripper, F/T and recorder, 160x120, the sim on the wall clock,
+    demos to `folder/demos`, runs to `folder/runs`."""
+    path = folder / "record.toml"
+    path.write_text(textwrap.dedent(f"""
+        include = ["{REPO}/configs/sim_pick_place.toml"]
+        [runtime]
+        actors = ["camera", "gripper", "ft", "recorder"]
+        runs_dir = "{folder}/runs"
+        status_period_s = 60.0
+        [sim]
+        camera_width = 160
+        camera_height = 120
+        realtime = true
+        [episodes]
+        count = 0
+        [recorder]
+        out_dir = "{folder}/demos"
+        task = "teach"
+    """) + extra_recorder)
+    return path
+
+
+@pytest.fixture
+def teaching_config():
+    """`write_teaching_config` (a fixture: test modules are not a package here)."""
+    return write_teaching_config

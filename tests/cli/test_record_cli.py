@@ -7,7 +7,6 @@ decode with the same actors."""
 import os
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -35,24 +34,8 @@ def test_the_shipped_robot_configs_record_and_run(robot):
 
 
 @pytest.mark.slow
-def test_robotap_record_writes_a_demo_from_keys(tmp_path):
-    cfg = tmp_path / "record.toml"
-    cfg.write_text(textwrap.dedent(f"""
-        include = ["{REPO}/configs/sim_pick_place.toml"]
-        [runtime]
-        actors = ["camera", "gripper", "ft", "recorder"]
-        runs_dir = "{tmp_path}/runs"
-        status_period_s = 60.0
-        [sim]
-        camera_width = 160
-        camera_height = 120
-        realtime = true
-        [episodes]
-        count = 0
-        [recorder]
-        out_dir = "{tmp_path}/demos"
-        task = "teach"
-    """))
+def test_robotap_record_writes_a_demo_from_keys(tmp_path, teaching_config):
+    cfg = teaching_config(tmp_path)
     p = subprocess.Popen([sys.executable, "-m", "robotap.cli.record", "--config", str(cfg)],
                          cwd=REPO, env=ENV, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True)

@@ -6,7 +6,6 @@ moves the arm while it is in teaching mode; keys start, grip and stop; the demo 
 the one that happened."""
 
 import asyncio
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -30,25 +29,9 @@ REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.slow
 
 
-async def test_a_taught_demo_through_the_robotiq_drivers_and_their_emulators(tmp_path,
-                                                                            monkeypatch):
-    cfg_file = tmp_path / "teach.toml"
-    cfg_file.write_text(textwrap.dedent(f"""
-        include = ["{REPO}/configs/sim_pick_place.toml"]
-        [runtime]
-        actors = ["camera", "gripper", "ft", "recorder"]
-        status_period_s = 60.0
-        [sim]
-        camera_width = 160
-        camera_height = 120
-        realtime = true
-        [episodes]
-        count = 0
-        [recorder]
-        out_dir = "{tmp_path}/demos"
-        task = "teach"
-        closed_width_m = 0.02
-    """))
+async def test_a_taught_demo_through_the_robotiq_drivers_and_their_emulators(
+        tmp_path, monkeypatch, teaching_config):
+    cfg_file = teaching_config(tmp_path, "closed_width_m = 0.02\n")
     cfg = load_config(cfg_file, RuntimeConfig)
     world = SimWorld.create(cfg.sim)
     world.clock.pace_realtime()
