@@ -33,7 +33,7 @@ WALL_FIELDS = ("wall_ns", "compute_ns")
 def comparable(bus, key: str, payload: bytes) -> bytes:
     """`payload` with its wall-clock measurements zeroed, re-encoded."""
     topic = _BY_KEY[key]
-    msg = bus._decoder(topic.type).decode(payload)
+    msg = bus.decode(topic, payload)
     wall = {f: 0 for f in WALL_FIELDS if f in topic.type.__struct_fields__}
     return bus.encode(msgspec.structs.replace(msg, **wall) if wall else msg)
 
@@ -127,7 +127,7 @@ async def replay(records: list[LogRecord], actors: list, bus, clock: ReplayClock
                 clock.jump_to(rec.t_ns)
             if rec.key in feed:
                 topic = _BY_KEY[rec.key]
-                bus.publish(topic, bus._decoder(topic.type).decode(rec.payload))
+                bus.publish(topic, bus.decode(topic, rec.payload))
                 report.fed[rec.key] = report.fed.get(rec.key, 0) + 1
                 await settle()
             elif woken_at != rec.t_ns:

@@ -102,6 +102,7 @@ class RecorderActor(Actor):
         self._shown_at = -1  # frame count at the last state line while recording
         self._missing: list[str] = []  # device states the last sample had no value of
         self._last_line = ""
+        self._index = 0  # the number of the demo being recorded
 
     async def run(self) -> None:
         gripper = self.subscribe(topics.GRIPPER_STATE)
@@ -147,6 +148,7 @@ class RecorderActor(Actor):
                 await self._finish()
             else:
                 await self._set_teaching(True)
+                self._index = self._next_index()  # one folder listing per demo, not per line
                 self.recording, self._rows, self._frames = True, [], []
                 self._shown_at = -1
                 self.log.info("recording started")
@@ -175,7 +177,7 @@ class RecorderActor(Actor):
         if self.recording:
             n = len(self._frames)
             seconds = (self._rows[-1][0] - self._rows[0][0]) / 1e9 if len(self._rows) > 1 else 0.0
-            line = (f"REC {self.cfg.task} demo {self._next_index()}: {n} frames, {seconds:.1f} s, "
+            line = (f"REC {self.cfg.task} demo {self._index}: {n} frames, {seconds:.1f} s, "
                     f"gripper {grip}, teaching {'on' if self.teaching else 'off'} | "
                     "r stop + save, x discard, g gripper")
             if self._missing:
@@ -222,7 +224,7 @@ class RecorderActor(Actor):
         dt = np.diff(t) / 1e9
         hz = float(1.0 / np.median(dt)) if dt.size else 10.0
         meta = make_metadata(self.cfg.task, hz, t, pose, vel, opening, width, wr, source="robot")
-        path = Path(self.cfg.out_dir) / f"{self.cfg.task}_{self._next_index():04d}.npz"
+        path = Path(self.cfg.out_dir) / f"{self.cfg.task}_{self._index:04d}.npz"
         if self.display is not None:
             self.display(f"writing {path} ({len(frames)} frames) ...")
         # Compressing minutes of frames takes seconds: off the event loop, so the camera and

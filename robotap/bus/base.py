@@ -166,6 +166,11 @@ class Bus(ABC):
     def encode(self, msg: msgspec.Struct) -> bytes:
         return self._encoder.encode(msg)
 
+    def decode(self, topic: Topic[T], payload: bytes) -> T:
+        """`payload` as a `topic.type` (msgspec.ValidationError / DecodeError if it is not:
+        for payloads of our own, e.g. a bus log; bus traffic goes through the counted path)."""
+        return self._decoder(topic.type).decode(payload)
+
     def _decode_or_count(self, topic: Topic[T], payload: bytes | memoryview) -> T | None:
         """The decoded message, or None (counted in `decode_errors`, warned about at most
         once a second per topic) for anything that is not a valid `topic.type`: decoding is

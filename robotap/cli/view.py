@@ -49,6 +49,10 @@ def recordings(path: Path, demos_dir: Path | None, tmp: Path) -> list[Path]:
     return [demo_to_rrd(read_demo(p), tmp / f"{p.stem}.rrd", p.stem) for p in paths]
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     from robotap.demo_format import DemoFormatError
@@ -72,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         # SIGTERM (a service manager, a test) ends the wait like Ctrl-C, so that the server's
         # process group is stopped too.
-        signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+        signal.signal(signal.SIGTERM, _interrupt)
         viewer = serve_web(args.bind, args.port, files=files)
         print(f"robotap-view: open {viewer.url}", flush=True)
         try:

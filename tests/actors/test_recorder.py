@@ -26,16 +26,17 @@ class PoseArm:
                         np.array([0.1, 0, 0, 0, 0, 0]), t)
 
 
+async def queued_keys(keys: asyncio.Queue):
+    """The keys put on `keys`, until a None."""
+    while (k := await keys.get()) is not None:
+        yield k
+
+
 async def test_keys_record_a_demo_in_the_demo_format_and_toggle_the_gripper(tmp_path):
     bus, clock = FakeBus(), FakeClock()
     keys: asyncio.Queue = asyncio.Queue()
-
-    async def key_stream():
-        while (k := await keys.get()) is not None:
-            yield k
-
     cfg = RecorderConfig(out_dir=str(tmp_path), task="teach")
-    actor = RecorderActor("recorder", ActorContext(bus, clock), PoseArm(clock), cfg, key_stream())
+    actor = RecorderActor("recorder", ActorContext(bus, clock), PoseArm(clock), cfg, queued_keys(keys))
     task = await start(actor)
     await keys.put("r")
     await clock.advance(0)
@@ -76,15 +77,10 @@ class TeachArm(PoseArm):
 async def test_the_arm_is_taught_only_while_a_recording_runs_and_the_state_is_shown(tmp_path):
     bus, clock = FakeBus(), FakeClock()
     keys: asyncio.Queue = asyncio.Queue()
-
-    async def key_stream():
-        while (k := await keys.get()) is not None:
-            yield k
-
     lines = []
     arm = TeachArm(clock)
     actor = RecorderActor("recorder", ActorContext(bus, clock), arm,
-                          RecorderConfig(out_dir=str(tmp_path), task="teach"), key_stream(),
+                          RecorderConfig(out_dir=str(tmp_path), task="teach"), queued_keys(keys),
                           display=lines.append)
     task = await start(actor)
 
