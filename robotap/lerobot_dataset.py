@@ -2,19 +2,22 @@
 
 The layout is LeRobot's v3.0 one (`meta/info.json`, `meta/stats.json`, `meta/tasks.parquet`,
 `meta/episodes/chunk-000/file-000.parquet`, `data/chunk-000/file-000.parquet`), written with
-pyarrow. Frames are an `image` feature (`observation.images.wrist`: PNG per frame in the data
-parquet, LeRobot's lossless image storage), because a point tracker's query features depend on
-exact pixels: an exported-then-imported demo equals the original bit for bit, and so does a
-plan built from it. Every per-step field of robotap's demo is a feature of its own dtype
+pyarrow. Frames are an `image` feature by default (`observation.images.wrist`: PNG per frame in
+the data parquet, LeRobot's lossless image storage), because a point tracker's query features
+depend on exact pixels: an exported-then-imported demo equals the original bit for bit, and so
+does a plan built from it. `video=CODEC` writes a `video` feature instead, one .mp4 per episode
+under `videos/` with PyAV (tracking/video_codec.py): `h264-lossless` keeps the round trip
+exact; `av1` (LeRobot's own default) and `h264` (browsers) are lossy, so a plan built from them
+differs from the originals' by what the codec changed. Every per-step field of robotap's demo is a feature of its own dtype
 (`observation.ee_pose` float64 [7], `observation.wrench` [6], `action` = the commanded
 velocity where there is one, ...), plus the conventional `observation.state` (ee_pose and the
 gripper opening, float32) for LeRobot's own tools; each episode's full robotap metadata
 (seed, intrinsics, generator, the simulator's states) rides in the episodes table as a
 `robotap.metadata` msgpack column, ignored by anyone else.
 
-Importing a dataset robotap did not write takes its frames from an image feature and its
-gripper opening from a named feature (`--gripper KEY[:INDEX]`); video features need PyAV,
-which robotap does not depend on (the error says so).
+Importing takes the frames from an image or a video feature (a video's frames are matched to
+the data's timestamps within LeRobot's 1e-4 s tolerance) and, for a dataset robotap did not
+write, the gripper opening from a named feature (`--gripper KEY[:INDEX]`).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import msgspec
 import numpy as np
 
 from robotap.demo_format import Demo, DemoMetadata, make_metadata
+from robotap.tracking.video_codec import VideoCodecError, decode_video, encode_video, stream_info
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -74,11 +78,19 @@ def _stats(values: np.ndarray) -> dict:
             "std": v.std(0).tolist(), "count": [len(v)]}
 
 
-def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") -> Path:
-    """Write `demos` as a LeRobotDataset v3.0 in `out` (a new or empty folder)."""
+def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap",
+                   video: str | None = None) -> Path:
+    """Write `demos` as a LeRobotDataset v3.0 in `out` (a new or empty folder).
+
+    video: None for PNG image frames in the data parquet; else a `video_codec.CODECS` name
+    for an .mp4 video feature per episode."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from robotap.tracking.video_codec import CODECS
+
+    if video is not None and video not in CODECS:
+        raise DatasetError(f"unknown video codec {video!r}; choose from {sorted(CODECS)}")
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out}: not empty; export into a new folder")
@@ -90,12 +102,14 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
     fps = float(demos[0].metadata.control_hz)
     tasks = sorted({d.metadata.task for d in demos})
     columns: dict[str, list] = {k: [] for k in (
-        IMAGE_KEY, "observation.state", "action", "timestamp", "frame_index", "episode_index",
+        *(() if video else (IMAGE_KEY,)), "observation.state", "action", "timestamp", "frame_index", "episode_index",
         "index", "task_index", *(key for key, _ in _FIELDS.values()))}
     episodes: dict[str, list] = {k: [] for k in (
         "episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
         "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index",
-        "meta/episodes/file_index", META_COLUMN)}
+        "meta/episodes/file_index", META_COLUMN,
+        *((f"videos/{IMAGE_KEY}/{c}" for c in ("chunk_index", "file_index", "from_timestamp",
+                                                "to_timestamp")) if video else ()))}
     action_dim = max((d.array("commanded_velocity").shape[1] for d in demos
                       if d.metadata.commanded_velocity is not None), default=4)
     index = 0
@@ -105,12 +119,26 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
         pose, opening = demo.array("ee_pose"), demo.array("gripper_opening")
         action = (demo.array("commanded_velocity") if meta.commanded_velocity is not None
                   else np.full((t, action_dim), np.nan))
+        times = (ts - ts[0]) / 1e9
+        if video:
+            try:
+                encode_video(out / VIDEO_PATH.format(video_key=IMAGE_KEY, chunk_index=0,
+                                                     file_index=e), demo.frames, times, video)
+            except VideoCodecError as exc:
+                raise DatasetError(f"episode {e} ({meta.task}): {exc}") from None
+            episodes[f"videos/{IMAGE_KEY}/chunk_index"].append(0)
+            episodes[f"videos/{IMAGE_KEY}/file_index"].append(e)
+            episodes[f"videos/{IMAGE_KEY}/from_timestamp"].append(0.0)
+            # One frame interval past the last frame, as LeRobot closes an episode's span.
+            episodes[f"videos/{IMAGE_KEY}/to_timestamp"].append(
+                float(times[-1] + (1.0 / fps)))
         for k in range(t):
-            columns[IMAGE_KEY].append({"bytes": _png(demo.frames[k]), "path": None})
+            if not video:
+                columns[IMAGE_KEY].append({"bytes": _png(demo.frames[k]), "path": None})
             columns["observation.state"].append(
                 np.r_[pose[k], opening[k]].astype(np.float32).tolist())
             columns["action"].append(np.asarray(action[k], np.float64).tolist())
-            columns["timestamp"].append(float((ts[k] - ts[0]) / 1e9))
+            columns["timestamp"].append(float(times[k]))
             columns["frame_index"].append(k)
             columns["episode_index"].append(e)
             columns["index"].append(index + k)
@@ -138,7 +166,8 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
                   for key, names in _FIELDS.values()}
     float_list["robotap.timestamp_ns"] = pa.int64()
     schema = pa.schema([
-        (IMAGE_KEY, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),
+        *(() if video else (
+            (IMAGE_KEY, pa.struct([("bytes", pa.binary()), ("path", pa.string())])),)),
         ("observation.state", pa.list_(pa.float32(), 8)),
         ("action", pa.list_(pa.float64(), action_dim)),
         ("timestamp", pa.float32()), ("frame_index", pa.int64()), ("episode_index", pa.int64()),
@@ -153,9 +182,13 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
     pq.write_table(pa.table(episodes), ep_file)
     pq.write_table(_tasks_table(tasks), out / TASKS_PATH)
 
+    camera = {"dtype": "video" if video else "image", "shape": [int(h), int(w), 3],
+              "names": ["height", "width", "channels"]}
+    if video:
+        camera["info"] = stream_info(out / VIDEO_PATH.format(video_key=IMAGE_KEY,
+                                                             chunk_index=0, file_index=0))
     features = {
-        IMAGE_KEY: {"dtype": "image", "shape": [int(h), int(w), 3],
-                    "names": ["height", "width", "channel"]},
+        IMAGE_KEY: camera,
         "observation.state": {"dtype": "float32", "shape": [8],
                               "names": [*_FIELDS["ee_pose"][1], "gripper_opening"]},
         "action": {"dtype": "float64", "shape": [action_dim],
@@ -174,7 +207,8 @@ def export_lerobot(demos: list[Demo], out: Path, robot_type: str = "robotap") ->
         "total_episodes": len(demos), "total_frames": index, "total_tasks": len(tasks),
         "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 200,
         "fps": int(round(fps)), "splits": {"train": f"0:{len(demos)}"},
-        "data_path": DATA_PATH, "video_path": None, "features": features,
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if video else None, "features": features,
     }
     (out / "meta" / "info.json").write_text(json.dumps(info, indent=4) + "\n")
     stats = {IMAGE_KEY: _image_stats(demos)}
@@ -233,20 +267,17 @@ def import_lerobot(root: Path, image_key: str | None = None,
         raise DatasetError(f"{info_path}: codebase_version {version!r}; robotap reads v3.x "
                            "(convert v2 datasets with LeRobot's converter first)")
     features = info.get("features", {})
-    images = [k for k, f in features.items() if f.get("dtype") == "image"]
-    videos = [k for k, f in features.items() if f.get("dtype") == "video"]
-    key = image_key or (IMAGE_KEY if IMAGE_KEY in images else (images[0] if len(images) == 1
-                                                               else None))
-    if key is None or key not in features:
-        if videos and (image_key in videos or (image_key is None and not images)):
-            raise DatasetError(f"{root}: the camera is a video feature ({', '.join(videos)}); "
-                               "decoding it needs PyAV (pip install av), which robotap does "
-                               "not install: re-export with image features")
+    cameras = [k for k, f in features.items() if f.get("dtype") in ("image", "video")]
+    key = image_key or (IMAGE_KEY if IMAGE_KEY in cameras else (cameras[0] if len(cameras) == 1
+                                                                else None))
+    if key is None or key not in cameras:
         raise DatasetError(f"{root}: choose the wrist camera with --image-key among the image "
-                           f"features {images}")
-    if features[key].get("dtype") == "video":
-        raise DatasetError(f"{root}: {key} is a video feature; decoding it needs PyAV "
-                           "(pip install av), which robotap does not install")
+                           f"and video features {cameras}")
+    is_video = features[key]["dtype"] == "video"
+    if is_video and not info.get("video_path"):
+        raise DatasetError(f"{info_path}: {key} is a video feature but info.json has no "
+                           "video_path")
+    decoded: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
     ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     data_files = sorted((root / "data").glob("chunk-*/file-*.parquet"))
     if not ep_files or not data_files:
@@ -273,7 +304,11 @@ def import_lerobot(root: Path, image_key: str | None = None,
                 else np.arange(lo, hi))
         part = table.take(pa.array(rows))
         where = f"{root} episode {ep['episode_index']}"
-        frames = np.stack([_unpng(v["bytes"], where) for v in part.column(key).to_pylist()])
+        if is_video:
+            frames = _video_frames(root, info["video_path"], key, ep, part, decoded, where)
+        else:
+            frames = np.stack([_unpng(v["bytes"], where)
+                               for v in part.column(key).to_pylist()])
         blob = ep.get(META_COLUMN)
         if blob is not None:
             meta = msgspec.msgpack.decode(blob, type=DemoMetadata)
@@ -281,6 +316,42 @@ def import_lerobot(root: Path, image_key: str | None = None,
             meta = _foreign_metadata(part, ep, tasks, float(info.get("fps", 10)), gripper, where)
         demos.append(Demo(meta, frames))
     return demos
+
+
+def _video_frames(root: Path, template: str, key: str, ep: dict, part,
+                  decoded: dict, where: str) -> np.ndarray:
+    """The episode's frames from its video file: the frame shown at `from_timestamp +
+    timestamp` for each data row, within LeRobot's 1e-4 s tolerance. A file shared by several
+    episodes is decoded once (`decoded` keeps it)."""
+    try:
+        chunk = int(ep[f"videos/{key}/chunk_index"])
+        file = int(ep[f"videos/{key}/file_index"])
+        start = float(ep[f"videos/{key}/from_timestamp"])
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{where}: the episodes table has no videos/{key}/chunk_index, "
+                           "file_index and from_timestamp") from None
+    path = root / template.format(video_key=key, chunk_index=chunk, file_index=file)
+    if path not in decoded:
+        try:
+            decoded[path] = decode_video(path)
+        except VideoCodecError as exc:
+            raise DatasetError(f"{where}: {exc}") from None
+    frames, times = decoded[path]
+    if "timestamp" not in part.column_names:
+        raise DatasetError(f"{where}: the data has no timestamp column to find video frames by")
+    wanted = start + np.asarray(part.column("timestamp").to_pylist(), np.float64)
+    nearest = np.clip(np.searchsorted(times, wanted), 1, len(times) - 1) if len(
+        times) > 1 else np.zeros(len(wanted), int)
+    if len(times) > 1:
+        left = nearest - 1
+        nearest = np.where(np.abs(times[left] - wanted) <= np.abs(times[nearest] - wanted),
+                           left, nearest)
+    off = np.abs(times[nearest] - wanted)
+    if np.any(off > 1e-4):
+        k = int(np.argmax(off))
+        raise DatasetError(f"{where}: no frame of {path.name} at {wanted[k]:.6f} s (nearest "
+                           f"{times[nearest[k]]:.6f} s; LeRobot's tolerance is 1e-4 s)")
+    return frames[nearest]
 
 
 def _foreign_metadata(part, ep: dict, tasks: dict, fps: float, gripper: str | None,

@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from robotap.tracking.video_codec import CODECS
+
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="robotap-dataset", description=__doc__.splitlines()[0])
@@ -15,6 +17,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ex.add_argument("demos", type=Path)
     ex.add_argument("out", type=Path)
     ex.add_argument("--robot-type", default="robotap")
+    ex.add_argument("--video", default=None, choices=sorted(CODECS), metavar="CODEC",
+                    help="a video feature instead of PNG images: "
+                         + "; ".join(f"{k}: {c.about}" for k, c in CODECS.items()))
     im = sub.add_parser("import", help="LeRobotDataset v3.0 folder -> demo folder")
     im.add_argument("dataset", type=Path)
     im.add_argument("demos", type=Path)
@@ -34,8 +39,10 @@ def main(argv: list[str] | None = None) -> int:
             paths = list_demos(args.demos)
             if not paths:
                 raise DatasetError(f"{args.demos}: no demo files (*.npz)")
-            out = export_lerobot([read_demo(p) for p in paths], args.out, args.robot_type)
-            print(f"wrote {len(paths)} episodes to {out} (LeRobotDataset v3.0)")
+            out = export_lerobot([read_demo(p) for p in paths], args.out, args.robot_type,
+                                 video=args.video)
+            frames = f"{args.video} video" if args.video else "PNG images"
+            print(f"wrote {len(paths)} episodes to {out} (LeRobotDataset v3.0, {frames})")
         else:
             demos = import_lerobot(args.dataset, args.image_key, args.gripper)
             args.demos.mkdir(parents=True, exist_ok=True)

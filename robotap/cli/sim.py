@@ -115,16 +115,10 @@ def cmd_view(args: argparse.Namespace) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_name(f".{args.out.stem}.tmp{suffix}")
     if suffix == ".mp4":
-        import cv2
+        from robotap.tracking.video_codec import encode_video
 
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"),
-                                 physics.config.control_hz, (args.width, args.height))
-        if not writer.isOpened():
-            print(f"robotap-sim: OpenCV cannot write mp4 to {args.out}", file=sys.stderr)
-            return 1
-        for f in frames:
-            writer.write(np.ascontiguousarray(f[..., ::-1]))
-        writer.release()
+        encode_video(tmp, np.stack(frames), np.array([s.t_ns for s in result.steps]) * 1e-9
+                     - result.steps[0].t_ns * 1e-9, "h264")
     else:
         import rerun as rr
 

@@ -88,18 +88,15 @@ def _decode_with_opencv(path: Path) -> np.ndarray:
     return np.stack(frames)
 
 
-def write_video_mp4(path: str | os.PathLike[str], frames: np.ndarray, fps: float = 10.0) -> None:
-    """Write uint8 [T, H, W, 3] RGB as an mp4 (mp4v), atomically."""
+def write_video_mp4(path: str | os.PathLike[str], frames: np.ndarray, fps: float = 10.0,
+                    codec: str = "h264") -> None:
+    """Write uint8 [T, H, W, 3] RGB as an .mp4 at `fps`, atomically: H.264 that browsers play
+    (OpenCV's own writer only has mp4v, which they do not), or any of
+    `video_codec.CODECS`."""
+    from robotap.tracking.video_codec import encode_video
+
     frames = check_video(frames)
-    path = Path(path)
-    with atomic_path(path, ".mp4") as tmp:
-        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                 (frames.shape[2], frames.shape[1]))
-        if not writer.isOpened():
-            raise OSError(f"{path}: OpenCV cannot write mp4")
-        for frame in frames:
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        writer.release()
+    encode_video(path, frames, np.arange(len(frames)) / float(fps), codec)
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,15 @@
 """robotap demos -> LeRobotDataset v3.0 -> robotap demos: bit for bit, and the plan built from
 the imported demos has the digest of the plan built from the originals. The layout is checked
 against LeRobot's v3.0 conventions; a dataset robotap did not write imports with a named
-gripper feature; a video-only or v2 dataset is refused with the reason."""
+gripper feature; video features (PyAV) round-trip exactly when lossless and within a measured
+PSNR when not; a v2 dataset or a video that lacks a frame is refused with the reason."""
 
 import json
 from pathlib import Path
 
+import msgspec
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -91,9 +94,57 @@ def test_a_foreign_dataset_needs_its_gripper_named_and_video_needs_pyav(demos, t
     info = json.loads((ds / "meta/info.json").read_text())
     info["features"]["observation.images.wrist"]["dtype"] = "video"
     (ds / "meta/info.json").write_text(json.dumps(info))
-    with pytest.raises(DatasetError, match="PyAV"):
+    with pytest.raises(DatasetError, match="no video_path"):
         import_lerobot(ds)
     info["codebase_version"] = "v2.1"
     (ds / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(DatasetError, match="v2.1"):
         import_lerobot(ds)
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b) ** 2)
+    return float("inf") if mse == 0 else 10 * np.log10(255.0**2 / mse)
+
+
+def test_video_features_lossless_exact_and_lossy_measured(demos, tmp_path):
+    originals = [read_demo(p) for p in list_demos(demos)]
+    ds = export_lerobot(originals, tmp_path / "lossless", video="h264-lossless")
+    info = json.loads((ds / "meta/info.json").read_text())
+    camera = info["features"]["observation.images.wrist"]
+    assert camera["dtype"] == "video" and camera["info"]["video.codec"] == "h264"
+    assert info["video_path"].startswith("videos/{video_key}/")
+    assert (ds / "videos/observation.images.wrist/chunk-000/file-001.mp4").is_file()
+    episodes = pq.read_table(ds / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["videos/observation.images.wrist/file_index"] for e in episodes] == [0, 1]
+    assert "observation.images.wrist" not in pq.read_table(
+        ds / "data/chunk-000/file-000.parquet").column_names
+    imported = import_lerobot(ds)
+    assert all(demo_bytes_equal(a, b) for a, b in zip(originals, imported, strict=True))
+
+    lossy = export_lerobot(originals, tmp_path / "av1", video="av1")
+    info = json.loads((lossy / "meta/info.json").read_text())
+    assert info["features"]["observation.images.wrist"]["info"]["video.codec"] == "av1"
+    back = import_lerobot(lossy)
+    for a, b in zip(originals, back, strict=True):
+        assert b.frames.shape == a.frames.shape
+        assert 28.0 < _psnr(a.frames, b.frames) < float("inf")
+        assert msgspec.msgpack.encode(a.metadata) == msgspec.msgpack.encode(b.metadata)
+
+
+def test_a_video_without_the_datas_frames_is_refused_by_name(demos, tmp_path):
+    [original] = [read_demo(p) for p in list_demos(demos)][:1]
+    ds = export_lerobot([original], tmp_path / "ds", video="h264")
+    data_file = ds / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data_file)
+    ts = table.column("timestamp").to_pylist()
+    ts[5] += 0.05  # a row that points between two frames
+    pq.write_table(table.set_column(table.column_names.index("timestamp"), "timestamp",
+                                    pa.array(ts, pa.float32())), data_file)
+    with pytest.raises(DatasetError, match=r"no frame of file-000.mp4 at 0\.55"):
+        import_lerobot(ds)
+    (ds / "videos/observation.images.wrist/chunk-000/file-000.mp4").unlink()
+    with pytest.raises(DatasetError, match="file-000.mp4: no such file"):
+        import_lerobot(ds)
+    with pytest.raises(DatasetError, match="unknown video codec 'mpeg2'"):
+        export_lerobot([original], tmp_path / "x", video="mpeg2")
