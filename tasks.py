@@ -85,7 +85,12 @@ def main(argv: list[str]) -> int:
     if what == "setup":
         return 0
     if what == "test":
-        cmd = [str(PY), "-m", "pytest", "-q", *rest]
+        # Two workers, a test module each (module fixtures are shared within one): most
+        # end-to-end tests wait on the wall clock or a subprocess for part of their time, so
+        # the second core fills those waits. `-n 0` runs it in one process.
+        parallel = [] if any(a == "-n" or a.startswith("-n") for a in rest) else [
+            "-n", "2", "--dist", "loadscope"]
+        cmd = [str(PY), "-m", "pytest", "-q", *parallel, *rest]
     else:
         cmd = [str(VENV / "bin" / "robotap-runtime"), "--config",
                str(ROOT / "configs" / "sim_pick_place.toml"), *rest]

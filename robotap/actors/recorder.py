@@ -112,9 +112,15 @@ class RecorderActor(Actor):
         key_queue: asyncio.Queue[str | None] = asyncio.Queue()
 
         async def pump() -> None:
-            async for k in keys:
-                await key_queue.put(k)
-            await key_queue.put(None)
+            # Whatever ends the keys (the terminal closed, its reader failed), the recorder
+            # hears of it as "quit" and saves the demo under way: never a silent hang.
+            try:
+                async for k in keys:
+                    await key_queue.put(k)
+            except Exception:
+                self.log.exception("reading keys failed: stopping as on q")
+            finally:
+                key_queue.put_nowait(None)
 
         pump_task = asyncio.create_task(pump())
         sel = Select(self.clock, frame=frames, key=_QueueInbox(key_queue))

@@ -11,7 +11,9 @@ plan from is either lossless or measured: `CODECS` says which.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -79,7 +81,7 @@ def encode_video(path: str | os.PathLike[str], frames: np.ndarray, times_s: np.n
                               "(to 1/90000 s)")
     av = _av()
     path = Path(path)
-    with atomic_path(path, ".mp4") as tmp:
+    with atomic_path(path, ".mp4") as tmp, _scheduling_kept():
         # Nominal rate from the median interval; the frames' own times are what players use.
         rate = Fraction(1 / float(np.median(np.diff(times_s)))).limit_denominator(1001) if (
             t > 1) else Fraction(10)
@@ -94,6 +96,23 @@ def encode_video(path: str | os.PathLike[str], frames: np.ndarray, times_s: np.n
                 container.mux(stream.encode(frame))
             container.mux(stream.encode())
     return path
+
+
+@contextlib.contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """Run the block and give the calling thread its scheduling policy back. SVT-AV1 (the AV1
+    encoder in PyAV's wheels) raises the priority of the thread that starts it to SCHED_FIFO
+    99 where it is allowed to (as root): the process would then keep a real-time main
+    thread, and every process it starts after would inherit it and starve the machine."""
+    if not hasattr(os, "sched_getscheduler"):  # not Linux: nothing to keep
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)
 
 
 def decode_video(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:

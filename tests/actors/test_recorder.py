@@ -119,3 +119,28 @@ async def test_the_arm_is_taught_only_while_a_recording_runs_and_the_state_is_sh
     assert all(a != b for a, b in zip(lines, lines[1:], strict=False)), lines
     assert lines[-1] == "recorder done: 2 demos written"
     assert any(line.startswith("writing ") for line in lines)
+
+
+async def test_a_failing_key_reader_saves_the_demo_under_way_and_ends_the_recorder(tmp_path):
+    # The terminal's reader raising (or the keys ending) must not leave the recorder waiting
+    # for keys forever with the arm limp: it ends as on q, saving what it recorded.
+    bus, clock = FakeBus(), FakeClock()
+    arm = TeachArm(clock)
+
+    async def broken_keys():
+        yield "r"
+        await asyncio.sleep(0.05)
+        raise OSError("terminal gone")
+
+    actor = RecorderActor("recorder", ActorContext(bus, clock), arm,
+                          RecorderConfig(out_dir=str(tmp_path), task="teach"), broken_keys())
+    task = await start(actor)
+    await clock.advance(0)
+    t = clock.now_ns()
+    bus.publish(topics.CAMERA_FRAME, m.CameraFrame.from_image(
+        np.zeros((24, 32, 3), np.uint8), frame_seq=0, capture_ns=t, stamp_ns=t))
+    await clock.advance(100 * MS)
+    await asyncio.wait_for(task, 2)
+    [path] = actor.written
+    assert read_demo(path).frames.shape == (1, 24, 32, 3)
+    assert arm.modes == [True, False]

@@ -1,7 +1,7 @@
 """Reproducibility is a property of the code, tested: the same commit, config and seed give the
 same plan (byte-exact digest) and the same episode (outcome record, final physics state),
 whatever else the machine is doing and wherever the episode falls in a batch. Each thing is
-done twice, the second time with both cores kept busy by other processes (and the episode
+done twice, the second time with a CPU hog alongside (and the episode
 alone instead of second of two), on the demo's own path: the classical tracker, the paper's
 selection (motion clustering in JAX), perception latency on. Small images and a short
 clustering schedule keep it to a few minutes."""
@@ -22,8 +22,9 @@ ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
 @contextlib.contextmanager
-def cpu_hog(processes: int = 2):
-    """Busy loops on every core (this machine has 2) for as long as the block runs."""
+def cpu_hog(processes: int = 1):
+    """A busy loop in another process (one of this machine's 2 cores, the other the test's
+    own: the suite may run two tests at once) for as long as the block runs."""
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes)]
     try:
         yield

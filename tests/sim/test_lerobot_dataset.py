@@ -148,3 +148,16 @@ def test_a_video_without_the_datas_frames_is_refused_by_name(demos, tmp_path):
         import_lerobot(ds)
     with pytest.raises(DatasetError, match="unknown video codec 'mpeg2'"):
         export_lerobot([original], tmp_path / "x", video="mpeg2")
+
+
+def test_an_av1_export_leaves_the_process_scheduling_as_it_was(tmp_path):
+    # SVT-AV1 makes the thread that starts it SCHED_FIFO 99 where it may (as root): found when
+    # a suite's later CPU hogs, started from that thread, starved the whole machine.
+    import os
+
+    from robotap.tracking.video_codec import encode_video
+
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    frames = np.random.default_rng(0).integers(0, 255, (4, 32, 32, 3), dtype=np.uint8)
+    encode_video(tmp_path / "x.mp4", frames, np.arange(4) / 10, "av1")
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 from collections.abc import Iterator
 
 import numpy as np
@@ -35,6 +36,18 @@ def sim_keeping_up() -> Iterator[None]:
         if "UDP receive" in fault.reason or "state frozen" in fault.reason:
             pytest.skip(f"franky-sim could not keep up with libfranka here: {fault.reason}")
         raise
+
+
+@pytest.fixture(autouse=True)
+def scheduling_restored() -> Iterator[None]:
+    """libfranka puts the thread that connects under SCHED_FIFO 99 when it can (as root, even
+    with RealtimeConfig.Ignore), and every process started from it after inherits that: a
+    later test's CPU hogs then starve everything else on the machine. Give the test process
+    its scheduling back."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    yield
+    if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+        os.sched_setscheduler(0, policy, param)
 
 
 @pytest.fixture(scope="module")
