@@ -64,8 +64,9 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from robotap.algorithms.tapir import checkpoint, fixture_weights, parameters
+    from robotap.algorithms.tapir import fixture_weights, parameters
     from robotap.algorithms.tapir.config import RELEASED_CHECKPOINTS
+    from robotap.tracking import tapir_checkpoint as checkpoint
     from robotap.tracking.tapir_backend import TapirTracker, TapirTrackerConfig
 
     tmp = None

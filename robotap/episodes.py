@@ -33,6 +33,7 @@ import numpy as np
 
 from robotap.atomic import remove_stale_temporaries, write_atomic
 from robotap.config import plan_path
+from robotap.messages import PlanOutcome
 from robotap.motion_plan import plan_digest
 from robotap.sim.config import EpisodesSection  # noqa: F401 (re-exported)
 
@@ -56,7 +57,7 @@ class EpisodeOutcome(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     seed: int
     success: bool
-    plan_outcome: str
+    plan_outcome: PlanOutcome
     reason: str
     sim_seconds: float
     score: dict[str, float]
@@ -254,7 +255,7 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
     monitor_actor = report.actors.get("monitor")
     if arm is not None and latencies_ns is not None:
         latencies_ns += list(arm.latencies_ns)
-    plan_outcome = report.plan_outcome or getattr(seq, "outcome", "") or "running"
+    plan_outcome: PlanOutcome = report.plan_outcome or getattr(seq, "outcome", "running")
     return EpisodeOutcome(
         seed=seed, success=bool(world.task.success(world.physics)),
         plan_outcome=plan_outcome,

@@ -265,6 +265,8 @@ class ForceCommand(Message, frozen=True, kw_only=True):
 
 
 Outcome = Literal["running", "succeeded", "failed", "idle"]
+# How a run of the plan ended: "running" when an episode's time ran out first.
+PlanOutcome = Literal["succeeded", "failed", "running"]
 
 
 class StageStatus(Message, frozen=True, kw_only=True):

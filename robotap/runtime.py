@@ -14,6 +14,7 @@ from pathlib import Path
 
 import msgspec
 
+from robotap import messages as m
 from robotap import topics
 from robotap.actor_registry import HARDWARE, Resources, build_actor, open_resources
 from robotap.actors.base import Actor, ActorContext, Select
@@ -45,7 +46,8 @@ class RunReport:
     failed: bool = False
     # The actor objects, for the episode runner to read outcomes and figures off.
     actors: dict[str, Actor] = field(default_factory=dict)
-    plan_outcome: str = ""  # "succeeded" / "failed" as the sequencer reported it, "" if none
+    # As the sequencer reported it; None: it reported no end (or no sequencer ran).
+    plan_outcome: m.PlanOutcome | None = None
     plan_reason: str = ""
 
 
@@ -173,7 +175,7 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
             stop_reason=reason, seconds=time.monotonic() - t0,
             topics={k: vars(s).copy() for k, s in bus.stats().items()},
             restarts=sup.restarts(), protective_stops=stops, failed=failed,
-            actors={a.name: a for a in actors}, plan_outcome=seen.get("plan_outcome", ""),
+            actors={a.name: a for a in actors}, plan_outcome=seen.get("plan_outcome"),
             plan_reason=seen.get("plan_reason", ""))
     finally:
         await bus.close()

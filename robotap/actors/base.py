@@ -103,7 +103,9 @@ class Actor:
             yield index
             index += 1
 
-    def _release_subscriptions(self) -> None:
+    def release_subscriptions(self) -> None:
+        """Close this actor's subscriptions (the supervisor, when its run ends; a restart
+        subscribes anew)."""
         for sub in self._subs:
             self.bus.unsubscribe(sub)
         self._subs.clear()

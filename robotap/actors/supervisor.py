@@ -1,4 +1,4 @@
-"""The supervisor: one task group owns every actor of this process.
+"""The supervisor: it owns every actor of this process, one task each.
 
 Each actor runs under a restart policy: a crash is logged and the actor restarted after a
 backoff, up to `max_restarts` within `window_s`; past that budget the supervisor raises a
@@ -7,6 +7,11 @@ for each actor are published from here, but only for an actor whose own code is 
 (`robotap.liveness`: parked in a framework wait, or back from one since the last heartbeat),
 so a crashed or hung actor goes silent for the arm watchdog and the monitor. SIGINT/SIGTERM end the run gracefully: every actor is
 cancelled and its `on_stop()` runs (the arm actor commands zero velocity there).
+
+The tasks are cancelled by hand, in the actors' order and then the helpers', rather than by
+an `asyncio.TaskGroup`: a task group cancels in the order of a set of tasks, which changes
+from run to run, and what the actors do as they stop (the arm's last zero command, the
+sequencer's last status) must not, for a run to be reproducible.
 """
 
 from __future__ import annotations
@@ -134,7 +139,7 @@ class Supervisor:
                 await self.clock.sleep_until(now + int(backoff * 1e9))
                 backoff = min(max(backoff * 2, 1e-3), self.policy.backoff_max_s)
             finally:
-                actor._release_subscriptions()
+                actor.release_subscriptions()
                 try:
                     await actor.on_stop()
                 except Exception:

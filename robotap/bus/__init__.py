@@ -6,11 +6,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from robotap.bus.base import Bus, Subscription, TopicStats
+from robotap.bus.base import Bus, Subscription, SubscriptionClosed, TopicStats
 from robotap.bus.config import BusConfig
 from robotap.bus.fake import FakeBus
 
-__all__ = ["Bus", "BusConfig", "FakeBus", "Subscription", "TopicStats", "ZenohBus"]
+__all__ = ["Bus", "BusConfig", "FakeBus", "Subscription", "SubscriptionClosed", "TopicStats", "ZenohBus"]
 
 
 def __getattr__(name: str) -> Any:

@@ -55,11 +55,19 @@ class _Counters:
         return stats
 
 
+class SubscriptionClosed(Exception):
+    """`recv()` on a subscription that was closed (unsubscribed, or its bus closed): what it
+    waited for will never come. An error, not a cancellation: an actor whose input is closed
+    under it fails and is restarted by the supervisor, where a CancelledError would have
+    ended it silently, as if the run were shutting down."""
+
+
 class Subscription(Generic[T]):
     """A bounded, typed inbox on the asyncio loop.
 
-    `await sub.recv()` waits for the next sample; `sub.latest()` returns the newest without
-    waiting (or None); `async for msg in sub` iterates forever.
+    `await sub.recv()` waits for the next sample (`SubscriptionClosed` once the subscription
+    is closed and drained); `sub.latest()` returns the newest without waiting (or None);
+    `async for msg in sub` iterates until the subscription is closed.
     """
 
     def __init__(self, topic: Topic[T], stats: TopicStats, loop: asyncio.AbstractEventLoop) -> None:
@@ -91,7 +99,7 @@ class Subscription(Generic[T]):
     async def recv(self) -> T:
         while not self._buf:
             if self.closed:
-                raise asyncio.CancelledError(f"subscription {self.topic.key} closed")
+                raise SubscriptionClosed(f"subscription {self.topic.key} closed")
             self._waiter = self._loop.create_future()
             try:
                 await self._waiter
@@ -112,7 +120,10 @@ class Subscription(Generic[T]):
 
     async def __anext__(self) -> T:
         with parked():  # an actor waiting for its input is idle, not hung
-            return await self.recv()
+            try:
+                return await self.recv()
+            except SubscriptionClosed:
+                raise StopAsyncIteration from None
 
     def _close(self) -> None:
         self.closed = True

@@ -1,7 +1,7 @@
 """Reading a TAPIR checkpoint where a corrupt file cannot hurt the process.
 
 Official checkpoints are pickled dicts (`np.save` of an object array). The reader already
-refuses every class but numpy's (`algorithms.tapir.checkpoint.read_checkpoint_tree`), so no
+refuses every class but numpy's (`tracking.tapir_checkpoint.read_checkpoint_tree`), so no
 code of the file runs; but numpy's own reconstruction of a corrupted array header (one flipped
 bit turns the pickled dtype 'O8' into 'M8') can crash the interpreter. So the pickle is read
 in a child process, which hands back plain arrays through an `.npz` read without pickle; a
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotap.algorithms.tapir.checkpoint import CheckpointError, file_sha256
+from robotap.tracking.tapir_checkpoint import CheckpointError, file_sha256
 
 # Runs in the child: read the tree, keep the params' numeric arrays, write them plainly.
 _CHILD = r"""
@@ -27,7 +27,7 @@ import json, sys
 from collections.abc import Mapping
 from pathlib import Path
 import numpy as np
-from robotap.algorithms.tapir.checkpoint import CheckpointError, read_checkpoint_tree
+from robotap.tracking.tapir_checkpoint import CheckpointError, read_checkpoint_tree
 try:
     tree = read_checkpoint_tree(Path(sys.argv[1]))
 except CheckpointError as exc:

@@ -13,7 +13,7 @@ def checkpoint_path(section: TrackerSection) -> Path:
     if not section.checkpoint:
         raise ValueError("tracker.backend = 'tapir' needs tracker.checkpoint (an official TAPIR "
                          "checkpoint .npy; see docs/checkpoints.md for where to download it)")
-    from robotap.algorithms.tapir.checkpoint import default_checkpoint_dir
+    from robotap.tracking.tapir_checkpoint import default_checkpoint_dir
 
     path = Path(section.checkpoint).expanduser()
     return path if path.is_absolute() else default_checkpoint_dir() / path

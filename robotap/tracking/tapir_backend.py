@@ -25,7 +25,6 @@ import numpy as np
 
 from robotap.algorithms.tapir import model
 from robotap.algorithms.tapir.backbone import feature_grid
-from robotap.algorithms.tapir.checkpoint import Checkpoint, load_checkpoint
 from robotap.algorithms.tapir.config import INITIAL_RESOLUTION, TapirConfig
 from robotap.algorithms.tapir.layers import preprocess_frames
 from robotap.algorithms.tapir.refinement import CausalState, QueryFeatureLevel, reset_points
@@ -34,6 +33,7 @@ from robotap.algorithms.tapir.visibility import visibility_score
 from robotap.arrays import pack, unpack
 from robotap.tracking.checkpoint_isolation import check_pinned_sha256, read_tree_isolated
 from robotap.tracking.protocol import QueryFeatures
+from robotap.tracking.tapir_checkpoint import Checkpoint, load_checkpoint
 
 BACKEND_NAME = "tapir"
 MODEL_SIZE = INITIAL_RESOLUTION  # (height, width) the model sees

@@ -68,3 +68,22 @@ async def test_query_reaches_the_handler():
     bus.serve("status", lambda req: m.RunEvent(stamp_ns=1, kind="status", detail=req.decode()))
     [reply] = await bus.query("status", m.RunEvent, payload=b"hello")
     assert reply.detail == "hello"
+
+
+async def test_a_closed_subscription_raises_its_own_error_and_ends_iteration():
+    from robotap.bus import SubscriptionClosed
+
+    bus = FakeBus()
+    sub = bus.subscribe(topics.TRACKS)
+    waiting = asyncio.create_task(sub.recv())
+    await asyncio.sleep(0)
+    bus.unsubscribe(sub)
+    with pytest.raises(SubscriptionClosed, match="tracker/tracks"):
+        await waiting
+    assert not waiting.cancelled()  # an error the supervisor sees, not a silent cancel
+
+    other = bus.subscribe(topics.TRACKS)
+    bus.publish(topics.TRACKS, tracks(1))
+    bus.unsubscribe(other)
+    got = [msg.frame_seq async for msg in other]  # what was delivered, then the end
+    assert got == [1]

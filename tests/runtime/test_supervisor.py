@@ -169,3 +169,36 @@ async def test_sigusr1_to_the_process_is_the_local_protective_stop_release():
     finally:
         sup.remove_signal_handlers()
     assert release.is_set()
+
+
+class Listener(Actor):
+    """Waits on its input; the first time, the input is closed under it."""
+
+    inputs = (topics.TRACKS,)
+    outputs = (topics.EVENTS,)
+
+    def __init__(self, name, ctx):
+        super().__init__(name, ctx)
+        self.runs = 0
+
+    async def run(self):
+        self.runs += 1
+        sub = self.subscribe(topics.TRACKS)
+        if self.runs == 1:
+            self.bus.unsubscribe(sub)
+        await sub.recv()
+
+
+async def test_an_actor_whose_input_is_closed_under_it_fails_and_is_restarted():
+    # A closed subscription used to raise CancelledError, which the supervisor took for the
+    # run shutting down: the actor ended silently and was never restarted.
+    bus, clock = FakeBus(), FakeClock()
+    actor = Listener("listener", ActorContext(bus, clock))
+    sup = Supervisor(bus, clock, [actor], RestartPolicy(max_restarts=3, backoff_s=0.1))
+    task = asyncio.create_task(sup.run())
+    for _ in range(10):
+        await clock.advance(100_000_000)
+    assert actor.runs == 2 and sup.restarts() == {"listener": 1}
+    assert "SubscriptionClosed" in sup.records["listener"].failures[0]
+    sup.request_stop("test over")
+    assert await asyncio.wait_for(task, 1) == "test over"

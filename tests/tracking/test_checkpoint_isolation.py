@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotap.algorithms.tapir import checkpoint, fixture_weights, parameters
-from robotap.algorithms.tapir.checkpoint import CheckpointError, file_sha256, load_checkpoint
+from robotap.algorithms.tapir import fixture_weights, parameters
 from robotap.algorithms.tapir.config import TapirConfig
+from robotap.tracking import tapir_checkpoint as checkpoint
 from robotap.tracking.checkpoint_isolation import check_pinned_sha256, read_tree_isolated
+from robotap.tracking.tapir_checkpoint import CheckpointError, file_sha256, load_checkpoint
 
 SMALL = TapirConfig(True, 1, False, 20.0)
 

@@ -31,8 +31,9 @@ def fixture() -> dict:
 
 @pytest.fixture(scope="module")
 def checkpoint_path(tmp_path_factory) -> Path:
-    from robotap.algorithms.tapir import checkpoint, fixture_weights, parameters
+    from robotap.algorithms.tapir import fixture_weights, parameters
     from robotap.algorithms.tapir.config import RELEASED_CHECKPOINTS
+    from robotap.tracking import tapir_checkpoint as checkpoint
 
     path = tmp_path_factory.mktemp("ckpt") / "causal_tapir_checkpoint.npy"
     config = RELEASED_CHECKPOINTS[path.name]

@@ -51,8 +51,9 @@ class ModelCase:
     """One model's fixture, checkpoint and (lazily computed, cached) outputs."""
 
     def __init__(self, name: str, specs: Path, folder: Path) -> None:
-        from robotap.algorithms.tapir import checkpoint, fixture_weights, parameters
+        from robotap.algorithms.tapir import fixture_weights, parameters
         from robotap.algorithms.tapir.config import RELEASED_CHECKPOINTS
+        from robotap.tracking import tapir_checkpoint as checkpoint
 
         self.name = name
         self.fixture = dict(np.load(specs / f"fixture_{name}.npz"))

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from robotap.algorithms.tapir import checkpoint, fixture_weights, parameters
-from robotap.algorithms.tapir.checkpoint import CheckpointError
+from robotap.algorithms.tapir import fixture_weights, parameters
 from robotap.algorithms.tapir.config import RELEASED_CHECKPOINTS, TapirConfig
+from robotap.tracking import tapir_checkpoint as checkpoint
+from robotap.tracking.tapir_checkpoint import CheckpointError
 
 MODELS = {
     "causal_tapir": "causal_tapir_checkpoint.npy",

@@ -1,4 +1,5 @@
-"""Loading (and writing) official TAPIR `.npy` checkpoints: the one module here that does I/O.
+"""Loading (and writing) official TAPIR `.npy` checkpoints. File and environment I/O, so it
+lives in tracking/, beside the backend that loads it; algorithms/tapir/ only maps the weights.
 
 The file is `np.save` of a dict `{'params': {module: {name: array}}, 'state': {}, ...}` pickled
 in a 0-d object array (SPEC §2). It is read with a restricted unpickler (only numpy arrays and
