@@ -480,7 +480,8 @@ def test_without_retries_a_failed_stage_fails_the_run_as_in_the_paper():
 
 
 def test_search_turns_the_camera_one_way_then_the_other_while_no_demo_can_be_chosen():
-    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts, search_yaw_rate
+    from robotap.algorithms.look_around import SearchParams, search_yaw_rate
+    from robotap.algorithms.stage_machine import StageTimeouts
 
     sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0)  # a 2 s sweep
     rates = [search_yaw_rate(t, sp) for t in (0.5, 1.5, 2.9, 3.1, 6.9, 7.1, 10.9, 11.1)]
@@ -507,7 +508,8 @@ def test_search_turns_the_camera_one_way_then_the_other_while_no_demo_can_be_cho
 
 
 def test_points_lost_while_following_stop_then_look_around_then_fail_after_select_s():
-    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts
+    from robotap.algorithms.look_around import SearchParams
+    from robotap.algorithms.stage_machine import StageTimeouts
 
     tracks, plan = _follow_plan()
     sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0, rise_speed=0.02, rise_s=1.0)
@@ -534,7 +536,8 @@ def test_points_lost_while_following_stop_then_look_around_then_fail_after_selec
 
 
 def test_a_glimpse_of_the_points_does_not_restart_the_look_around():
-    from robotap.algorithms.stage_machine import SearchParams, StageTimeouts
+    from robotap.algorithms.look_around import SearchParams
+    from robotap.algorithms.stage_machine import StageTimeouts
 
     tracks, plan = _follow_plan()
     sp = SearchParams(yaw_rate=0.5, after_s=1.0, sweep_rad=1.0)
