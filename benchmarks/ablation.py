@@ -4,7 +4,7 @@
     robotap-bench ablation [--trajectories N] [--tracker oracle|classical|tapir] [--jobs J]
                            [--out results.json]
 
-Scene, trajectories and success criterion: `robotap/sim/servo_bench/` (a free camera over one
+Scene, trajectories and success criterion: `robotap/sim/evaluation/servo_bench/` (a free camera over one
 of 20 procedural objects, 24 motions each, backgrounds differing between demo, query video and
 controller run; 256 x 256 frames). N trajectories are spread over the 480
 (`trajectories.spread_indices`), each run with all four variants; the work is spread over J
@@ -33,8 +33,8 @@ from tqdm import tqdm
 
 from robotap.algorithms.servo import ServoGains
 from robotap.atomic import write_atomic
+from robotap.sim.evaluation.servo_bench import runner, trajectories
 from robotap.sim.oracle import OracleConfig
-from robotap.sim.servo_bench import runner, trajectories
 
 PAPER = {  # table sim_results: success %, standard error
     "full": (83.8, 1.7),

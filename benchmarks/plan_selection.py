@@ -28,7 +28,7 @@ from robotap.drivers.sim.devices import SimWorld
 from robotap.planning.build import plan_segments, segment_anchors, segment_blocks
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import cluster_dense
-from robotap.sim.reference_selection import query_bodies, stage_bodies
+from robotap.sim.evaluation.reference_selection import query_bodies, stage_bodies
 from robotap.tracking.factory import make_tracker
 from robotap.tracking.protocol import RecordedStateTracker
 

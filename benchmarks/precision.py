@@ -5,12 +5,12 @@ in simulation: placement error of `pick_place` at three new pad placements.
                             [--png placements.png] [--conditions near,far,rotated] [--record]
                             [--from-results results.json]
 
-6 demos from 3 pad/cube configurations (2 each; `robotap/sim/precision.py`), recorded by the
+6 demos from 3 pad/cube configurations (2 each; `robotap/sim/evaluation/precision.py`), recorded by the
 scripted demonstrator into `demos/precision_pick_place/` (once), one plan built from them
 (`cache/precision/`), then R runs at each of Near (the pad between the demos' pads), Far (the
 opposite side of the workspace, the cube on the other side of the pad) and Rotated (the pad
 yawed 90 degrees at an unseen location); the cube's start varies per run (+-2 cm, +-45 deg).
-Every run is the full runtime (`robotap.episodes.run_one_episode`: every actor over a zenoh
+Every run is the full runtime (`robotap.sim.evaluation.episodes.run_one_episode`: every actor over a zenoh
 session, configs/sim_pick_place.toml). The error is the cube centre minus the pad centre in
 the pad's frame, mm, over the runs that left the cube resting on the pad. bias = |mean (x, y)|,
 spread = sqrt((std_x^2 + std_y^2) / 2). The table sits next to the paper's (a real gear on
@@ -69,7 +69,7 @@ def demo_offsets(demo_paths: list[Path], physics) -> list[tuple[float, float]]:
 def _demo_matches(path: Path, k: int, physics) -> bool:
     """A cached demo is reused only if its pad stands where demo k's configuration puts it."""
     from robotap.demo_format import DemoFormatError, read_demo
-    from robotap.sim.precision import demo_placement
+    from robotap.sim.evaluation.precision import demo_placement
     from robotap.sim.tasks.base import wrap_angle
 
     try:
@@ -97,10 +97,14 @@ def ensure_precision_demos(cfg) -> tuple[list[Path], list[tuple[float, float]], 
     k, k + 6, k + 12 until the scripted demonstrator succeeds): their paths, their placement
     offsets (pad frame, mm) and whether any was recorded now."""
     from robotap.demo_format import write_demo
-    from robotap.episodes import demos_dir
     from robotap.sim.demonstrator import episode_to_demo, run_episode
+    from robotap.sim.evaluation.episodes import demos_dir
+    from robotap.sim.evaluation.precision import (
+        DEMO_PLACEMENTS,
+        DEMOS_PER_PLACEMENT,
+        demo_placement,
+    )
     from robotap.sim.physics import build_world
-    from robotap.sim.precision import DEMO_PLACEMENTS, DEMOS_PER_PLACEMENT, demo_placement
     from robotap.sim.tasks import make_task
 
     folder = demos_dir(cfg)
@@ -137,8 +141,8 @@ def ensure_precision_demos(cfg) -> tuple[list[Path], list[tuple[float, float]], 
 async def run_protocol(cfg, args) -> dict:
     import msgspec
 
-    from robotap.episodes import open_world_and_plan, run_one_episode
-    from robotap.sim.precision import CONDITIONS
+    from robotap.sim.evaluation.episodes import open_world_and_plan, run_one_episode
+    from robotap.sim.evaluation.precision import CONDITIONS
 
     demo_paths, demo_xy, recorded = ensure_precision_demos(cfg)
     if recorded:  # a plan from other demos would be stale
@@ -202,7 +206,7 @@ def on_pad_footprint(x_mm: float, y_mm: float) -> bool:
 def condition_stats(results: dict):
     import numpy as np
 
-    from robotap.sim.precision import placement_stats
+    from robotap.sim.evaluation.precision import placement_stats
 
     stats = {"demos": placement_stats(np.array([[d["x_mm"], d["y_mm"]]
                                                 for d in results["demos"]]))}
@@ -214,7 +218,7 @@ def condition_stats(results: dict):
 
 
 def print_table(results: dict, args) -> None:
-    from robotap.sim.precision import CONDITION_LABELS, paper_stats
+    from robotap.sim.evaluation.precision import CONDITION_LABELS, paper_stats
 
     stats = condition_stats(results)
     print()
@@ -308,7 +312,7 @@ def scatter_png(results: dict, title: str, size: int = 640) -> bytes:
 
 def main(argv: list[str] | None = None) -> int:
     from robotap.config_loader import ConfigError
-    from robotap.sim.precision import CONDITIONS
+    from robotap.sim.evaluation.precision import CONDITIONS
 
     ap = argparse.ArgumentParser(prog="robotap-bench precision",
                                  description=__doc__.splitlines()[0])

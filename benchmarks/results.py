@@ -1,6 +1,6 @@
 """The README's results table, regenerated from the code as it is: every row is a full
 `robotap-runtime --config configs/sim_<task>.toml` run (demos, plan, episodes) in its own
-process, read back from the run's `summary.json` (robotap/episodes.py).
+process, read back from the run's `summary.json` (robotap/sim/evaluation/episodes.py).
 
     robotap-bench results --tasks pick_place --latencies 0,0.1,0.3 --episodes 20 --first-seed 2000
     robotap-bench results --tasks pick_place,stack,insert,press_slide --episodes 20 \

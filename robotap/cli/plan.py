@@ -100,7 +100,7 @@ def cmd_build(args: argparse.Namespace) -> int:
     from robotap.demo_format import DemoFormatError, list_demos
     from robotap.motion_plan import save_plan, summary_path
     from robotap.planning.build import PlanBuildError
-    from robotap.sim.plan_inputs import build_plan_for
+    from robotap.sim.evaluation.plan_inputs import build_plan_for
 
     try:
         cfg = load_config(args.config, RuntimeConfig, args.overrides)

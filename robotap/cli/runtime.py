@@ -122,8 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     # "brain" actors (sequencer, servo, ...) joins each run over the bus.
     if cfg.episodes.count > 0 and set(actors) & HARDWARE:
         from robotap.demo_format import DemoFormatError
-        from robotap.episodes import main_episodes
         from robotap.planning.build import PlanBuildError
+        from robotap.sim.evaluation.episodes import main_episodes
 
         try:
             return main_episodes(cfg, actors)

@@ -341,7 +341,7 @@ def script_for(task: Task, demo: Demonstrator) -> Script:
 
 
 # Bump when a script changes what a demo shows; demos recorded under another revision are
-# recorded again (`robotap.episodes.ensure_demos`). 2: pick_place releases square to the pad;
+# recorded again (`robotap.sim.evaluation.episodes.ensure_demos`). 2: pick_place releases square to the pad;
 # 3: so do stack and insert (to the base block, the fixture).
 SCRIPT_REVISION = 3
 

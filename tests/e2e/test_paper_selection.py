@@ -11,7 +11,6 @@ from robotap.config import RuntimeConfig
 from robotap.config_loader import load_config
 from robotap.demo_format import read_demo
 from robotap.drivers.sim.devices import SimWorld
-from robotap.episodes import ensure_demos
 from robotap.planning.build import (
     build_plan_from_files,
     plan_segments,
@@ -20,7 +19,8 @@ from robotap.planning.build import (
 )
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import paper_selector
-from robotap.sim.reference_selection import query_bodies, stage_bodies
+from robotap.sim.evaluation.episodes import ensure_demos
+from robotap.sim.evaluation.reference_selection import query_bodies, stage_bodies
 from robotap.tracking.factory import make_tracker
 
 REPO = Path(__file__).resolve().parents[2]

@@ -10,9 +10,9 @@ import msgspec
 from robotap.config import RuntimeConfig
 from robotap.config_loader import load_config
 from robotap.demo_format import list_demos, read_demo, read_demo_metadata, write_demo
-from robotap.episodes import ensure_demos
 from robotap.sim.config import SimConfig
 from robotap.sim.demonstrator import generator_signature
+from robotap.sim.evaluation.episodes import ensure_demos
 from robotap.sim.physics import build_world
 from robotap.sim.tasks import make_task
 

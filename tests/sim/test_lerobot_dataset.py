@@ -49,7 +49,7 @@ def demos(tmp_path_factory):
 
 @pytest.mark.slow
 def test_export_import_is_exact_and_plans_the_same(demos, tmp_path):
-    from robotap.sim.plan_inputs import build_plan_for
+    from robotap.sim.evaluation.plan_inputs import build_plan_for
 
     originals = [read_demo(p) for p in list_demos(demos)]
     export_lerobot(originals, tmp_path / "ds")

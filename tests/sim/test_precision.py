@@ -1,4 +1,4 @@
-"""The precision protocol's placements (robotap/sim/precision.py): Near, Far and Rotated are
+"""The precision protocol's placements (robotap/sim/evaluation/precision.py): Near, Far and Rotated are
 what the paper says they are relative to the demos; fixed placements reach the task; the
 placement error is measured in the pad's frame; bias and spread are what the docs say."""
 
@@ -12,8 +12,7 @@ import pytest
 
 from robotap.sim.config import SimConfig
 from robotap.sim.demonstrator import run_episode
-from robotap.sim.physics import build_world
-from robotap.sim.precision import (
+from robotap.sim.evaluation.precision import (
     CONDITIONS,
     DEMO_PLACEMENTS,
     DEMOS_PER_PLACEMENT,
@@ -21,6 +20,7 @@ from robotap.sim.precision import (
     min_distance_to_demos,
     placement_stats,
 )
+from robotap.sim.physics import build_world
 from robotap.sim.tasks import make_task
 from robotap.sim.tasks.base import SPAWN_HIGH, SPAWN_LOW, wrap_angle
 from robotap.sim.tasks.pick_place import PAD_HALF, offset_in_pad_frame_mm

@@ -1,4 +1,4 @@
-"""The servo benchmark (robotap/sim/servo_bench): deterministic scene and dataset, and a closed
+"""The servo benchmark (robotap/sim/evaluation/servo_bench): deterministic scene and dataset, and a closed
 loop that a working controller wins and a sign-flipped one loses."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from robotap.sim.evaluation.servo_bench import runner, trajectories
+from robotap.sim.evaluation.servo_bench.scene import ServoScene
+from robotap.sim.evaluation.servo_bench.trajectories import Trajectory, View
 from robotap.sim.oracle import OracleConfig
-from robotap.sim.servo_bench import runner, trajectories
-from robotap.sim.servo_bench.scene import ServoScene
-from robotap.sim.servo_bench.trajectories import Trajectory, View
 
 SIZE = 256
 
@@ -210,7 +210,7 @@ def test_ablation_gains_reach_the_controller(tmp_path, capsys):
 
 
 def test_image_range_scales_where_the_object_goes():
-    from robotap.sim.servo_bench.trajectories import IMAGE_HALF_RANGE, make_trajectory
+    from robotap.sim.evaluation.servo_bench.trajectories import IMAGE_HALF_RANGE, make_trajectory
 
     base = make_trajectory(7)
     assert make_trajectory(7, image_half_range=IMAGE_HALF_RANGE) == base

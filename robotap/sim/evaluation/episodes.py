@@ -152,7 +152,7 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     other `[planning]` settings, or older than one of its demos."""
     from robotap.motion_plan import PlanFileError, load_plan, save_plan
     from robotap.planning.build import planning_settings
-    from robotap.sim.plan_inputs import build_plan_for
+    from robotap.sim.evaluation.plan_inputs import build_plan_for
 
     path = plan_path(cfg)
     built_at = path.stat().st_mtime if path.exists() else None

@@ -27,10 +27,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from robotap.sim.evaluation.servo_bench import assets  # noqa: E402
 from robotap.sim.ground_truth import CAMERA  # noqa: E402
 from robotap.sim.physics import Intrinsics  # noqa: E402
 from robotap.sim.rendering import CameraRenders  # noqa: E402
-from robotap.sim.servo_bench import assets  # noqa: E402
 
 __all__ = ["CameraPose", "ServoScene", "CAMERA_FOVY_DEG", "BACKGROUND_TILE_M"]
 

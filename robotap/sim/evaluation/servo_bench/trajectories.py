@@ -25,7 +25,7 @@ import math
 import msgspec
 import numpy as np
 
-from robotap.sim.servo_bench.scene import CameraPose
+from robotap.sim.evaluation.servo_bench.scene import CameraPose
 
 __all__ = [
     "NUM_OBJECTS",

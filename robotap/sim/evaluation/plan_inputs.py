@@ -27,7 +27,7 @@ def build_plan_for(demo_paths: list[Path], cfg: RuntimeConfig,
         world = SimWorld.create(cfg.sim)
     selector_for = None
     if cfg.planning.selection == "ground_truth":
-        from robotap.sim.reference_selection import ground_truth_selector
+        from robotap.sim.evaluation.reference_selection import ground_truth_selector
 
         def selector_for(demos, dense):
             return ground_truth_selector(world, demos, dense, cfg.planning)

@@ -44,15 +44,15 @@ from robotap.algorithms.targets import (
     follow_should_advance,
     percentile_error_px,
 )
-from robotap.sim.oracle import OracleConfig, OracleTracker
-from robotap.sim.servo_bench.scene import CameraPose, ServoScene
-from robotap.sim.servo_bench.trajectories import (
+from robotap.sim.evaluation.servo_bench.scene import CameraPose, ServoScene
+from robotap.sim.evaluation.servo_bench.trajectories import (
     IMAGE_HALF_RANGE,
     Trajectory,
     demo_poses,
     make_trajectory,
     mount_rotation,
 )
+from robotap.sim.oracle import OracleConfig, OracleTracker
 from robotap.tracking.protocol import QueryFeatures, Tracker
 
 __all__ = [
