@@ -24,8 +24,9 @@ import time
 
 import numpy as np
 
-from robotap.algorithms.active_points import PRESETS, select_active_points
+from robotap.algorithms.active_points import select_active_points
 from robotap.algorithms.clustering import ClusterParams, cluster_tracks
+from robotap.algorithms.plan_thresholds import PRESETS
 from robotap.algorithms.segmentation import (
     DemoSignals,
     align_segment,

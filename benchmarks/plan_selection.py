@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from robotap.algorithms.active_points import PRESETS, select_active_points
+from robotap.algorithms.active_points import select_active_points
+from robotap.algorithms.plan_thresholds import PRESETS
 from robotap.config import RuntimeConfig
 from robotap.config_loader import load_config
 from robotap.demo_format import list_demos, read_demo

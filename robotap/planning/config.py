@@ -9,8 +9,8 @@ from typing import Annotated, Literal
 import msgspec
 import numpy as np
 
-from robotap.algorithms.active_points import PlanThresholds, PresetName
 from robotap.algorithms.clustering.params import ClusterParams
+from robotap.algorithms.plan_thresholds import PlanThresholds, PresetName
 from robotap.planning.dense_tracking import DenseTrackingParams
 
 # A selector gets the resampled blocks of one servo segment, [D, L, N, 2] and [D, L, N], plus
@@ -55,7 +55,7 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         steps_per_phase=100, loss_frames=64, train_centroids=False, refine_steps=300,
         restarts=2, frame_stride=4, max_points=768)
     # A PlanThresholds table, a row of the paper's table by name ("lego_stack", "gluing", ...:
-    # `active_points.PRESETS`), or None for `auto`.
+    # `plan_thresholds.PRESETS`), or None for `auto`.
     thresholds: PlanThresholds | PresetName | None = None
     # An extension (`select_active_points(consistent_bank=...)`): drop the voted clusters'
     # points that the first pass saw contradict the stage (still while visible, or ending

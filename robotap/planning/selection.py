@@ -85,7 +85,8 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
 def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSection,
                    clustered_points: int | None = None, progress: bool = False) -> Selector:
     """The paper's selection over `dense`; clustered_points, progress: see `cluster_dense`."""
-    from robotap.algorithms.active_points import PRESETS, select_active_points
+    from robotap.algorithms.active_points import select_active_points
+    from robotap.algorithms.plan_thresholds import PRESETS
 
     h, w = demos[0].frames.shape[1:3]
     labels, errors = cluster_dense(dense, (h, w), params, Path(params.cache_dir),

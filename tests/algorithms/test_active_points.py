@@ -7,17 +7,18 @@ import numpy as np
 import pytest
 
 from robotap.algorithms.active_points import (
-    BIMODAL_EFFECTIVENESS,
-    PRESETS,
-    PlanThresholds,
-    auto_second_pass_saliency,
     closest_k_distance,
-    otsu_effectiveness,
-    otsu_threshold,
-    outlier_cut,
     segment_quantities,
     select_active_points,
 )
+from robotap.algorithms.auto_thresholds import (
+    BIMODAL_EFFECTIVENESS,
+    auto_second_pass_saliency,
+    otsu_effectiveness,
+    otsu_threshold,
+    outlier_cut,
+)
+from robotap.algorithms.plan_thresholds import PRESETS, PlanThresholds
 from robotap.algorithms.synthetic_scenes import TARGET_BODY, make_servo_demos
 
 
@@ -159,7 +160,7 @@ def test_auto_drops_points_fixed_in_the_camera_despite_tracker_outliers(seed):
 def test_auto_segmentation_thresholds_split_the_modes():
     from scipy.ndimage import gaussian_filter1d
 
-    from robotap.algorithms.active_points import auto_gripper_open, auto_max_force
+    from robotap.algorithms.auto_thresholds import auto_gripper_open, auto_max_force
 
     rng = np.random.default_rng(4)
     openings = np.r_[rng.normal(0.08, 0.003, 400), rng.normal(0.015, 0.003, 200)]

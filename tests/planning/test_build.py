@@ -170,7 +170,7 @@ def test_stage_points_are_queried_where_their_segment_starts():
 def test_cluster_deletion_and_named_threshold_rows_are_settings():
     import msgspec
 
-    from robotap.algorithms.active_points import PRESETS
+    from robotap.algorithms.plan_thresholds import PRESETS
     from robotap.planning.build import planning_settings
     from robotap.planning.selection import paper_selector  # noqa: F401 - resolves the names
 

@@ -3,8 +3,8 @@ time, then heuristics and cluster votes per segment, on a generated wrist-camera
 
 import numpy as np
 
-from robotap.algorithms.active_points import PRESETS
 from robotap.algorithms.clustering.fit import ClusterParams
+from robotap.algorithms.plan_thresholds import PRESETS
 from robotap.algorithms.synthetic_scenes import TARGET_BODY, make_servo_demos
 from robotap.arrays import pack
 from robotap.demo_format import Demo, make_metadata

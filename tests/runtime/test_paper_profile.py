@@ -4,7 +4,7 @@ the sim configs' extensions. The library's controller defaults are the paper's t
 
 import pytest
 
-from robotap.algorithms.active_points import PRESETS
+from robotap.algorithms.plan_thresholds import PRESETS
 from robotap.config import RuntimeConfig
 from robotap.config_loader import load_config
 from robotap.paper import PAPER_CONSTANTS, config_value
