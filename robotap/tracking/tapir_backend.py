@@ -83,16 +83,13 @@ def _jit_sample(grid, points):
 
 
 class TapirTracker:
-    """Online TAPIR tracker (a `robotap.tracking.protocol.Tracker`)."""
+    """TAPIR behind the `robotap.tracking.protocol.Tracker` protocol: frame by frame with a
+    causal checkpoint (`set_queries`, `step`), and over a whole clip (`track_offline`) with
+    an offline checkpoint or a causal one."""
 
     name = BACKEND_NAME
 
     def __init__(self, checkpoint: Checkpoint, config: TapirTrackerConfig = DEFAULT_CONFIG) -> None:
-        if not checkpoint.config.use_causal_conv:
-            raise ValueError(
-                f"{checkpoint.path}: loaded as the offline model {checkpoint.variant!r}; the online "
-                "tracker needs a causal checkpoint (causal_*), or pass variant='causal_...'"
-            )
         if list(config.buckets) != sorted(set(config.buckets)) or not config.buckets:
             raise ValueError(f"buckets must be strictly ascending and non-empty, got {config.buckets}")
         self.checkpoint = checkpoint
@@ -173,6 +170,11 @@ class TapirTracker:
 
     def set_queries(self, features: QueryFeatures) -> None:
         """Track exactly `features` from the next frame on, every point from a zero state."""
+        if not self._model_config.use_causal_conv:
+            raise ValueError(
+                f"{self.checkpoint.path}: the offline model {self.checkpoint.variant!r} tracks "
+                "whole clips only (track_offline, robotap-track --mode offline); frame by frame "
+                "needs a causal checkpoint (causal_*), or load it with variant='causal_...'")
         lowres, hires = self._unpack(features)
         n = len(lowres)
         self._bucket = self._bucket_for(n)
@@ -227,6 +229,42 @@ class TapirTracker:
             np.asarray(occ)[:n],
             np.asarray(expd)[:n],
         )
+
+    def track_offline(self, frames: np.ndarray, queries: np.ndarray, query_chunk_size: int = 64
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`OfflineTracker`: every point over the whole clip, forwards and backwards from its
+        query frame at once (SPEC §15; a causal checkpoint runs its model over the clip from
+        a zero state).
+
+        frames: [T, H, W, 3] uint8; queries: [N, 3] (t, y, x), t a frame index, y, x pixels.
+        The clip runs at its own size, rounded down to multiples of 8 (the backbone's
+        stride): above 256x256 the refinement adds resolutions (SPEC §11). Returns tracks
+        [N, T, 2] float32 (x, y) pixels of `frames`, occlusion and expected_dist logits
+        [N, T] float32. Queries run in chunks of `query_chunk_size` (one compile serves all)."""
+        frames = np.asarray(frames)
+        queries = np.asarray(queries, dtype=np.float32)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"frames must be [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
+        if queries.ndim != 2 or queries.shape[1] != 3:
+            raise ValueError(f"queries must be [N, 3] (t, y, x), got shape {queries.shape}")
+        t_len, height, width = frames.shape[:3]
+        t_idx = np.rint(queries[:, 0])
+        if np.any(np.abs(queries[:, 0] - t_idx) > 1e-3) or np.any((t_idx < 0) | (t_idx >= t_len)):
+            raise ValueError(f"query frame indices must be integers in [0, {t_len}), got "
+                             f"{queries[:, 0].tolist()}")
+        h8, w8 = height // 8 * 8, width // 8 * 8
+        if min(h8, w8) < 8:
+            raise ValueError(f"frames of {width}x{height} are smaller than TAPIR's 8 px stride")
+        video = frames if (h8, w8) == (height, width) else np.stack([
+            cv2.resize(f, (w8, h8), interpolation=cv2.INTER_AREA) for f in frames])
+        scaled = queries.copy()
+        scaled[:, 0] = t_idx
+        scaled[:, 1:] *= np.array([h8 / height, w8 / width], np.float32)
+        out = model.track_video(self._params, self._model_config, video, scaled,
+                                query_chunk_size=query_chunk_size)
+        back = np.array([width / w8, height / h8], np.float32)
+        return (np.asarray(out.tracks, np.float32) * back,
+                np.asarray(out.occlusion, np.float32), np.asarray(out.expected_dist, np.float32))
 
     def warmup(self, buckets: Sequence[int] | None = None) -> None:
         """Compile the step of each bucket (all by default) now rather than on first use."""
