@@ -82,6 +82,24 @@ def _jit_sample(grid, points):
     )
 
 
+def _check_clip(frames: np.ndarray, queries: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """frames [T, H, W, 3] uint8 and queries [N, 3] (t, y, x) checked -> (frames, queries
+    float32, t [N] int64 frame indices); ValueError naming what is wrong."""
+    frames = np.asarray(frames)
+    queries = np.asarray(queries, dtype=np.float32)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames must be [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
+    if queries.ndim != 2 or queries.shape[1] != 3:
+        raise ValueError(f"queries must be [N, 3] (t, y, x), got shape {queries.shape}")
+    t_len = frames.shape[0]
+    t_idx = np.rint(queries[:, 0]).astype(np.int64)
+    if np.any(np.abs(queries[:, 0] - t_idx) > 1e-3) or np.any((t_idx < 0) | (t_idx >= t_len)):
+        raise ValueError(f"query frame indices must be integers in [0, {t_len}), got "
+                         f"{queries[:, 0].tolist()}")
+    return frames, queries, t_idx
+
+
 class TapirTracker:
     """TAPIR behind the `robotap.tracking.protocol.Tracker` protocol: frame by frame with a
     causal checkpoint (`set_queries`, `step`), and over a whole clip (`track_offline`) with
@@ -139,16 +157,8 @@ class TapirTracker:
 
     def query_features(self, frames: np.ndarray, queries: np.ndarray) -> QueryFeatures:
         """frames: [T, H, W, 3] uint8; queries: [N, 3] (t, y, x), t a frame index, y, x pixels."""
-        frames = np.asarray(frames)
-        queries = np.asarray(queries, dtype=np.float32)
-        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ValueError(f"frames must be [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
-        if queries.ndim != 2 or queries.shape[1] != 3:
-            raise ValueError(f"queries must be [N, 3] (t, y, x), got shape {queries.shape}")
-        t_len, height, width = frames.shape[:3]
-        t_idx = np.rint(queries[:, 0]).astype(np.int64)
-        if np.any(np.abs(queries[:, 0] - t_idx) > 1e-3) or np.any((t_idx < 0) | (t_idx >= t_len)):
-            raise ValueError(f"query frame indices must be integers in [0, {t_len}), got {queries[:, 0].tolist()}")
+        frames, queries, t_idx = _check_clip(frames, queries)
+        height, width = frames.shape[1:3]
         n = len(queries)
         lowres = np.zeros((n, 256), np.float32)
         hires = np.zeros((n, 128), np.float32)
@@ -241,17 +251,8 @@ class TapirTracker:
         stride): above 256x256 the refinement adds resolutions (SPEC §11). Returns tracks
         [N, T, 2] float32 (x, y) pixels of `frames`, occlusion and expected_dist logits
         [N, T] float32. Queries run in chunks of `query_chunk_size` (one compile serves all)."""
-        frames = np.asarray(frames)
-        queries = np.asarray(queries, dtype=np.float32)
-        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ValueError(f"frames must be [T, H, W, 3] uint8, got {frames.shape} {frames.dtype}")
-        if queries.ndim != 2 or queries.shape[1] != 3:
-            raise ValueError(f"queries must be [N, 3] (t, y, x), got shape {queries.shape}")
-        t_len, height, width = frames.shape[:3]
-        t_idx = np.rint(queries[:, 0])
-        if np.any(np.abs(queries[:, 0] - t_idx) > 1e-3) or np.any((t_idx < 0) | (t_idx >= t_len)):
-            raise ValueError(f"query frame indices must be integers in [0, {t_len}), got "
-                             f"{queries[:, 0].tolist()}")
+        frames, queries, t_idx = _check_clip(frames, queries)
+        height, width = frames.shape[1:3]
         h8, w8 = height // 8 * 8, width // 8 * 8
         if min(h8, w8) < 8:
             raise ValueError(f"frames of {width}x{height} are smaller than TAPIR's 8 px stride")
