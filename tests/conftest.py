@@ -13,6 +13,30 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+# The longest modules first (measured: `--durations`). `tasks.py test` runs two workers, a
+# module on each at a time, in collection order: the suite ends when its last module does,
+# so the long end-to-end runs start at once and the short tests fill the other worker.
+SLOW_FIRST = (
+    "e2e/test_headline.py", "e2e/test_teaching.py", "e2e/test_reproducibility.py",
+    "algorithms/test_clustering.py", "e2e/test_sim_run.py", "e2e/test_paper_selection.py",
+    "planning/test_selection.py",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+
+    def key(item) -> int:
+        path = Path(str(item.fspath)).resolve()
+        try:
+            rel = path.relative_to(REPO / "tests").as_posix()
+        except ValueError:
+            return len(rank)
+        return rank.get(rel, len(rank))
+
+    items.sort(key=key)  # stable: the rest keep their order
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
