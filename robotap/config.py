@@ -8,7 +8,7 @@ without paying for the others."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import msgspec
 
@@ -96,6 +96,12 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     episodes: EpisodesSection = EpisodesSection()
     recorder: RecorderConfig = RecorderConfig()
     planning: PlanningSection = PlanningSection()
+
+    # Settings that moved to another table: a config that still has one is told where
+    # (`config_loader.decode_layers`).
+    moved_settings: ClassVar[dict[str, str]] = {
+        "planning.selection": "episodes.selection",
+        "planning.gt_min_visibility": "episodes.gt_min_visibility"}
 
 
 def plan_path(cfg: RuntimeConfig) -> Path:

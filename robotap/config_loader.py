@@ -163,6 +163,17 @@ def _split_path(path: str) -> tuple[str, ...]:
 def decode_layers(layers: _Layered, schema: type[T]) -> T:
     """Validate section by section so that several problems are reported at once."""
     problems: list[str] = []
+    # A setting that moved to another table (the schema's `moved_settings`, "a.b" -> "c.d")
+    # is named with where it went, rather than reported as an unknown field.
+    for old, new in getattr(schema, "moved_settings", {}).items():
+        *table, key = old.split(".")
+        parent = layers.data
+        for part in table:
+            parent = parent.get(part) if isinstance(parent, dict) else None
+        if isinstance(parent, dict) and key in parent:
+            problems.append(f"{layers.origin_of(tuple(old.split('.')))}: $.{old}: this "
+                            f"setting is now `{new}`; move it there")
+            del parent[key]
     fields = {f.encode_name: f for f in msgspec.structs.fields(schema)}
     for key in layers.data:
         if key not in fields:

@@ -62,7 +62,7 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
     PaperConstant("planning.force_target", "paper", f"{_MOTION}: 1.5 N whatever the demos"),
     PaperConstant("planning.force_target_n", 1.5, f"{_MOTION}: 1.5 N"),
     # The plan builder.
-    PaperConstant("planning.selection", "paper", "Sec. Temporal and Spatial Decomposition"),
+    PaperConstant("episodes.selection", "paper", "Sec. Temporal and Spatial Decomposition"),
     PaperConstant("planning.max_points", 128, f"{_SELECTION}: at most 128 points"),
     PaperConstant("planning.thresholds", "lego_stack",
                   f"{_SELECTION}, table of parameters (a row per task; pick your task's)"),

@@ -43,13 +43,16 @@ from robotap.algorithms.limits import ClampReport, ControlLimits, clamp_velocity
 from robotap.algorithms.look_around import SearchParams, search_command
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.algorithms.targets import (
+    ServoProgress,
     TargetParams,
+    advance_progress,
     choose_nearest_demo,
     final_phase_target,
-    final_threshold_px,
-    follow_threshold_px,
     percentile_error_px,
+    progress_error_percentile,
+    progress_threshold_px,
     registered_final_target,
+    start_progress,
 )
 from robotap.motion_plan import (
     ConstantMotionStage,
@@ -502,9 +505,11 @@ class StageMachine:
                                         self._status(state, now))
                 return self._finish(state, now, look, "camera", "",
                                     self._status(state, now))
-            phase = "follow" if seg.num_frames > 1 else "final"
-            state = msgspec.structs.replace(state, phase=phase, demo_index=choice.index,
-                                            frame_index=0, final_steps=0, frame_steps=0)
+            start = start_progress(seg.num_frames)
+            state = msgspec.structs.replace(state, phase=start.phase, demo_index=choice.index,
+                                            frame_index=start.frame_index,
+                                            final_steps=start.final_steps,
+                                            frame_steps=start.frame_steps)
 
         if state.phase == "follow":
             goal = seg.tracks[state.demo_index, state.frame_index]
@@ -527,10 +532,10 @@ class StageMachine:
             else:
                 state = msgspec.structs.replace(state, found_since_s=found)
         mask = result.selection.mask
-        percentile = p.targets.error_percentile
-        if state.phase == "final" and p.targets.final_error_percentile is not None:
-            percentile = p.targets.final_error_percentile
-        error = percentile_error_px(points, goal, mask, percentile)
+        progress = ServoProgress(state.phase, state.frame_index, state.frame_steps,  # type: ignore[arg-type]
+                                 state.final_steps)
+        error = percentile_error_px(points, goal, mask,
+                                    progress_error_percentile(progress, p.targets))
         action = result.velocity
         force_out = None
         force_ok = True
@@ -547,26 +552,15 @@ class StageMachine:
             force_ok = fc.within_tolerance
 
         # -- progress (appendix "Target selection"; force gate from "Extracting motion").
-        threshold = (follow_threshold_px(state.frame_steps, p.targets) if state.phase == "follow"
-                     else final_threshold_px(state.final_steps, p.targets))
+        threshold = progress_threshold_px(progress, p.targets)
         status = self._status(state, now, error_px=error, threshold_px=threshold,
                               points_used=result.selection.count)
-        met = error < threshold and force_ok
-        done = False
-        if state.phase == "follow":
-            if met:
-                k = state.frame_index + 1
-                if k >= seg.num_frames - 1:
-                    state = msgspec.structs.replace(state, phase="final", frame_index=k,
-                                                    final_steps=0, frame_steps=0)
-                else:
-                    state = msgspec.structs.replace(state, frame_index=k, frame_steps=0)
-            else:
-                state = msgspec.structs.replace(state, frame_steps=state.frame_steps + 1)
-        elif met:
-            done = True
-        else:
-            state = msgspec.structs.replace(state, final_steps=state.final_steps + 1)
+        progress, done = advance_progress(progress, error < threshold and force_ok,
+                                          seg.num_frames)
+        state = msgspec.structs.replace(state, phase=progress.phase,
+                                        frame_index=progress.frame_index,
+                                        frame_steps=progress.frame_steps,
+                                        final_steps=progress.final_steps)
 
         state_out, outputs = self._finish(
             state, now, camera_twist_from_action(action), "camera", "", status,

@@ -26,6 +26,11 @@ __all__ = [
     "final_threshold_px",
     "follow_should_advance",
     "final_reached",
+    "ServoProgress",
+    "start_progress",
+    "progress_threshold_px",
+    "progress_error_percentile",
+    "advance_progress",
 ]
 
 
@@ -221,3 +226,61 @@ def final_reached(
 ) -> bool:
     """Final phase: the stage is done when the error is below the grown threshold."""
     return error_px < final_threshold_px(steps_in_final, params)
+
+
+class ServoProgress(NamedTuple):
+    """Where a servo stage is in its two phases (the stage machine's and the servo bench's
+    one account of it).
+
+    phase: "follow" (servo to demo frame `frame_index`) or "final" (to the final target).
+    frame_steps: steps spent on the current follow frame (its threshold's exponent).
+    final_steps: steps spent in the final phase (its threshold's exponent).
+    """
+
+    phase: Literal["follow", "final"]
+    frame_index: int = 0
+    frame_steps: int = 0
+    final_steps: int = 0
+
+
+def start_progress(num_frames: int) -> ServoProgress:
+    """The progress when a demo has just been chosen: follow its frames from frame 0, or
+    straight to the final phase when the segment has a single frame."""
+    return ServoProgress("follow" if num_frames > 1 else "final")
+
+
+def progress_threshold_px(progress: ServoProgress,
+                          params: TargetParams = _DEFAULT_TARGETS) -> float:
+    """The error under which this step counts as reaching its goal."""
+    if progress.phase == "follow":
+        return follow_threshold_px(progress.frame_steps, params)
+    return final_threshold_px(progress.final_steps, params)
+
+
+def progress_error_percentile(progress: ServoProgress,
+                              params: TargetParams = _DEFAULT_TARGETS) -> float:
+    """Which percentile of the per-point errors this phase compares with its threshold."""
+    if progress.phase == "final" and params.final_error_percentile is not None:
+        return params.final_error_percentile
+    return params.error_percentile
+
+
+def advance_progress(progress: ServoProgress, met: bool, num_frames: int
+                     ) -> tuple[ServoProgress, bool]:
+    """One evaluated step: `met` says the error was under `progress_threshold_px` (and any
+    other gate, such as the force band, held). Returns (the next progress, stage done).
+
+    Follow: a met frame advances k; reaching the segment's last frame (k = num_frames - 1,
+    whose goal the final target replaces) enters the final phase. Final: met ends the stage.
+    Unmet steps grow the current threshold's exponent.
+    """
+    if progress.phase == "follow":
+        if not met:
+            return progress._replace(frame_steps=progress.frame_steps + 1), False
+        k = progress.frame_index + 1
+        if k >= num_frames - 1:
+            return ServoProgress("final", frame_index=k), False
+        return ServoProgress("follow", frame_index=k), False
+    if met:
+        return progress, True
+    return progress._replace(final_steps=progress.final_steps + 1), False

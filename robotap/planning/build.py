@@ -6,15 +6,16 @@
           --active point selection (per servo segment)--> the points each stage servoes on
           --> MotionPlan (servo, gripper, force and constant-motion stages)
 
-The selection step is pluggable: `paper` (the paper's heuristics plus clustering votes,
-`robotap.algorithms.active_points`) or `ground_truth` (simulation only: points on the body
-the stage moves, from the sim's ground truth; a reference to measure `paper` against).
+The selection step is pluggable (`SelectionMethod`): the paper's heuristics plus clustering
+votes (`robotap.algorithms.active_points`, the default), or one the caller passes in (the
+simulator's evaluation passes its ground-truth selection, `episodes.selection`, a reference to
+measure the paper's against; this package never imports the simulator).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -205,7 +206,8 @@ def densify_queries(demos: list[Demo], segments: PlanSegments, dense: DenseTrack
 def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker: Tracker,
                params: PlanningSection, select: Selector, task_name: str,
                task_config: dict | None = None,
-               segments: PlanSegments | None = None) -> MotionPlan:
+               segments: PlanSegments | None = None,
+               selection_name: str = "paper") -> MotionPlan:
     """Stages in order: for each segment, the gripper action of the event that starts it,
     its constant-motion primitive, then a servo stage (a force stage inside a contact)."""
     segments = segments or plan_segments(demos, names, params)
@@ -261,7 +263,7 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
     return MotionPlan(task_name=task_name, task_config=task_config or {},
                       tracker_backend=tracker.name, tracker_fingerprint=tracker.fingerprint(),
                       stages=stages, demo_names=names,
-                      notes={"selection": params.selection,
+                      notes={"selection": selection_name,
                              "points_tracked": str(dense.features.count),
                              **{f"selection stage {s}": note
                                 for s, note in getattr(select, "report", {}).items()}})
@@ -327,16 +329,33 @@ def _stage_name(s: int, segments: PlanSegments, n: int) -> str:
     return f"finish {s}"
 
 
-# Makes a stage selector from the demos and their dense tracks (the paper's selection by
-# default; the simulator passes its ground-truth selection for evaluation).
+# Makes a stage selector from the demos and their dense tracks.
 SelectorFactory = Callable[[list[Demo], DenseTracks], Selector]
 
 
+@dataclass(frozen=True)
+class SelectionMethod:
+    """Which selection picks each stage's active points, and what a plan records of it.
+
+    name: recorded in the plan (its settings and notes).
+    make: the selector factory; None = the paper's selection (`planning.selection`).
+    settings: the method's own settings, recorded with the `[planning]` ones so that a plan
+        made with others is known to be stale.
+    """
+
+    name: str = "paper"
+    make: SelectorFactory | None = None
+    settings: Mapping[str, object] = field(default_factory=dict)
+
+
+PAPER_SELECTION = SelectionMethod()
+
+
 def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: Tracker,
-                          selector_for: SelectorFactory | None = None,
+                          selection: SelectionMethod = PAPER_SELECTION,
                           progress: bool = True) -> MotionPlan:
     """Read demos, track them with `tracker`, select and assemble, with the runtime config's
-    planning settings (`[planning]`). selector_for: None = the paper's selection."""
+    planning settings (`[planning]`)."""
     from robotap.progress import Progress
 
     demos = [read_demo(p) for p in demo_paths]
@@ -355,8 +374,8 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors)
 
     def selector(tracks: DenseTracks) -> Selector:
-        if selector_for is not None:
-            return selector_for(demos, tracks)
+        if selection.make is not None:
+            return selection.make(demos, tracks)
         from robotap.planning.selection import paper_selector
 
         # The extra queries join the first clustering's clusters rather than refit it.
@@ -376,16 +395,32 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         select = selector(dense)
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
                       {"gripper_open": cfg.planning.gripper_open,
-                       "planning": planning_settings(cfg.planning)}, segments)
+                       "planning": planning_settings(cfg.planning, selection)}, segments,
+                      selection.name)
 
 
-def planning_settings(params: PlanningSection) -> dict:
-    """The `[planning]` settings that shape a plan, as plain values (a plan keeps them in
-    `task_config["planning"]`; the sim runtime rebuilds a plan made with others)."""
+# Where the selection's entries sit in a plan's recorded settings: after the `[planning]`
+# keys they followed when they were `[planning]` settings, so that plans made then keep their
+# digests (and are not rebuilt). A method's other settings go last.
+_SELECTION_KEYS_AFTER = {"selection": "resample_frames", "gt_min_visibility": "densify_below"}
+
+
+def planning_settings(params: PlanningSection,
+                      selection: SelectionMethod = PAPER_SELECTION) -> dict:
+    """The `[planning]` settings and the selection method's that shape a plan, as plain
+    values (a plan keeps them in `task_config["planning"]`; the sim runtime rebuilds a plan
+    made with others)."""
     settings = msgspec.to_builtins(params)
     settings.pop("cache_dir", None)  # where the caches live does not change the plan
     # A setting added later, at its default, is left out: plans made before it existed (with
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:
         settings.pop("final_clusters", None)
-    return settings
+    own = {"selection": selection.name, **selection.settings}
+    placed: dict = {}
+    for key, value in settings.items():
+        placed[key] = value
+        for moved, after in _SELECTION_KEYS_AFTER.items():
+            if after == key and moved in own:
+                placed[moved] = own.pop(moved)
+    return {**placed, **own}

@@ -17,6 +17,10 @@ from robotap.planning.dense_tracking import DenseTrackingParams
 # its index, and returns the indices of the active points.
 Selector = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
 
+# Which selection a plan's active points come from is not a `[planning]` setting: the plan
+# builder runs the paper's unless its caller passes another (`build.SelectionMethod`); the
+# simulator's evaluation passes its ground-truth one (`episodes.selection`).
+
 
 class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """The `[planning]` table.
@@ -24,7 +28,6 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     gripper_open: normalised opening below which the gripper counts as closed (the paper's
         per-task "Gripper open").
     resample_frames: length of the fixed block each servo segment is resampled to.
-    selection: how active points are chosen (see the module docstring).
     max_points: at most this many active points per stage (the paper: 128).
     min_points: fewer than this after selection is an error naming the stage.
     lift_s: duration of the constant-motion primitive after a grasp or release (0: none).
@@ -36,7 +39,6 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # where the smoothed |f_z| exceeds half of max(max_force, its 5 s local maximum).
     max_force: Annotated[float, msgspec.Meta(gt=0.0)] = 10.0
     resample_frames: Annotated[int, msgspec.Meta(ge=2, le=500)] = 40
-    selection: Literal["paper", "ground_truth"] = "paper"
     max_points: Annotated[int, msgspec.Meta(ge=8, le=256)] = 128
     min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
     seed: int = 0
@@ -65,8 +67,6 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # (`densify_queries`); 0 disables.
     densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384
     densify_below: Annotated[int, msgspec.Meta(ge=1)] = 24
-    # ground_truth selection: keep body points visible in at least this fraction of frames.
-    gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
     # Mark as not visible the demo-frame positions of active points that disagree with the
     # stage's other points (`algorithms.track_cleaning`): tracker errors, not motion.
     clean_tracks: bool = True

@@ -78,7 +78,8 @@ class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 
 class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """The `[episodes]` table (simulation only). count = 0 runs the actors once instead."""
+    """The `[episodes]` table: the simulator's evaluation (simulation only). count = 0 runs
+    the actors once instead."""
 
     count: Annotated[int, msgspec.Meta(ge=0, le=10000)] = 0
     # Evaluation seeds start here; demo seeds are demo_seed .. demo_seed + demos - 1.
@@ -89,6 +90,12 @@ class EpisodesSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     demo_seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     demos_dir: str = ""
     rebuild_plan: bool = False
+    # How the plan's active points are chosen: the paper's selection (heuristics plus
+    # clustering votes, what a robot runs), or the sim's ground truth ("ground_truth": the
+    # points on the body each stage moves, a reference to measure the paper's against).
+    selection: Literal["paper", "ground_truth"] = "paper"
+    # ground_truth selection: keep body points visible in at least this fraction of frames.
+    gt_min_visibility: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.25
 
     def __post_init__(self) -> None:
         if self.count and self.demo_seed <= self.first_seed < self.demo_seed + self.demos:

@@ -126,3 +126,39 @@ def test_registered_final_target_equals_the_mean_when_demos_agree():
     goal, _ = registered_final_target(pts, vis)
     plain, _ = final_phase_target(pts, vis)
     np.testing.assert_allclose(goal, plain, atol=0.3)
+
+
+def test_progress_follows_frames_then_the_final_phase_then_ends():
+    from robotap.algorithms.targets import (
+        ServoProgress,
+        advance_progress,
+        progress_error_percentile,
+        progress_threshold_px,
+        start_progress,
+    )
+
+    growing = TargetParams(follow_threshold_growth=1.1, final_error_percentile=60.0)
+    p = start_progress(4)
+    assert p == ServoProgress("follow", 0, 0, 0)
+    assert progress_threshold_px(p, growing) == 12.0
+    assert progress_error_percentile(p, growing) == 30.0
+    p, done = advance_progress(p, False, 4)  # an unmet step grows the frame's threshold
+    assert p == ServoProgress("follow", 0, 1, 0) and not done
+    assert progress_threshold_px(p, growing) == pytest.approx(13.2)
+    p, _ = advance_progress(p, True, 4)
+    assert p == ServoProgress("follow", 1, 0, 0)  # a new frame starts at 12 px again
+    p, _ = advance_progress(p, True, 4)
+    assert p == ServoProgress("follow", 2, 0, 0)
+    p, _ = advance_progress(p, True, 4)
+    # Frame 2 met: frame 3, the last, is the final target's, so the final phase begins.
+    assert p == ServoProgress("final", 3, 0, 0)
+    assert progress_threshold_px(p, growing) == 2.0
+    assert progress_error_percentile(p, growing) == 60.0
+    p, done = advance_progress(p, False, 4)
+    assert p == ServoProgress("final", 3, 0, 1) and not done
+    assert progress_threshold_px(p, growing) == pytest.approx(2.02)
+    p2, done = advance_progress(p, True, 4)
+    assert done and p2 == p
+    # A one-frame segment goes straight to the final phase.
+    assert start_progress(1).phase == "final"
+    assert advance_progress(ServoProgress("follow"), True, 2)[0].phase == "final"

@@ -56,7 +56,6 @@ camera_height = 72
 [tracker]
 backend = "oracle"
 [planning]
-selection = "ground_truth"
 min_points = 100000
 cache_dir = "{tmp_path}/cache"
 [planning.dense]
@@ -64,6 +63,7 @@ points = 128
 [plan]
 path = "{tmp_path}/p.plan"
 [episodes]
+selection = "ground_truth"
 count = 1
 demos = 2
 demos_dir = "{tmp_path}/demos"

@@ -37,7 +37,6 @@ def test_paper_selection_puts_each_stage_on_its_object(tmp_path):
         [tracker]
         backend = "oracle"
         [planning]
-        selection = "paper"
         cache_dir = "{tmp_path}/cache"
         densify_points = 64
         [planning.dense]
@@ -51,6 +50,7 @@ def test_paper_selection_puts_each_stage_on_its_object(tmp_path):
         loss_frames = 64
         train_centroids = false
         [episodes]
+        selection = "paper"
         demos = 3
         demos_dir = "{tmp_path}/demos"
     """))

@@ -61,7 +61,6 @@ def small_task(tmp_path_factory):
         [tracker]
         backend = "classical"
         [planning]
-        selection = "paper"
         cache_dir = "{root}/cache_a"
         densify_points = 32
         [planning.dense]
@@ -77,6 +76,7 @@ def small_task(tmp_path_factory):
         [plan]
         path = "{root}/a.plan"
         [episodes]
+        selection = "paper"
         count = 2
         first_seed = 1000
         demos = 2

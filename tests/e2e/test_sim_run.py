@@ -51,13 +51,13 @@ def world(tmp_path_factory):
         [tracker]
         backend = "oracle"
         [planning]
-        selection = "ground_truth"
         cache_dir = "{root}/cache"
         [planning.dense]
         points = 512
         [plan]
         path = "{root}/pick_place.plan"
         [episodes]
+        selection = "ground_truth"
         count = 1
         demos = 4
         demos_dir = "{root}/demos"

@@ -227,7 +227,7 @@ def test_taught_demos_plan_and_run_on_the_emulated_cell(tmp_path, monkeypatch):
         assert plan_cli.main(["build", "--demos", str(tmp_path / "demos"), "--config",
                               str(run_file), "--out", str(tmp_path / "taught.plan")]) == 0
         cfg = load_config(run_file, RuntimeConfig)
-        assert cfg.tracker.backend == "classical" and cfg.planning.selection == "paper"
+        assert cfg.tracker.backend == "classical" and cfg.episodes.selection == "paper"
         report = asyncio.run(run_task(grip_emu, ft_emu, cfg))
     assert not report.failed, report
     score = world.task.score(world.physics)

@@ -186,3 +186,47 @@ def test_cluster_deletion_and_named_threshold_rows_are_settings():
     assert PRESETS[named.thresholds].closest_k == 5
     with pytest.raises(msgspec.ValidationError, match="thresholds"):
         msgspec.convert({"thresholds": "lego"}, PlanningSection)
+
+
+def test_the_selection_is_recorded_where_it_was_a_planning_setting():
+    """`episodes.selection` moved out of `[planning]`; a sim plan records it (and the
+    ground-truth visibility) at the places they had, so plans made before keep their digests
+    and are not rebuilt, while a change of either is still seen as a stale plan."""
+    import hashlib
+
+    import msgspec
+
+    from robotap.config import RuntimeConfig
+    from robotap.planning.build import PAPER_SELECTION, planning_settings
+    from robotap.sim.config import EpisodesSection
+    from robotap.sim.evaluation.plan_inputs import selection_method
+
+    sim = selection_method(RuntimeConfig())
+    settings = planning_settings(PlanningSection(), sim)
+    # The bytes the default settings encoded to while `selection` and `gt_min_visibility`
+    # were `[planning]` fields (measured at ed700b0).
+    assert hashlib.sha256(msgspec.msgpack.encode(settings)).hexdigest() == (
+        "38269c4f4750ca9680480275cf423f42751880fd1357409f6fa4f3e687d8d64a")
+    gt = selection_method(RuntimeConfig(episodes=EpisodesSection(selection="ground_truth",
+                                                                 gt_min_visibility=0.4)))
+    assert gt.name == "ground_truth" and gt.make is not None
+    recorded = planning_settings(PlanningSection(), gt)
+    assert (recorded["selection"], recorded["gt_min_visibility"]) == ("ground_truth", 0.4)
+    assert recorded != settings
+    # A robot's plan records its selection and nothing of the simulator's.
+    robot = planning_settings(PlanningSection(), PAPER_SELECTION)
+    assert robot["selection"] == "paper" and "gt_min_visibility" not in robot
+
+
+def test_a_robot_config_cannot_ask_for_the_ground_truth_selection():
+    from robotap.config import RuntimeConfig
+    from robotap.drivers.hardware_config import HardwareConfig
+    from robotap.planning.build import PAPER_SELECTION
+    from robotap.sim.config import EpisodesSection
+    from robotap.sim.evaluation.plan_inputs import selection_method
+
+    robot = RuntimeConfig(devices=HardwareConfig())
+    assert selection_method(robot) is PAPER_SELECTION
+    with pytest.raises(ValueError, match="needs the simulator's ground truth"):
+        selection_method(RuntimeConfig(devices=HardwareConfig(),
+                                       episodes=EpisodesSection(selection="ground_truth")))

@@ -25,7 +25,7 @@ def test_paper_selection_picks_the_target_body(tmp_path):
     dense = DenseTracks(np.zeros((n, 4)), QueryFeatures("fake", "fp", n, {"i": pack(np.arange(n))}),
                         [scene.tracks[k] for k in range(d)],
                         [scene.visible[k].astype(np.float32) for k in range(d)])
-    params = PlanningSection(selection="paper", max_clusters=4, cache_dir=str(tmp_path),
+    params = PlanningSection(max_clusters=4, cache_dir=str(tmp_path),
                              thresholds=PRESETS["apple_on_jello"],
                              cluster=ClusterParams(steps_per_phase=150, loss_frames=64,
                                                    train_centroids=False))

@@ -137,3 +137,17 @@ def test_set_cannot_replace_a_table_or_smuggle_infinity(tmp_path):
     p = write(tmp_path, "a.toml", "[runtime]\nduration_s = 3.0\n")
     assert "is a table" in problems(p, ["runtime=5"])[0]
     assert "not a finite number" in problems(p, ["control.limits.max_linear_speed=inf"])[0]
+
+
+def test_a_moved_setting_says_where_it_went(tmp_path):
+    p = write(tmp_path, "a.toml", "[planning]\nselection = 'paper'\nmax_points = 64\n")
+    [line] = problems(p, ["planning.gt_min_visibility=0.5"])[:1]
+    assert line == (f"{p}: $.planning.selection: this setting is now `episodes.selection`; "
+                    "move it there")
+    both = problems(p, ["planning.gt_min_visibility=0.5"])
+    assert both[1] == ("--set planning.gt_min_visibility=0.5: $.planning.gt_min_visibility: "
+                       "this setting is now `episodes.gt_min_visibility`; move it there")
+    assert len(both) == 2  # nothing else is wrong with the file
+    ok = load_config(write(tmp_path, "b.toml", "[episodes]\nselection = 'ground_truth'\n"),
+                     RuntimeConfig)
+    assert ok.episodes.selection == "ground_truth"

@@ -27,7 +27,7 @@ from robotap.motion_plan import plan_digest
 
 REPO = Path(__file__).resolve().parents[2]
 OVERRIDES = ["sim.camera_width=160", "sim.camera_height=120", 'tracker.backend="oracle"',
-             'planning.selection="ground_truth"', "planning.dense.points=256"]
+             'episodes.selection="ground_truth"', "planning.dense.points=256"]
 
 
 @pytest.fixture(scope="module")

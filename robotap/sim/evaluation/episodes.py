@@ -149,10 +149,10 @@ def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
 def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
     """The plan at `plan_path(cfg)`, built anew if missing, asked for, or made with another
     tracker than the one configured now (a plan's query features are the tracker's own), with
-    other `[planning]` settings, or older than one of its demos."""
+    other `[planning]` settings or selection, or older than one of its demos."""
     from robotap.motion_plan import PlanFileError, load_plan, save_plan
     from robotap.planning.build import planning_settings
-    from robotap.sim.evaluation.plan_inputs import build_plan_for
+    from robotap.sim.evaluation.plan_inputs import build_plan_for, selection_method
 
     path = plan_path(cfg)
     built_at = path.stat().st_mtime if path.exists() else None
@@ -165,15 +165,18 @@ def ensure_plan(cfg: RuntimeConfig, demo_paths: list[Path], tracker):
         except PlanFileError as exc:
             print(f"rebuilding the plan: {exc}", flush=True)
         else:
-            wanted = planning_settings(cfg.planning)
+            method = selection_method(cfg)
+            wanted = planning_settings(cfg.planning, method)
+            episodes_keys = {"selection", *method.settings}
             built = plan.task_config.get("planning")
             if (plan.tracker_backend, plan.tracker_fingerprint) != (tracker.name, tracker.fingerprint()):
                 print(f"rebuilding {path}: it was made with tracker {plan.tracker_backend} "
                       f"({plan.tracker_fingerprint}), the config runs {tracker.name}", flush=True)
             elif built != wanted:
                 changed = sorted(k for k in wanted if (built or {}).get(k) != wanted[k])
-                print(f"rebuilding {path}: made with other [planning] settings "
-                      f"({', '.join(f'planning.{k}' for k in changed)})", flush=True)
+                named = [f"{'episodes' if k in episodes_keys else 'planning'}.{k}" for k in changed]
+                print(f"rebuilding {path}: made with other planning settings "
+                      f"({', '.join(named)})", flush=True)
             else:
                 return plan, path, False
     plan = build_plan_for(demo_paths, cfg)

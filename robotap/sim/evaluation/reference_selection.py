@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from robotap.demo_format import Demo
-from robotap.planning.config import PlanningSection, Selector
+from robotap.planning.config import Selector
 from robotap.planning.dense_tracking import DenseTracks
 from robotap.sim import ground_truth
 
@@ -56,14 +56,16 @@ def stage_bodies(world, s: int) -> tuple[str, ...]:
 
 
 def ground_truth_selector(world, demos: list[Demo], dense: DenseTracks,
-                          params: PlanningSection) -> Selector:
+                          min_visibility: float) -> Selector:
+    """The body points of each stage's body (`stage_body`) visible in at least
+    `min_visibility` of the segment's frames (`episodes.gt_min_visibility`)."""
     bodies = query_bodies(world, demos, dense)
 
     def select(tracks: np.ndarray, visible: np.ndarray, s: int) -> np.ndarray:
         # Points on the body, tracked for a good part of the segment (as the paper's second
         # pass saliency keeps them): far-away views need points queried far away.
         body = world.physics.model.body(stage_body(world, s)).id
-        salient = (visible > 0.5).mean(axis=(0, 1)) >= params.gt_min_visibility
+        salient = (visible > 0.5).mean(axis=(0, 1)) >= min_visibility
         return np.flatnonzero((bodies == body) & salient)
 
     return select

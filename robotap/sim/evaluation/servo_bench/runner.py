@@ -39,10 +39,12 @@ from robotap.algorithms.point_selection import PointSelectionParams
 from robotap.algorithms.servo import ServoGains, ServoLaw, ServoParams, ServoResult, servo_velocity
 from robotap.algorithms.targets import (
     TargetParams,
+    advance_progress,
     final_phase_target,
-    final_reached,
-    follow_should_advance,
     percentile_error_px,
+    progress_error_percentile,
+    progress_threshold_px,
+    start_progress,
 )
 from robotap.sim.evaluation.servo_bench.scene import CameraPose, ServoScene
 from robotap.sim.evaluation.servo_bench.trajectories import (
@@ -330,8 +332,10 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
     pose = data.poses[0]
     scene.set_camera_pose(pose)
     tracker.set_queries(data.features)
-    k = 0
-    steps_in_final = 0
+    # The stage machine's own phase logic (`targets.advance_progress`): follow demo frame k,
+    # the last frame's goal replaced by the final target, each step's command towards the
+    # goal it was evaluated against.
+    progress = start_progress(num_frames)
     no_command = 0
     previous = None
     outcome = "timeout"
@@ -339,21 +343,18 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
     for step in range(1, num_frames + config.max_steps_extra + 1):
         steps = step
         p, vis = tracker.step(scene.render(w, h) if needs_pixels else blank)
-        in_final = k >= num_frames
-        g, gv = (final_g, final_gv) if in_final else (data.goal_points[k],
-                                                      data.goal_visibility[k])
+        if progress.phase == "final":
+            g, gv = final_g, final_gv
+        else:
+            g, gv = data.goal_points[progress.frame_index], data.goal_visibility[progress.frame_index]
         res = controller(p, vis, g, gv, size)
-        err = percentile_error_px(p, g, res.selection.mask, config.targets.error_percentile)
-        if in_final:
-            if final_reached(err, steps_in_final, config.targets):
-                outcome = "converged"
-                break
-            steps_in_final += 1
-        elif follow_should_advance(err, config.targets):
-            k += 1
-            g, gv = (final_g, final_gv) if k >= num_frames else (data.goal_points[k],
-                                                                 data.goal_visibility[k])
-            res = controller(p, vis, g, gv, size)
+        err = percentile_error_px(p, g, res.selection.mask,
+                                  progress_error_percentile(progress, config.targets))
+        progress, done = advance_progress(
+            progress, err < progress_threshold_px(progress, config.targets), num_frames)
+        if done:
+            outcome = "converged"
+            break
         if res.reason:
             no_command += 1
             if no_command >= config.lost_steps:
@@ -373,8 +374,8 @@ def run_controller(scene: ServoScene, data: TrajectoryData, config: BenchConfig,
     dt, dr = pose_error(pose, goal)
     tol = config.tolerance
     success = bool(dt < tol.translation_rel * goal_distance and dr < tol.rotation_deg)
-    return RunResult(variant, success, outcome, steps, min(k, num_frames),
-                     dt / goal_distance, dr)
+    followed = progress.frame_index + (progress.phase == "final")
+    return RunResult(variant, success, outcome, steps, followed, dt / goal_distance, dr)
 
 
 def servo_controller(law: ServoLaw, config: BenchConfig) -> Controller:
