@@ -89,7 +89,7 @@ def main(argv: list[str]) -> int:
         # end-to-end tests wait on the wall clock or a subprocess for part of their time, so
         # the second core fills those waits. `-n 0` runs it in one process.
         parallel = [] if any(a == "-n" or a.startswith("-n") for a in rest) else [
-            "-n", "2", "--dist", "loadscope"]
+            "-n", "2", "--dist", "loadscope", "--no-loadscope-reorder"]
         cmd = [str(PY), "-m", "pytest", "-q", *parallel, *rest]
     else:
         cmd = [str(VENV / "bin" / "robotap-runtime"), "--config",

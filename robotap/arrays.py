@@ -51,6 +51,14 @@ class NDArray(msgspec.Struct, frozen=True, array_like=True):
             raise ValueError(f"array of shape {self.shape} {self.dtype} needs {expected} bytes, "
                              f"got {self.data.nbytes}")
 
+    def __reduce__(self):
+        # Pickled (to a worker process) with a copy of its bytes: a memoryview cannot be.
+        return _ndarray_from_bytes, (self.dtype, self.shape, bytes(self.data))
+
+
+def _ndarray_from_bytes(dtype: str, shape: tuple[int, ...], data: bytes) -> NDArray:
+    return NDArray(dtype, shape, memoryview(data))
+
 
 def pack(array: np.ndarray) -> NDArray:
     """Wrap a numpy array (any layout) as an `NDArray` (one copy only if not C-contiguous)."""

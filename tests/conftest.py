@@ -14,7 +14,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 # The longest modules first (measured: `--durations`). `tasks.py test` runs two workers, a
-# module on each at a time, in collection order: the suite ends when its last module does,
+# module on each at a time, in collection order (`--no-loadscope-reorder`: xdist would
+# otherwise start the modules with the most tests first, and these last): the suite ends when its last module does,
 # so the long end-to-end runs start at once and the short tests fill the other worker.
 SLOW_FIRST = (
     "e2e/test_headline.py", "e2e/test_teaching.py", "e2e/test_reproducibility.py",

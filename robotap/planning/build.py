@@ -48,6 +48,7 @@ from robotap.motion_plan import (
 from robotap.planning.config import PlanningSection, Selector
 from robotap.planning.dense_tracking import (
     DenseTracks,
+    default_workers,
     merge_dense,
     track_demos,
 )
@@ -371,7 +372,9 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     cache = Path(cfg.planning.cache_dir)
     segments = plan_segments(demos, names, cfg.planning)
     anchors = segment_anchors(segments, demos)
-    dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors)
+    workers = cfg.planning.workers or default_workers()
+    dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors,
+                        workers=workers)
 
     def selector(tracks: DenseTracks) -> Selector:
         if selection.make is not None:
@@ -390,7 +393,8 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         bar = Progress(sum(len(d) for d in demos), f"tracking {len(extra)} extra points",
                        "frames", enabled=progress)
         dense = merge_dense(dense, track_demos(demos, tracker, cfg.planning.dense, cache,
-                                               report, queries=extra, anchors=anchors))
+                                               report, queries=extra, anchors=anchors,
+                                               workers=workers))
         bar.close()
         select = selector(dense)
     return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
@@ -411,7 +415,9 @@ def planning_settings(params: PlanningSection,
     values (a plan keeps them in `task_config["planning"]`; the sim runtime rebuilds a plan
     made with others)."""
     settings = msgspec.to_builtins(params)
-    settings.pop("cache_dir", None)  # where the caches live does not change the plan
+    # Where the caches live and how many processes track do not change the plan.
+    settings.pop("cache_dir", None)
+    settings.pop("workers", None)
     # A setting added later, at its default, is left out: plans made before it existed (with
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:

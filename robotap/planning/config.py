@@ -43,6 +43,9 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
     seed: int = 0
     cache_dir: str = "cache/tracks"
+    # Demos tracked at once, each in its own process, by a tracker that tracks whole videos
+    # (the classical one); 0 = one per CPU this process may use. The plan does not depend on it.
+    workers: Annotated[int, msgspec.Meta(ge=0, le=256)] = 0
     # paper selection: the clustering and the thresholds (None: picked automatically from
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6

@@ -7,7 +7,10 @@ backend fingerprint and query set, so a rebuilt plan does not re-track.
 from __future__ import annotations
 
 import hashlib
+import multiprocessing
+import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -103,7 +106,7 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
                 cache_dir: Path | None = None,
                 progress: Callable[[int, int, str], None] | None = None,
                 queries: np.ndarray | None = None,
-                anchors: list[np.ndarray] | None = None) -> DenseTracks:
+                anchors: list[np.ndarray] | None = None, workers: int = 1) -> DenseTracks:
     """Track `params.points` queries, sampled over all demos (or the given `queries` [N, 4]
     (demo, t, y, x)), through every demo.
 
@@ -113,6 +116,8 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     point's query frame. None: the demos' time fractions. Trackers without `track_video`
     (TAPIR, the oracle) run online through each demo from its first frame.
     progress(done_frames, total_frames, label) is called as tracking goes.
+    workers: demos tracked at once by a `track_video` tracker, each in its own process (the
+    tracks do not depend on it).
     """
     queries = sample_queries(demos, params) if queries is None else np.asarray(queries, float)
     parts, order = [], []
@@ -126,18 +131,19 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     features = concat_features(parts)
     total = sum(len(demo.frames) for demo in demos)
     done = 0
-    tracks, visible = [], []
+    tracks: list[np.ndarray | None] = [None] * len(demos)
+    visible: list[np.ndarray | None] = [None] * len(demos)
     by_video = isinstance(tracker, VideoTracker)
     if by_video and anchors is None:
         anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
+    todo: dict[int, tuple] = {}  # demo -> (its cache file, track_video's arguments)
     for d, demo in enumerate(demos):
         starts = start_frames(queries, anchors, d) if by_video else None
         key = _cache_key(demo, tracker.fingerprint(), queries, starts)
         cached = cache_dir / f"{key}.npz" if cache_dir is not None else None
         if cached is not None and cached.exists():
             with np.load(cached) as z:
-                tracks.append(z["tracks"])
-                visible.append(z["visible"])
+                tracks[d], visible[d] = z["tracks"], z["visible"]
             done += len(demo.frames)
             if progress:
                 progress(done, total, f"demo {d} (cached)")
@@ -145,36 +151,71 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         if by_video:
             # Own-demo points start exactly at their query; the others are searched for.
             own = (queries[:, 0] == d) & (starts == np.round(queries[:, 1]))
-            pts, vis = tracker.track_video(demo.frames, features, starts, own)
-            done += len(demo.frames)
-            if progress:
-                progress(done, total, f"demo {d}")
-            if cached is not None:
-                _save_npz_atomic(cached, tracks=pts, visible=vis)
-            tracks.append(pts)
-            visible.append(vis)
+            todo[d] = (cached, (demo.frames, features, starts, own))
             continue
-        pts = np.zeros((features.count, len(demo.frames), 2), np.float32)
-        vis = np.zeros((features.count, len(demo.frames)), np.float32)
-        # A tracker with a bounded query set (TAPIR's largest bucket) takes the points in
-        # chunks, each through the whole demo with its own online state.
-        chunk = getattr(tracker, "max_queries", None) or features.count
-        starts = range(0, features.count, chunk)
-        for c, lo in enumerate(starts):
-            idx = np.arange(lo, min(lo + chunk, features.count))
-            tracker.set_queries(features if len(starts) == 1 else subset_features(features, idx))
-            for t, frame in enumerate(demo.frames):
-                p, v = tracker.step(frame)
-                pts[idx, t], vis[idx, t] = p, v
-                if c == len(starts) - 1:
-                    done += 1
-                if progress and (t % 10 == 0 or t == len(demo.frames) - 1):
-                    progress(done, total, f"demo {d}, points {lo}-{idx[-1]}")
+        tracks[d], visible[d] = _track_online(tracker, features, demo, d, progress, done, total)
+        done += len(demo.frames)
+        if cached is not None:
+            _save_npz_atomic(cached, tracks=tracks[d], visible=visible[d])
+    for d, (pts, vis) in _track_videos(tracker, {d: args for d, (_, args) in todo.items()},
+                                       workers):
+        tracks[d], visible[d] = pts, vis
+        done += len(demos[d].frames)
+        if progress:
+            progress(done, total, f"demo {d}")
+        cached = todo[d][0]
         if cached is not None:
             _save_npz_atomic(cached, tracks=pts, visible=vis)
-        tracks.append(pts)
-        visible.append(vis)
-    return DenseTracks(queries, features, tracks, visible)
+    return DenseTracks(queries, features, tracks, visible)  # type: ignore[arg-type]
+
+
+def default_workers() -> int:
+    """The CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
+    """(demo, (points, visibility)) of every job, as each finishes: in this process with one
+    worker, else over `workers` processes (each demo's video tracking is independent of the
+    others and of where it runs: the same arrays either way)."""
+    if workers <= 1 or len(jobs) <= 1:
+        for d, args in jobs.items():
+            yield d, tracker.track_video(*args)
+        return
+    # Spawned, not forked: the parent may already run JAX's threads, which a fork would copy
+    # in whatever state they are.
+    with ProcessPoolExecutor(min(workers, len(jobs)),
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_track_one_video, tracker, args): d for d, args in jobs.items()}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+
+
+def _track_one_video(tracker: VideoTracker, args: tuple) -> tuple[np.ndarray, np.ndarray]:
+    return tracker.track_video(*args)
+
+
+def _track_online(tracker: Tracker, features: QueryFeatures, demo: Demo, d: int,
+                  progress: Callable[[int, int, str], None] | None, done: int, total: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The demo tracked online from its first frame (trackers without `track_video`)."""
+    pts = np.zeros((features.count, len(demo.frames), 2), np.float32)
+    vis = np.zeros((features.count, len(demo.frames)), np.float32)
+    # A tracker with a bounded query set (TAPIR's largest bucket) takes the points in
+    # chunks, each through the whole demo with its own online state.
+    chunk = getattr(tracker, "max_queries", None) or features.count
+    chunks = range(0, features.count, chunk)
+    for c, lo in enumerate(chunks):
+        idx = np.arange(lo, min(lo + chunk, features.count))
+        tracker.set_queries(features if len(chunks) == 1 else subset_features(features, idx))
+        for t, frame in enumerate(demo.frames):
+            p, v = tracker.step(frame)
+            pts[idx, t], vis[idx, t] = p, v
+            if c == len(chunks) - 1:
+                done += 1
+            if progress and (t % 10 == 0 or t == len(demo.frames) - 1):
+                progress(done, total, f"demo {d}, points {lo}-{idx[-1]}")
+    return pts, vis
 
 
 def merge_dense(a: DenseTracks, b: DenseTracks) -> DenseTracks:

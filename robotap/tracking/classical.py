@@ -86,6 +86,14 @@ class ClassicalTracker:
         self._features: QueryFeatures | None = None
         self._state: PointSet | None = None
 
+    def __getstate__(self) -> dict:
+        # What a worker process needs to track a video as this tracker would: its config
+        # (the SIFT detector is rebuilt from it; a live stream's state does not travel).
+        return {"config": self.config}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["config"])
+
     # -- Tracker protocol ----------------------------------------------------------------------
 
     def fingerprint(self) -> str:

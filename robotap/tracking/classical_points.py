@@ -221,9 +221,13 @@ class PointSet:
     def _local_search(self, gray: np.ndarray, lost: np.ndarray) -> None:
         """Find each lost point's acquisition patch near its current guess."""
         cfg = self.cfg
-        for i in lost:
+        # np.allclose(warp, I, atol=1e-3) for every lost point at once (one call per point
+        # was a quarter of a dense tracking's time).
+        eye = np.eye(2)
+        warped = ~np.all(np.abs(self.warp[lost] - eye) <= 1e-3 + 1e-5 * eye, axis=(1, 2))
+        for i, is_warped in zip(lost, warped, strict=True):
             template = self.reference[i]
-            if not np.allclose(self.warp[i], np.eye(2), atol=1e-3):
+            if is_warped:
                 template = im.warp_patch(self.reference_big[i], 1.0, 0.0, cfg.patch_radius_px,
                                        2 * cfg.patch_radius_px, self.warp[i])
             found = im.match_template(gray, template, self.xy[i], cfg.local_search_radius_px)
