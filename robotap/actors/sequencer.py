@@ -32,6 +32,7 @@ from robotap.motion_plan import (
     ForceStage,
     GripperStage,
     MotionPlan,
+    ServoStage,
     stage_kind,
 )
 
@@ -121,7 +122,8 @@ class SequencerActor(Actor):
 
     def _needs_tracks(self) -> bool:
         i = self.state.stage_index
-        return i < len(self.plan.stages) and hasattr(self.plan.stages[i], "segment")
+        return i < len(self.plan.stages) and isinstance(self.plan.stages[i],
+                                                        (ServoStage, ForceStage))
 
     def _fail(self, reason: str) -> None:
         self.outcome, self.reason, self.failed = "failed", reason, True

@@ -24,8 +24,6 @@ __all__ = [
     "registered_final_target",
     "percentile_error_px",
     "final_threshold_px",
-    "follow_should_advance",
-    "final_reached",
     "ServoProgress",
     "start_progress",
     "progress_threshold_px",
@@ -214,18 +212,6 @@ def follow_threshold_px(steps_on_frame: int, params: TargetParams = _DEFAULT_TAR
     """12 px x growth^steps: the follow-phase threshold after `steps_on_frame` steps on the
     same demo frame (growth 1 in the paper)."""
     return params.follow_threshold_px * params.follow_threshold_growth ** int(steps_on_frame)
-
-
-def follow_should_advance(error_px: float, params: TargetParams = _DEFAULT_TARGETS) -> bool:
-    """Follow phase: advance to the next demo frame when the error is below 12 px."""
-    return error_px < params.follow_threshold_px
-
-
-def final_reached(
-    error_px: float, steps_in_final: int, params: TargetParams = _DEFAULT_TARGETS
-) -> bool:
-    """Final phase: the stage is done when the error is below the grown threshold."""
-    return error_px < final_threshold_px(steps_in_final, params)
 
 
 class ServoProgress(NamedTuple):

@@ -11,9 +11,7 @@ from robotap.algorithms.targets import (
     TargetParams,
     choose_nearest_demo,
     final_phase_target,
-    final_reached,
     final_threshold_px,
-    follow_should_advance,
     percentile_error_px,
 )
 
@@ -63,8 +61,11 @@ def test_percentile_error_is_the_30th_percentile_of_used_points():
 
 
 def test_follow_threshold_is_strictly_below_12px():
-    assert follow_should_advance(11.99)
-    assert not follow_should_advance(12.0)
+    from robotap.algorithms.targets import ServoProgress, advance_progress, progress_threshold_px
+
+    follow = ServoProgress("follow")
+    assert 11.99 < progress_threshold_px(follow) and not 12.0 < progress_threshold_px(follow)
+    assert advance_progress(follow, 11.99 < progress_threshold_px(follow), 5)[0].frame_index == 1
 
 
 def test_final_threshold_grows_1_01_per_step():
@@ -72,7 +73,7 @@ def test_final_threshold_grows_1_01_per_step():
     assert final_threshold_px(1) == pytest.approx(2.02)
     assert final_threshold_px(100) == pytest.approx(2.0 * 1.01**100)  # 5.41 px
     # A constant 2.5 px error ends the final phase after exactly 23 steps: 2 * 1.01^22 = 2.496.
-    steps = next(k for k in range(1000) if final_reached(2.5, k))
+    steps = next(k for k in range(1000) if 2.5 < final_threshold_px(k))
     assert steps == 23
     custom = TargetParams(final_threshold_px=1.0, final_threshold_growth=1.1)
     assert final_threshold_px(2, custom) == pytest.approx(1.21)
