@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import faulthandler
+import os
 import shutil
 import socket
 import subprocess
@@ -11,6 +13,18 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+# A test that hangs must fail, not hold the suite until CI's limit: past this many seconds
+# faulthandler prints every thread's stack and ends the process (under xdist the worker, which
+# is reported as crashed in that test, and replaced). The longest test takes ~7 minutes.
+HANG_S = float(os.environ.get("ROBOTAP_TEST_HANG_S", "1500"))
+
+
+@pytest.fixture(autouse=True)
+def _hang_guard():
+    faulthandler.dump_traceback_later(HANG_S, exit=True)
+    yield
+    faulthandler.cancel_dump_traceback_later()
 
 
 # The longest modules first (measured: `--durations`). `tasks.py test` runs two workers, a
