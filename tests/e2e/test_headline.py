@@ -55,7 +55,7 @@ def test_the_headline_path_succeeds_within_the_tasks_threshold(headline_run):
     # The path is the one the README reports: nothing of the simulator's ground truth.
     config = json.loads((root / "runs" / "sim_pick_place" / "config.json").read_text())
     assert config["tracker"]["backend"] == "classical"
-    assert config["planning"]["selection"] == "paper"
+    assert config["episodes"]["selection"] == "paper"
     assert summary["perception_latency_s"] == 0.1 and summary["tracker"] == "classical"
     for seed in SEEDS:
         [path] = (root / "runs").rglob(f"episode_{seed:05d}/outcome.json")
