@@ -93,7 +93,7 @@ def bench_tracking(config: str, points: int = 1000, num_demos: int = 6
     from robotap.config_loader import load_config
     from robotap.demo_format import list_demos, read_demo
     from robotap.planning.build import plan_segments, segment_anchors
-    from robotap.planning.dense_tracking import DenseTrackingParams, track_demos
+    from robotap.planning.dense_tracking import DenseTrackingParams, default_workers, track_demos
     from robotap.tracking.factory import make_tracker
 
     cfg = load_config(config, RuntimeConfig, [])
@@ -116,12 +116,15 @@ def bench_tracking(config: str, points: int = 1000, num_demos: int = 6
     segments = plan_segments(demos, [p.stem for p in paths], cfg.planning)
     params = DenseTrackingParams(points=points, query_frames=8)
     start = time.perf_counter()
-    dense = track_demos(demos, tracker, params, None, anchors=segment_anchors(segments, demos))
+    workers = cfg.planning.workers or default_workers()
+    dense = track_demos(demos, tracker, params, None, anchors=segment_anchors(segments, demos),
+                        workers=workers)
     elapsed = time.perf_counter() - start
     frames_total = sum(len(d.frames) for d in demos)
     return elapsed, (f"{cfg.tracker.backend} tracker, {len(dense.queries)} points, {num_demos} "
                      f"demos, {frames_total} frames of "
-                     f"{demos[0].frames.shape[2]}x{demos[0].frames.shape[1]}, as the plan builder")
+                     f"{demos[0].frames.shape[2]}x{demos[0].frames.shape[1]}, as the plan builder, "
+                     f"{workers} worker(s)")
 
 
 def purity(truth: np.ndarray, labels: np.ndarray) -> float:
