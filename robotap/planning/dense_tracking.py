@@ -21,6 +21,7 @@ import numpy as np
 from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
 from robotap.tracking.protocol import (
+    BoundedTracker,
     QueryFeatures,
     Tracker,
     VideoTracker,
@@ -203,7 +204,7 @@ def _track_online(tracker: Tracker, features: QueryFeatures, demo: Demo, d: int,
     vis = np.zeros((features.count, len(demo.frames)), np.float32)
     # A tracker with a bounded query set (TAPIR's largest bucket) takes the points in
     # chunks, each through the whole demo with its own online state.
-    chunk = getattr(tracker, "max_queries", None) or features.count
+    chunk = (tracker.max_queries if isinstance(tracker, BoundedTracker) else 0) or features.count
     chunks = range(0, features.count, chunk)
     for c, lo in enumerate(chunks):
         idx = np.arange(lo, min(lo + chunk, features.count))

@@ -76,6 +76,14 @@ class OfflineTracker(Protocol):
 
 
 @runtime_checkable
+class BoundedTracker(Protocol):
+    @property
+    def max_queries(self) -> int:
+        """The most points one query set may hold; callers with more track them in chunks."""
+        ...
+
+
+@runtime_checkable
 class RecordedStateTracker(Protocol):
     def register_demo(self, demo) -> None:
         """Learn what the tracker needs of a recorded demo beyond its frames (the sim
