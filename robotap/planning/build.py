@@ -48,7 +48,6 @@ from robotap.motion_plan import (
 from robotap.planning.config import PlanningSection, Selector
 from robotap.planning.dense_tracking import (
     DenseTracks,
-    default_workers,
     merge_dense,
     track_demos,
 )
@@ -339,7 +338,8 @@ class SelectionMethod:
     """Which selection picks each stage's active points, and what a plan records of it.
 
     name: recorded in the plan (its settings and notes).
-    make: the selector factory; None = the paper's selection (`planning.selection`).
+    make: the selector factory; None = the paper's selection
+        (`robotap.planning.selection.paper_selector`).
     settings: the method's own settings, recorded with the `[planning]` ones so that a plan
         made with others is known to be stale.
     """
@@ -372,7 +372,7 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     cache = Path(cfg.planning.cache_dir)
     segments = plan_segments(demos, names, cfg.planning)
     anchors = segment_anchors(segments, demos)
-    workers = cfg.planning.workers or default_workers()
+    workers = cfg.planning.workers
     dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors,
                         workers=workers)
 
@@ -423,10 +423,10 @@ def planning_settings(params: PlanningSection,
     if settings.get("final_clusters") is None:
         settings.pop("final_clusters", None)
     own = {"selection": selection.name, **selection.settings}
+    follows = {after: moved for moved, after in _SELECTION_KEYS_AFTER.items()}
     placed: dict = {}
     for key, value in settings.items():
         placed[key] = value
-        for moved, after in _SELECTION_KEYS_AFTER.items():
-            if after == key and moved in own:
-                placed[moved] = own.pop(moved)
+        if follows.get(key) in own:
+            placed[follows[key]] = own.pop(follows[key])
     return {**placed, **own}

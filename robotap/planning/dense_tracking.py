@@ -117,8 +117,8 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     point's query frame. None: the demos' time fractions. Trackers without `track_video`
     (TAPIR, the oracle) run online through each demo from its first frame.
     progress(done_frames, total_frames, label) is called as tracking goes.
-    workers: demos tracked at once by a `track_video` tracker, each in its own process (the
-    tracks do not depend on it).
+    workers: demos tracked at once by a `track_video` tracker, each in its own process; 0 =
+    one per CPU this process may use (the tracks do not depend on it).
     """
     queries = sample_queries(demos, params) if queries is None else np.asarray(queries, float)
     parts, order = [], []
@@ -159,7 +159,7 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         if cached is not None:
             _save_npz_atomic(cached, tracks=tracks[d], visible=visible[d])
     for d, (pts, vis) in _track_videos(tracker, {d: args for d, (_, args) in todo.items()},
-                                       workers):
+                                       workers or default_workers()):
         tracks[d], visible[d] = pts, vis
         done += len(demos[d].frames)
         if progress:
@@ -187,13 +187,10 @@ def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
     # in whatever state they are.
     with ProcessPoolExecutor(min(workers, len(jobs)),
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_track_one_video, tracker, args): d for d, args in jobs.items()}
+        # The bound method travels with its tracker (which pickles as its config).
+        futures = {pool.submit(tracker.track_video, *args): d for d, args in jobs.items()}
         for future in as_completed(futures):
             yield futures[future], future.result()
-
-
-def _track_one_video(tracker: VideoTracker, args: tuple) -> tuple[np.ndarray, np.ndarray]:
-    return tracker.track_video(*args)
 
 
 def _track_online(tracker: Tracker, features: QueryFeatures, demo: Demo, d: int,
