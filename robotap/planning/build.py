@@ -422,6 +422,8 @@ def planning_settings(params: PlanningSection,
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:
         settings.pop("final_clusters", None)
+    if settings["dense"].get("mode") == "online":
+        settings["dense"].pop("mode")
     own = {"selection": selection.name, **selection.settings}
     follows = {after: moved for moved, after in _SELECTION_KEYS_AFTER.items()}
     placed: dict = {}

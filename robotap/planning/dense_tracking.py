@@ -13,7 +13,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 import numpy as np
@@ -22,6 +22,7 @@ from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
 from robotap.tracking.protocol import (
     BoundedTracker,
+    OfflineFeatureTracker,
     QueryFeatures,
     Tracker,
     VideoTracker,
@@ -33,12 +34,19 @@ from robotap.tracking.protocol import (
 class DenseTrackingParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """points: query points in total, spread evenly over the demos and, within a demo, over
     `query_frames` evenly spaced frames (the paper: "randomly select many points").
-    margin_px: keep queries this far from the image border. seed: sampling seed."""
+    margin_px: keep queries this far from the image border. seed: sampling seed.
+    mode: how a tracker without `track_video` (TAPIR) goes through a demo: "online", frame
+    by frame from the first frame with the causal state (what the live robot runs), or
+    "offline", the whole demo at once with the offline model (`OfflineFeatureTracker`:
+    every point tracked forwards and backwards from every frame; TAPIR only)."""
 
     points: Annotated[int, msgspec.Meta(ge=16, le=20000)] = 1024
     query_frames: Annotated[int, msgspec.Meta(ge=1, le=64)] = 4
     margin_px: Annotated[int, msgspec.Meta(ge=0)] = 8
     seed: int = 0
+    # Added after plans recorded these settings: the build leaves it out at "online", so
+    # older plans keep their digests (`planning.build.planning_settings`).
+    mode: Literal["online", "offline"] = "online"
 
 
 @dataclass
@@ -70,10 +78,16 @@ def sample_queries(demos: list[Demo], params: DenseTrackingParams) -> np.ndarray
 
 
 def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray,
-               starts: np.ndarray | None = None) -> str:
+               starts: np.ndarray | None = None, own: np.ndarray | None = None) -> str:
+    """own: [N] bool, given for offline tracking (which points the constraint holds to, so
+    that two demos with the same frames, each the other's copy, do not share an entry).
+    Keys without it are those of before offline tracking existed (their caches hold)."""
     h = hashlib.sha256()
     h.update(fingerprint.encode())
     h.update(np.ascontiguousarray(queries).tobytes())
+    if own is not None:
+        h.update(b"offline")
+        h.update(np.ascontiguousarray(own, bool).tobytes())
     if starts is not None:
         h.update(b"video")
         h.update(np.ascontiguousarray(starts).tobytes())
@@ -115,11 +129,20 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     trackers that track a recorded video from a start frame per point (`track_video`, the
     classical tracker): each point starts in each demo where that demo is at the phase of the
     point's query frame. None: the demos' time fractions. Trackers without `track_video`
-    (TAPIR, the oracle) run online through each demo from its first frame.
+    (TAPIR, the oracle) run online through each demo from its first frame, or, with
+    params.mode = "offline", through the whole demo at once (`track_features_offline`; the
+    points queried in that demo forced through their query, the others found from their
+    features on every frame, so no start frame applies).
     progress(done_frames, total_frames, label) is called as tracking goes.
     workers: demos tracked at once by a `track_video` tracker, each in its own process; 0 =
     one per CPU this process may use (the tracks do not depend on it).
     """
+    offline = params.mode == "offline"
+    if offline and not isinstance(tracker, OfflineFeatureTracker):
+        raise ValueError(
+            f"planning.dense.mode = 'offline': the {tracker.name!r} tracker has no offline "
+            "model to track query features through a whole demo (only TAPIR has); use "
+            "planning.dense.mode = 'online'")
     queries = sample_queries(demos, params) if queries is None else np.asarray(queries, float)
     parts, order = [], []
     for d, demo in enumerate(demos):
@@ -134,13 +157,14 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     done = 0
     tracks: list[np.ndarray | None] = [None] * len(demos)
     visible: list[np.ndarray | None] = [None] * len(demos)
-    by_video = isinstance(tracker, VideoTracker)
+    by_video = isinstance(tracker, VideoTracker) and not offline
     if by_video and anchors is None:
         anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
     todo: dict[int, tuple] = {}  # demo -> (its cache file, track_video's arguments)
     for d, demo in enumerate(demos):
         starts = start_frames(queries, anchors, d) if by_video else None
-        key = _cache_key(demo, tracker.fingerprint(), queries, starts)
+        own = queries[:, 0] == d if offline else None
+        key = _cache_key(demo, tracker.fingerprint(), queries, starts, own)
         cached = cache_dir / f"{key}.npz" if cache_dir is not None else None
         if cached is not None and cached.exists():
             with np.load(cached) as z:
@@ -154,7 +178,14 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
             own = (queries[:, 0] == d) & (starts == np.round(queries[:, 1]))
             todo[d] = (cached, (demo.frames, features, starts, own))
             continue
-        tracks[d], visible[d] = _track_online(tracker, features, demo, d, progress, done, total)
+        if offline:
+            tracks[d], visible[d] = tracker.track_features_offline(
+                demo.frames, features, queries[:, 1:4], own)
+            if progress:
+                progress(done + len(demo.frames), total, f"demo {d} (offline)")
+        else:
+            tracks[d], visible[d] = _track_online(tracker, features, demo, d, progress, done,
+                                                  total)
         done += len(demo.frames)
         if cached is not None:
             _save_npz_atomic(cached, tracks=tracks[d], visible=visible[d])

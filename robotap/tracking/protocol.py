@@ -13,8 +13,9 @@ import numpy as np
 
 from robotap.query_features import QueryFeatures, concat_features, subset_features
 
-__all__ = ["LogitTracker", "OfflineTracker", "QueryFeatures", "RecordedStateTracker",
-           "Tracker", "VideoTracker", "concat_features", "subset_features"]
+__all__ = ["LogitTracker", "OfflineFeatureTracker", "OfflineTracker", "QueryFeatures",
+           "RecordedStateTracker", "Tracker", "VideoTracker", "concat_features",
+           "subset_features"]
 
 
 @runtime_checkable
@@ -72,6 +73,19 @@ class OfflineTracker(Protocol):
     def track_offline(self, frames: np.ndarray, queries: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Whole-video tracking: tracks [N, T, 2], occlusion and expected_dist logits [N, T]."""
+        ...
+
+
+@runtime_checkable
+class OfflineFeatureTracker(Protocol):
+    def track_features_offline(self, frames: np.ndarray, features: QueryFeatures,
+                               queries: np.ndarray, own: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """Track query features (made in any video) through a whole recorded video
+        [T, H, W, 3] with an offline model: every frame at once, so each point is tracked
+        forwards and backwards. own [N] bool: the point was queried in this video, at
+        queries [N, 3] (t, y, x) px (read only where own). Returns points [N, T, 2] and
+        visibility [N, T] in [0, 1]."""
         ...
 
 

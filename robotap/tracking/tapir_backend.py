@@ -3,6 +3,8 @@
 Query features come from frames of any video (a demo), are stored as `QueryFeatures` arrays
 (`lowres` [N, 256], `hires` [N, 128] float32, from the 256x256 model input) and are tracked in
 the live stream with the causal state of the online model (SPEC §12, §14).
+`track_features_offline` tracks such features through a whole recorded clip with the
+offline model instead (dense demo tracking, `planning.dense.mode = "offline"`).
 
 Point sets are padded to a fixed bucket (32/64/128/256 by default), so switching the active
 set between stages reuses the compiled step of that bucket instead of recompiling; padded
@@ -37,6 +39,9 @@ from robotap.tracking.tapir_checkpoint import Checkpoint, load_checkpoint
 
 BACKEND_NAME = "tapir"
 MODEL_SIZE = INITIAL_RESOLUTION  # (height, width) the model sees
+# Points times frames per chunk of the offline pass over a demo: its refinement holds a
+# 64x64 correlation map per point and frame (16 KiB), ~270 MB at this size.
+OFFLINE_POINT_FRAMES = 16384
 
 
 class TapirTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -266,6 +271,43 @@ class TapirTracker:
         back = np.array([width / w8, height / h8], np.float32)
         return (np.asarray(out.tracks, np.float32) * back,
                 np.asarray(out.occlusion, np.float32), np.asarray(out.expected_dist, np.float32))
+
+    def track_features_offline(self, frames: np.ndarray, features: QueryFeatures,
+                               queries: np.ndarray, own: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+        """`OfflineFeatureTracker`: `features` (made by this tracker's `query_features` in
+        any video) tracked through the whole clip `frames` with the offline model (a causal
+        checkpoint runs its model over the clip from a zero state).
+
+        frames: [T, H, W, 3] uint8, resized to 256x256 as `step` does, because the features
+        are the 256x256 ones (the plan's). own: [N] bool, the point was queried in this clip,
+        at queries [N, 3] (t, y, x) px (other rows are not read): those are forced through
+        their query, as `track_offline` does; the others are found on every frame from their
+        features alone (the offline model has no start frame). Returns points [N, T, 2]
+        float32 (x, y) px of `frames`, visibility [N, T] float32 in [0, 1] (as `step`'s).
+        Queries run in chunks of at most OFFLINE_POINT_FRAMES // T points (memory)."""
+        frames = np.asarray(frames)
+        own = np.asarray(own, bool)
+        queries = np.asarray(queries, np.float32)
+        lowres, hires = self._unpack(features)
+        n = len(lowres)
+        if own.shape != (n,) or queries.shape != (n, 3):
+            raise ValueError(f"track_features_offline: own {own.shape} and queries "
+                             f"{queries.shape} for {n} query features; expected ({n},), ({n}, 3)")
+        own_queries = np.where(own[:, None], queries, 0.0).astype(np.float32)
+        frames, own_queries, t_idx = _check_clip(frames, own_queries)
+        height, width = frames.shape[1:3]
+        video = np.stack([resize_to_model(f) for f in frames])
+        scaled = own_queries.copy()
+        scaled[:, 0] = t_idx
+        scaled[:, 1:] *= np.array([MODEL_SIZE[0] / height, MODEL_SIZE[1] / width], np.float32)
+        chunk = max(1, min(n, self.max_queries, OFFLINE_POINT_FRAMES // len(frames)))
+        out = model.track_video_from_features(
+            self._params, self._model_config, video, QueryFeatureLevel(lowres, hires), scaled,
+            own, query_chunk_size=chunk)
+        back = np.array([width / MODEL_SIZE[1], height / MODEL_SIZE[0]], np.float32)
+        vis = visibility_score(jnp.asarray(out.occlusion), jnp.asarray(out.expected_dist))
+        return np.asarray(out.tracks, np.float32) * back, np.asarray(vis, np.float32)
 
     def warmup(self, buckets: Sequence[int] | None = None) -> None:
         """Compile the step of each bucket (all by default) now rather than on first use."""

@@ -116,18 +116,48 @@ def track_from_grids(
     grids: `offline_feature_grids` of a video of image_size (H, W); query_points: [N, 3]
     float32 (t, y, x) pixels of that video.
     """
+    qf = query_features_from_grids(grids, query_points, image_size)
+    return track_with_query_features(params, config, grids, qf, query_points, image_size,
+                                     query_constraint)
+
+
+def track_with_query_features(
+    params: dict,
+    config: TapirConfig,
+    grids: list[FeatureGrid],
+    query_features: list[QueryFeatureLevel],
+    query_points: jax.Array,
+    image_size: tuple[int, int],
+    query_constraint: bool | jax.Array = True,
+) -> TrackOutputs:
+    """The offline pass from given query features (SPEC §9-§11): initial estimate from the
+    cost volume of every frame, refinement, the mean over resolutions.
+
+    grids: `offline_feature_grids` of a video of image_size (H, W). query_features: one
+    level per grid, [N, 256] / [N, 128]; they may come from another video (cross-video
+    tracking: the offline model uses a query only through its features, on every frame
+    alike). query_points: [N, 3] float32 (t, y, x) pixels of this video, read only where the
+    constraint applies. query_constraint: a bool, or [N] bool per point, forcing the initial
+    estimate through the point's query at frame round(t) (SPEC §9.5; only meaningful for a
+    query made in this video).
+    """
     height, width = image_size
     sizes = refinement_resolutions(height, width)
-    qf = query_features_from_grids(grids, query_points, (height, width))
-    init = initial_estimate(params["heads"], qf[0].lowres, grids[0].lowres, config.softmax_temperature)
+    if len(query_features) != len(grids):
+        raise ValueError(f"{len(query_features)} query-feature levels for {len(grids)} grids")
+    init = initial_estimate(
+        params["heads"], query_features[0].lowres, grids[0].lowres, config.softmax_temperature)
     # A traced flag (not a Python branch) lets one compile serve both modes.
+    constrained = jnp.asarray(query_constraint)
+    if constrained.ndim == 1:
+        constrained = constrained[:, None, None]
     positions = jnp.where(
-        jnp.asarray(query_constraint),
+        constrained,
         constrain_to_queries(init.positions, query_points, (height, width)),
         init.positions,
     )
     first = Iterate(positions, init.occlusion, init.expected_dist)
-    result = refine_tracks(params, config, grids, qf, first, sizes)
+    result = refine_tracks(params, config, grids, query_features, first, sizes)
     # The answer is the mean over resolutions of each resolution's last iterate.
     last = [result.iterates[(r + 1) * config.num_pips_iter] for r in range(len(sizes))]
     mean = [jnp.mean(jnp.stack(x), axis=0) for x in zip(*last, strict=True)]
@@ -143,7 +173,7 @@ def track_from_grids(
         result.mixer_inputs,
         init.cost_volume,
         init.heatmap_logits,
-        qf,
+        query_features,
         result.state,
     )
 
@@ -185,6 +215,31 @@ def _chunk_outputs(params, config, grids, query_points, image_size, query_constr
 _jit_chunk = jax.jit(_chunk_outputs, static_argnames=("config", "image_size"))
 
 
+def _check_chunk_size(query_chunk_size: int) -> None:
+    if query_chunk_size < 1:
+        raise ValueError(f"query_chunk_size must be >= 1, got {query_chunk_size}")
+
+
+def _in_chunks(run, per_point: list[np.ndarray], t_len: int, query_chunk_size: int) -> VideoTracks:
+    """run(*chunk) -> (tracks, occlusion, expected_dist) of query_chunk_size points, over
+    per-point host arrays [N, ...] cut into fixed-size chunks (the last one zero-padded, so
+    that one compile serves every chunk; padded rows are computed and dropped)."""
+    n = len(per_point[0])
+    parts = []
+    for start in range(0, n, query_chunk_size):
+        chunk = []
+        for a in per_point:
+            padded = np.zeros((query_chunk_size, *a.shape[1:]), a.dtype)
+            padded[: min(n - start, query_chunk_size)] = a[start : start + query_chunk_size]
+            chunk.append(jnp.asarray(padded))
+        out = run(*chunk)
+        parts.append([np.asarray(a)[: min(n - start, query_chunk_size)] for a in out])
+    if not parts:
+        return VideoTracks(np.zeros((0, t_len, 2), np.float32), np.zeros((0, t_len), np.float32),
+                           np.zeros((0, t_len), np.float32))
+    return VideoTracks(*(np.concatenate(p) for p in zip(*parts, strict=True)))
+
+
 def track_video(
     params: dict,
     config: TapirConfig,
@@ -199,23 +254,67 @@ def track_video(
 
     video: [T, H, W, 3] uint8; query_points: [N, 3] (t, y, x) pixels of `video`.
     """
-    if query_chunk_size < 1:
-        raise ValueError(f"query_chunk_size must be >= 1, got {query_chunk_size}")
-    query_points = np.asarray(query_points, np.float32)
-    n = len(query_points)
+    _check_chunk_size(query_chunk_size)
     grids = _jit_grids(params, jnp.asarray(video))
     size = tuple(int(s) for s in video.shape[1:3])
-    parts = []
-    for start in range(0, n, query_chunk_size):
-        chunk = query_points[start : start + query_chunk_size]
-        padded = np.zeros((query_chunk_size, 3), np.float32)
-        padded[: len(chunk)] = chunk
-        out = _jit_chunk(params, config, grids, jnp.asarray(padded), size, query_constraint)
-        parts.append([np.asarray(a)[: len(chunk)] for a in out])
-    if not parts:
-        t_len = video.shape[0]
-        return VideoTracks(np.zeros((0, t_len, 2), np.float32), np.zeros((0, t_len), np.float32), np.zeros((0, t_len), np.float32))
-    return VideoTracks(*(np.concatenate(p) for p in zip(*parts, strict=True)))
+
+    def run(points):
+        return _jit_chunk(params, config, grids, points, size, query_constraint)
+
+    return _in_chunks(run, [np.asarray(query_points, np.float32)], video.shape[0], query_chunk_size)
+
+
+def _grid_256(params: dict, video: jax.Array) -> FeatureGrid:
+    return video_feature_grids(params, preprocess_frames(video), [INITIAL_RESOLUTION])[0]
+
+
+def _features_chunk_outputs(params, config, grid, lowres, hires, query_points, constrained):
+    # At 256x256 the initial and the one refinement level are the same grid and the same
+    # features; passing the grid once keeps one copy of a long clip's grids in memory.
+    out = track_with_query_features(params, config, [grid, grid],
+                                    [QueryFeatureLevel(lowres, hires)] * 2, query_points,
+                                    INITIAL_RESOLUTION, constrained)
+    return out.tracks, out.occlusion, out.expected_dist
+
+
+_jit_grid_256 = jax.jit(_grid_256)
+_jit_features_chunk = jax.jit(_features_chunk_outputs, static_argnames=("config",))
+
+
+def track_video_from_features(
+    params: dict,
+    config: TapirConfig,
+    video: np.ndarray,
+    query: QueryFeatureLevel,
+    query_points: np.ndarray,
+    constrained: np.ndarray,
+    query_chunk_size: int = 64,
+) -> VideoTracks:
+    """The offline pass over a 256x256 clip for query features made elsewhere (another
+    video: cross-video tracking), the backbone run once and the queries in fixed-size chunks.
+
+    video: [T, 256, 256, 3] uint8. query: lowres [N, 256], hires [N, 128] (the 256x256
+    features of `online_query_features` / the trackers' `query_features`; above 256 the
+    refinement would need each resolution's own features, which these are not).
+    query_points: [N, 3] (t, y, x) 256 raster, read where constrained [N] bool is True (points
+    queried in this video, forced through their query as `track_video` does).
+    """
+    _check_chunk_size(query_chunk_size)
+    if tuple(video.shape[1:3]) != INITIAL_RESOLUTION:
+        raise ValueError(f"track_video_from_features: the clip must be 256x256 (the query "
+                         f"features' resolution), got {tuple(video.shape[1:3])}")
+    n = len(query_points)
+    lowres, hires = (np.asarray(a, np.float32) for a in query)
+    if lowres.shape != (n, 256) or hires.shape != (n, 128) or np.shape(constrained) != (n,):
+        raise ValueError(f"track_video_from_features: lowres {lowres.shape}, hires "
+                         f"{hires.shape}, constrained {np.shape(constrained)} for {n} points")
+    grid = _jit_grid_256(params, jnp.asarray(video))
+
+    def run(lo, hi, points, flags):
+        return _jit_features_chunk(params, config, grid, lo, hi, points, flags)
+
+    per_point = [lowres, hires, np.asarray(query_points, np.float32), np.asarray(constrained, bool)]
+    return _in_chunks(run, per_point, video.shape[0], query_chunk_size)
 
 
 # ---- online (causal) API at the internal 256x256 resolution (SPEC §14) ----------------------
