@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         for set_name, thresholds in sets.items():
             result = select_active_points(tracks, visible, labels, errors, thresholds,
                                           seed=cfg.planning.seed + s,
-                                          consistent_bank=cfg.planning.consistent_bank)
+                                          consistent_bank=cfg.planning.consistent_bank,
+                                          rigid_bank_px=cfg.planning.rigid_bank_px)
             on = np.isin(bodies[result.indices], wanted)
             picked = {p.name: round(p.value, 6) for p in result.picked}
             others = np.unique(bodies[result.indices][~on], return_counts=True)

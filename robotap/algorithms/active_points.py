@@ -24,6 +24,7 @@ from robotap.algorithms.auto_thresholds import (
     auto_thresholds,
 )
 from robotap.algorithms.plan_thresholds import PlanThresholds
+from robotap.algorithms.rigid_bank import rigid_with_anchors
 
 MOTION_SAMPLES = 10
 # A voted cluster counts as moving when at least this share of its well-seen members move
@@ -143,6 +144,7 @@ def select_active_points(
     thresholds: PlanThresholds | str = "auto",
     seed: int = 0,
     consistent_bank: bool = False,
+    rigid_bank_px: float = 0.0,
 ) -> ActivePointSelection:
     """The active points of one servo segment.
 
@@ -161,6 +163,13 @@ def select_active_points(
         end, far-away views); a cluster that also holds part of the gripper or of the table,
         as motion clustering gives when they share the object's motion for much of the demos,
         otherwise brings those along.
+    rigid_bank_px: an extension, 0 = off (the paper). Keep only the bank points whose places,
+        carried into the segment's end view by the similarity that takes the first-pass
+        candidates there, agree across the demos within this many pixels
+        (`rigid_bank.rigid_with_anchors`): the points on the candidates' object. A target
+        that never moves shares its motion cluster with the table it stands on; the demos
+        put it at different places on that table. Not applied with fewer than
+        `rigid_bank.MIN_ANCHORS` candidates.
     """
     labels = np.asarray(labels)
     errors = np.asarray(errors, dtype=np.float64)
@@ -216,6 +225,11 @@ def select_active_points(
         scattered = np.isfinite(q.final_spread) & ~converging
         bank &= ~(still | scattered)
         counts["consistent_bank"] = int(bank.sum())
+    if rigid_bank_px > 0:
+        rigid = rigid_with_anchors(tracks, visible, np.flatnonzero(candidates), rigid_bank_px)
+        if rigid is not None:
+            bank &= rigid
+            counts["rigid_bank"] = int(bank.sum())
     if auto:
         picked.append(auto_second_pass_saliency(q.mean_visibility[bank]))
         t = msgspec.structs.replace(t, second_pass_saliency=picked[-1].value)

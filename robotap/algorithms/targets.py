@@ -161,7 +161,7 @@ def registered_final_target(
         if common.sum() < min_common:
             continue
         # demo d -> ref: y = k (x - ca) + cb
-        k, ca, cb = _similarity(pts[d, common], pts[ref, common])
+        k, ca, cb = fit_similarity(pts[d, common], pts[ref, common])
         z = (pts[d] - ca) @ np.array([1.0, 1j]) * k
         mapped[d] = np.stack([z.real, z.imag], axis=1) + cb
         weights[d] = w[d]
@@ -181,7 +181,7 @@ def _to_xy(z: np.ndarray | complex) -> np.ndarray:
     return np.stack([z.real, z.imag], axis=-1)
 
 
-def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[complex, np.ndarray, np.ndarray]:
+def fit_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[complex, np.ndarray, np.ndarray]:
     """Least-squares similarity src -> dst ([M, 2] each) as dst ~ k (src - ca) + cb with k
     complex (scale and angle): returns (k, ca, cb)."""
     ca, cb = src.mean(axis=0), dst.mean(axis=0)

@@ -422,6 +422,8 @@ def planning_settings(params: PlanningSection,
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:
         settings.pop("final_clusters", None)
+    if settings.get("rigid_bank_px") == 0.0:
+        settings.pop("rigid_bank_px", None)
     if settings["dense"].get("mode") == "online":
         settings["dense"].pop("mode")
     own = {"selection": selection.name, **selection.settings}

@@ -66,6 +66,11 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # points that the first pass saw contradict the stage (still while visible, or ending
     # at scattered places across demos).
     consistent_bank: bool = False
+    # An extension (`select_active_points(rigid_bank_px=...)`), 0 = off: keep the bank points
+    # that move rigidly with the first-pass points across the demos, within this many pixels
+    # of the segment's end view (a target that never moves shares its motion cluster with the
+    # table around it; the demos put it at different places on that table).
+    rigid_bank_px: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 0.0
     # Extra queries inside the active object's region where its points are scarce
     # (`densify_queries`); 0 disables.
     densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384

@@ -99,7 +99,8 @@ def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSectio
         # [D, L, N, ...] blocks -> the [D, N, L, ...] layout of select_active_points.
         result = select_active_points(tracks.transpose(0, 2, 1, 3), visible.transpose(0, 2, 1) > 0.5,
                                       labels, errors, thresholds, seed=params.seed + s,
-                                      consistent_bank=params.consistent_bank)
+                                      consistent_bank=params.consistent_bank,
+                                      rigid_bank_px=params.rigid_bank_px)
         select.report[s] = selection_note(result)
         return np.asarray(result.indices, dtype=np.int64)
 

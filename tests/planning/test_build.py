@@ -178,6 +178,9 @@ def test_cluster_deletion_and_named_threshold_rows_are_settings():
     # so older plans keep their digests; set, it is recorded and rebuilds them.
     assert "final_clusters" not in planning_settings(PlanningSection())
     assert planning_settings(PlanningSection(final_clusters=4))["final_clusters"] == 4
+    # The rigid bank (an extension) likewise: off is left out, on is recorded.
+    assert "rigid_bank_px" not in planning_settings(PlanningSection())
+    assert planning_settings(PlanningSection(rigid_bank_px=5.0))["rigid_bank_px"] == 5.0
     with pytest.raises(ValueError, match="final_clusters = 9 exceeds max_clusters = 6"):
         PlanningSection(final_clusters=9)
     with pytest.raises(msgspec.ValidationError):
