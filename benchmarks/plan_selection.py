@@ -5,10 +5,12 @@
 Densely tracks the config's demos with its tracker (`[planning.dense]`, cached), clusters all
 points over all demos (`[planning.cluster]`, cached), then selects each servo stage's active
 points with `auto` thresholds and with the named presets of the paper's table. For each stage
-and each threshold set it prints how many points are selected and the fraction of them on the
-body the stage moves (`reference_selection.stage_bodies`: the object, then its target, then
-both once the object rests on the target), and
-the thresholds `auto` picked. The demos must exist (`robotap-record`, see the config).
+and each threshold set it prints how many points are selected, the fraction of them queried on
+the body the stage moves (`reference_selection.stage_bodies`: the object, then its target,
+then both once the object rests on the target), the fraction of their tracked positions on
+that body at the segment's start, middle and end (`tracked_on_body`: what the tracks follow),
+and the thresholds `auto` picked. The plan builder's second round (`densify_queries`) is not
+run: these are the selections from the first round's points. The demos must exist (`robotap-record`, see the config).
 """
 
 from __future__ import annotations
@@ -29,7 +31,11 @@ from robotap.drivers.sim.devices import SimWorld
 from robotap.planning.build import plan_segments, segment_anchors, segment_blocks
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import cluster_dense
-from robotap.sim.evaluation.reference_selection import query_bodies, stage_bodies
+from robotap.sim.evaluation.reference_selection import (
+    query_bodies,
+    stage_bodies,
+    tracked_on_body,
+)
 from robotap.tracking.factory import make_tracker
 from robotap.tracking.protocol import RecordedStateTracker
 
@@ -88,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
                                           consistent_bank=cfg.planning.consistent_bank,
                                           rigid_bank_px=cfg.planning.rigid_bank_px)
             on = np.isin(bodies[result.indices], wanted)
+            tracked = {}
+            for name, frac in (("start", 0.0), ("middle", 0.5), ("end", 1.0)):
+                frames = [at[int(round(frac * (len(at) - 1)))].round().astype(int)
+                          for at in segments.resampled[s]]
+                hit, seen = tracked_on_body(world, demos, dense, frames, result.indices, wanted)
+                tracked[name] = round(hit / seen, 4) if seen else None
             picked = {p.name: round(p.value, 6) for p in result.picked}
             others = np.unique(bodies[result.indices][~on], return_counts=True)
             rows.append({
@@ -95,12 +107,15 @@ def main(argv: list[str] | None = None) -> int:
                 "thresholds": set_name,
                 "selected": int(result.indices.size),
                 "on_object": round(float(on.mean()), 4) if on.size else None,
+                "tracked_on_object": tracked,
                 "counts": result.counts, "picked": picked,
                 "off_object": {body_names.get(int(b), str(b)): int(c)
                                for b, c in zip(*others, strict=True)},
             })
             print(f"stage {s} ({rows[-1]['body']}) {set_name:<16} selected {on.size:4d}  "
                   f"on object {rows[-1]['on_object']}  off: {rows[-1]['off_object']}")
+            print(f"    tracked on object (start / middle / end) "
+                  f"{' / '.join(str(v) for v in tracked.values())}")
             print(f"    counts {result.counts}")
             if picked:
                 print(f"    picked {picked}")

@@ -40,6 +40,31 @@ def query_bodies(world, demos: list[Demo], dense: DenseTracks) -> np.ndarray:
     return out
 
 
+def tracked_on_body(world, demos: list[Demo], dense: DenseTracks, frames: list[np.ndarray],
+                    points: np.ndarray, bodies: list[int]) -> tuple[int, int]:
+    """(on, seen): over the demos, how many of the `points` [M] are seen at their tracked
+    position in demo frame `frames[d]` (one int per demo), and how many of those positions
+    lie on one of `bodies` (body ids). Scores what a selection's tracks follow, not where its
+    points were queried: a tracker whose patch holds an object's edge follows the object
+    from a query on the table beside it."""
+    physics = world.physics
+    on = seen = 0
+    for d, demo in enumerate(demos):
+        t = int(frames[d])
+        vis = dense.visible[d][points, t] > 0.5
+        if not vis.any():
+            continue
+        h, w = demo.frames.shape[1:3]
+        seg = physics.render_segmentation(w, h, data=physics.scratch_data(demo.array("sim_qpos")[t]))
+        xy = np.floor(dense.tracks[d][points[vis], t]).astype(int)
+        inside = (xy[:, 0] >= 0) & (xy[:, 0] < w) & (xy[:, 1] >= 0) & (xy[:, 1] < h)
+        ids = np.full(len(xy), -1)
+        ids[inside] = seg[xy[inside, 1], xy[inside, 0]]
+        seen += int(vis.sum())
+        on += int(np.isin(ids, bodies).sum())
+    return on, seen
+
+
 def stage_body(world, s: int) -> str:
     """The body servo stage s moves: the task's object, then its target (every task lists
     them first in `tracked_bodies`), the target again for any later stage."""
