@@ -20,7 +20,11 @@ from robotap.planning.build import (
 from robotap.planning.dense_tracking import track_demos
 from robotap.planning.selection import paper_selector
 from robotap.sim.evaluation.episodes import ensure_demos
-from robotap.sim.evaluation.reference_selection import query_bodies, stage_bodies
+from robotap.sim.evaluation.reference_selection import (
+    query_bodies,
+    stage_bodies,
+    tracked_on_body,
+)
 from robotap.tracking.factory import make_tracker
 
 REPO = Path(__file__).resolve().parents[2]
@@ -74,6 +78,12 @@ def test_paper_selection_puts_each_stage_on_its_object(tmp_path):
         on = np.isin(bodies[chosen], wanted)
         assert chosen.size >= cfg.planning.min_points, (s, select.report[s])
         assert on.mean() >= 0.9, (s, on.mean(), select.report[s])
+        # The oracle's tracks follow the points' bodies, so where the tracks go (the body under
+        # each tracked position, mid-segment) agrees with where they were queried.
+        middle = [at[len(at) // 2].round().astype(int) for at in segments.resampled[s]]
+        hit, seen = tracked_on_body(world, demos, dense, middle, chosen, wanted)
+        assert seen >= len(demos) * cfg.planning.min_points // 2, (s, seen)
+        assert hit / seen >= 0.9, (s, hit, seen)
     # The whole build (densify, assign the extra points, targets) on the same caches.
     plan = build_plan_from_files(paths, cfg, tracker, progress=False)
     assert plan.task_config["planning"]["selection"] == "paper"
