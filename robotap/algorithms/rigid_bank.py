@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from robotap.algorithms.point_selection import similarity_inliers
-from robotap.algorithms.targets import fit_similarity
+from robotap.algorithms.targets import apply_similarity, fit_similarity
 
 # Anchors needed to map a view (a similarity has 4 degrees of freedom; one more to vote an
 # outlier down).
@@ -60,11 +60,11 @@ def end_view_positions(tracks: np.ndarray, visible: np.ndarray, anchors: np.ndar
             if inl.sum() < MIN_ANCHORS:
                 continue
             k, ca, cb = fit_similarity(src[inl], dst[inl])
-            mapped = _apply(k, ca, cb, src[inl])
+            mapped = apply_similarity(k, ca, cb, src[inl])
             if np.median(np.linalg.norm(mapped - dst[inl], axis=1)) > FIT_PX:
                 continue
             seen = visible[d, :, s]
-            out[d, seen, s] = _apply(k, ca, cb, tracks[d, seen, s])
+            out[d, seen, s] = apply_similarity(k, ca, cb, tracks[d, seen, s])
     return out
 
 
@@ -100,7 +100,3 @@ def rigid_with_anchors(tracks: np.ndarray, visible: np.ndarray, anchors: np.ndar
     positions = end_view_positions(tracks, visible, anchors, end_pattern(tracks, visible, anchors))
     return cross_demo_spread(positions) < tolerance_px
 
-
-def _apply(k: complex, ca: np.ndarray, cb: np.ndarray, points: np.ndarray) -> np.ndarray:
-    z = (points - ca) @ np.array([1.0, 1j]) * k
-    return np.stack([z.real, z.imag], axis=-1) + cb

@@ -162,8 +162,7 @@ def registered_final_target(
             continue
         # demo d -> ref: y = k (x - ca) + cb
         k, ca, cb = fit_similarity(pts[d, common], pts[ref, common])
-        z = (pts[d] - ca) @ np.array([1.0, 1j]) * k
-        mapped[d] = np.stack([z.real, z.imag], axis=1) + cb
+        mapped[d] = apply_similarity(k, ca, cb, pts[d])
         weights[d] = w[d]
         # ref -> demo d: x = (y - centre) / k + t, t = where demo d has ref's centre.
         inverse_k.append(1.0 / k)
@@ -190,6 +189,11 @@ def fit_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[complex, np.ndarra
     denom = float(np.vdot(za, za).real)
     k = complex(np.vdot(za, zb) / denom) if denom > 1e-12 else 1.0 + 0j
     return k, ca, cb
+
+
+def apply_similarity(k: complex, ca: np.ndarray, cb: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """[M, 2] `points` [M, 2] mapped by the similarity (k, ca, cb) of `fit_similarity`."""
+    return _to_xy((points - ca) @ np.array([1.0, 1j]) * k) + cb
 
 
 def percentile_error_px(
