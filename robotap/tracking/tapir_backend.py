@@ -87,6 +87,15 @@ def _jit_sample(grid, points):
     )
 
 
+def _to_raster(queries: np.ndarray, t_idx: np.ndarray, scale_yx: tuple[float, float]
+               ) -> np.ndarray:
+    """[N, 3] (t, y, x) queries with t the frame index and y, x scaled to the model's raster."""
+    scaled = queries.copy()
+    scaled[:, 0] = t_idx
+    scaled[:, 1:] *= np.array(scale_yx, np.float32)
+    return scaled
+
+
 def _check_clip(frames: np.ndarray, queries: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """frames [T, H, W, 3] uint8 and queries [N, 3] (t, y, x) checked -> (frames, queries
@@ -228,10 +237,11 @@ class TapirTracker:
 
     def _step_all(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Points, visibility, occlusion and expected_dist logits of one step."""
-        if self._state is None or self._query is None:
-            raise RuntimeError("step before set_queries")
+        # The frame is checked first: a bad frame is the caller's input error whatever the state.
         frame = np.asarray(frame)
         small = resize_to_model(frame)
+        if self._state is None or self._query is None:
+            raise RuntimeError("step before set_queries")
         tracks, vis, occ, expd, self._state = _jit_step(
             self._params, self._model_config, jnp.asarray(small), self._query, self._state
         )
@@ -263,9 +273,7 @@ class TapirTracker:
             raise ValueError(f"frames of {width}x{height} are smaller than TAPIR's 8 px stride")
         video = frames if (h8, w8) == (height, width) else np.stack([
             cv2.resize(f, (w8, h8), interpolation=cv2.INTER_AREA) for f in frames])
-        scaled = queries.copy()
-        scaled[:, 0] = t_idx
-        scaled[:, 1:] *= np.array([h8 / height, w8 / width], np.float32)
+        scaled = _to_raster(queries, t_idx, (h8 / height, w8 / width))
         out = model.track_video(self._params, self._model_config, video, scaled,
                                 query_chunk_size=query_chunk_size)
         back = np.array([width / w8, height / h8], np.float32)
@@ -298,9 +306,7 @@ class TapirTracker:
         frames, own_queries, t_idx = _check_clip(frames, own_queries)
         height, width = frames.shape[1:3]
         video = np.stack([resize_to_model(f) for f in frames])
-        scaled = own_queries.copy()
-        scaled[:, 0] = t_idx
-        scaled[:, 1:] *= np.array([MODEL_SIZE[0] / height, MODEL_SIZE[1] / width], np.float32)
+        scaled = _to_raster(own_queries, t_idx, (MODEL_SIZE[0] / height, MODEL_SIZE[1] / width))
         chunk = max(1, min(n, self.max_queries, OFFLINE_POINT_FRAMES // len(frames)))
         out = model.track_video_from_features(
             self._params, self._model_config, video, QueryFeatureLevel(lowres, hires), scaled,
