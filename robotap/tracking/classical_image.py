@@ -150,12 +150,14 @@ def warp_patch(big: np.ndarray, scale: float, angle: float, radius: int, big_rad
 
 
 def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
-                    search_radius: int, margin: float = 0.1,
-                    exclusion: int = 3) -> tuple[np.ndarray, float] | None:
+                    search_radius: int, margin: float = 0.1, exclusion: int = 3,
+                    accept: float = -np.inf) -> tuple[np.ndarray | None, float] | None:
     """Best normalised-correlation position of `template` within `search_radius` of `centre`.
 
+    gray: the frame, uint8 or (cheaper when one frame is searched many times) float32.
     Returns (xy sub-pixel, score), or None if the window leaves no room inside the image or
-    the best correlation lies on the window's border.
+    the best correlation lies on the window's border; xy is None when the score is below
+    `accept` (the caller would reject it: the sub-pixel fit is skipped).
     The score is lowered to the best correlation farther than `exclusion` px from the peak
     when that one is within `margin` of the peak (an ambiguous match scores as ambiguous).
     """
@@ -166,26 +168,30 @@ def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
     y0, y1 = max(cy - search_radius - r, 0), min(cy + search_radius + r + 1, h)
     if x1 - x0 < 2 * r + 1 or y1 - y0 < 2 * r + 1:
         return None
-    window = gray[y0:y1, x0:x1].astype(np.float32)
-    score = cv2.matchTemplate(window, template.astype(np.float32), cv2.TM_CCOEFF_NORMED)
+    window = np.asarray(gray[y0:y1, x0:x1], np.float32)
+    score = cv2.matchTemplate(window, np.asarray(template, np.float32), cv2.TM_CCOEFF_NORMED)
     iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-    best = float(score[iy, ix])
+    best_raw = best = float(score[iy, ix])
     # A smooth patch correlates almost as well a few pixels off as on target: such a peak is
     # no evidence of where the point is. Ask for a margin over everything outside the peak.
     if not (0 < iy < score.shape[0] - 1 and 0 < ix < score.shape[1] - 1):
         # The best value on the window's border is the slope of a peak outside the window
         # (or of the image's border), not a location.
         return None
-    rest = score.copy()
-    rest[max(iy - exclusion, 0):iy + exclusion + 1, max(ix - exclusion, 0):ix + exclusion + 1] = -1.0
-    if rest.size and best - float(rest.max()) < margin:
-        best = min(best, float(rest.max()))
-    peak = float(score[iy, ix])
-    dx = parabola_peak(score[iy, ix - 1], peak, score[iy, ix + 1])
-    dy = parabola_peak(score[iy - 1, ix], peak, score[iy + 1, ix])
+    score_peak = score[iy - 1:iy + 2, ix - 1:ix + 2].copy()
+    score[max(iy - exclusion, 0):iy + exclusion + 1, max(ix - exclusion, 0):ix + exclusion + 1] = -1.0
+    rest = float(score.max())
+    if best - rest < margin:
+        best = min(best, rest)
+    if best < accept:
+        return None, best
+    dx = parabola_peak(score_peak[1, 0], best_raw, score_peak[1, 2])
+    dy = parabola_peak(score_peak[0, 1], best_raw, score_peak[2, 1])
     return np.array([x0 + ix + r + dx, y0 + iy + r + dy], np.float32), best
 
 
 def parabola_peak(left: float, centre: float, right: float) -> float:
+    """Sub-pixel offset in [-0.5, 0.5] of a parabola's vertex through three samples (0 where
+    they do not make a peak); in the samples' own precision (float32 scores stay float32)."""
     den = left - 2 * centre + right
-    return float(np.clip(0.5 * (left - right) / den, -0.5, 0.5)) if den < 0 else 0.0
+    return float(min(max(0.5 * (left - right) / den, -0.5), 0.5)) if den < 0 else 0.0

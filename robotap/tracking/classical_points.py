@@ -36,6 +36,12 @@ class PointSet:
         # [N, 2, 2]: how the reference patch maps into the current frame (the similarity the
         # neighbours' motion accumulates since the reference was taken: zoom, rotation).
         self.warp = np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))
+        # The local search's template of a lost point (its reference seen through its warp),
+        # kept while neither changes: a lost point's warp and reference stay as they were.
+        self.template = np.zeros_like(self.reference)
+        self.template_warp = np.full_like(self.warp, np.nan)  # the warp it was made for
+        self.gray32: np.ndarray | None = None  # the frame being searched, as float32
+        self._gray32_of: np.ndarray | None = None
         self.active = np.ones(n, bool)
         self.prev_gray: np.ndarray | None = None
         self.windowed = True
@@ -70,6 +76,7 @@ class PointSet:
             raise ValueError(f"frame size changed from {self.prev_gray.shape} to {gray.shape}")
         motion = np.zeros_like(self.xy)
         moved = np.zeros(self.xy.shape[0], bool)
+        self._frame32(gray)
         tracked = np.flatnonzero(self.visible & self.active)
         if self.prev_gray is not None and tracked.size:
             p0 = self.xy[tracked].reshape(-1, 1, 2)
@@ -121,6 +128,7 @@ class PointSet:
             self.reference_big[idx] = self.f["patches"][idx]
             self.reference[idx] = im.patch_stack(self.f["patches"][idx], cfg.patch_radius_px)
             self.warp[idx] = np.eye(2, dtype=np.float32)
+            self.template_warp[idx] = np.nan
             self.visible[idx] = True
             self.acquired[idx] = True
             self.ncc[idx] = 1.0
@@ -137,6 +145,12 @@ class PointSet:
             self._prior_search(gray, never)
         self._schedule_global_search(gray)
         self.prev_gray = gray
+
+    def _frame32(self, gray: np.ndarray) -> np.ndarray:
+        """`gray` as float32, converted once per frame (every template search reads it)."""
+        if self._gray32_of is not gray:
+            self.gray32, self._gray32_of = gray.astype(np.float32), gray
+        return self.gray32  # type: ignore[return-value]
 
     def _schedule_global_search(self, gray: np.ndarray) -> None:
         """Ration the SIFT search, the one expensive step.
@@ -204,6 +218,7 @@ class PointSet:
         self.reference_big[idx] = im.patches(gray, self.xy[idx], 2 * r)
         self.reference[idx] = im.patch_stack(self.reference_big[idx], r)
         self.warp[idx] = np.eye(2, dtype=np.float32)
+        self.template_warp[idx] = np.nan
 
     def _carry_with_neighbours(self, lost: np.ndarray, motion: np.ndarray, moved: np.ndarray) -> None:
         """Lost points follow the median motion of moving points within `neighbour_radius_px`."""
@@ -215,8 +230,7 @@ class PointSet:
         has = near.any(axis=1)
         if not has.any():
             return
-        candidates = np.where(near[has, :, None], motion[src][None], np.nan)  # [L', S, 2]
-        self.xy[lost[has]] += np.nanmedian(candidates, axis=1).astype(np.float32)
+        self.xy[lost[has]] += masked_median(motion[src], near[has])
 
     def _local_search(self, gray: np.ndarray, lost: np.ndarray) -> None:
         """Find each lost point's acquisition patch near its current guess."""
@@ -225,19 +239,25 @@ class PointSet:
         # was a quarter of a dense tracking's time).
         eye = np.eye(2)
         warped = ~np.all(np.abs(self.warp[lost] - eye) <= 1e-3 + 1e-5 * eye, axis=(1, 2))
+        stale = lost[warped & ~np.all(self.template_warp[lost] == self.warp[lost], axis=(1, 2))]
+        for i in stale:
+            self.template[i] = im.warp_patch(self.reference_big[i], 1.0, 0.0,
+                                             cfg.patch_radius_px, 2 * cfg.patch_radius_px,
+                                             self.warp[i])
+        self.template_warp[stale] = self.warp[stale]
+        gray32 = self._frame32(gray)
         for i, is_warped in zip(lost, warped, strict=True):
-            template = self.reference[i]
-            if is_warped:
-                template = im.warp_patch(self.reference_big[i], 1.0, 0.0, cfg.patch_radius_px,
-                                       2 * cfg.patch_radius_px, self.warp[i])
-            found = im.match_template(gray, template, self.xy[i], cfg.local_search_radius_px)
+            template = self.template[i] if is_warped else self.reference[i]
+            found = im.match_template(gray32, template, self.xy[i], cfg.local_search_radius_px,
+                                      accept=cfg.reacquire_min_ncc)
             if found is None:
                 continue
-            xy, score = found
-            self.ncc[i] = score
-            if score >= cfg.reacquire_min_ncc:
+            xy, self.ncc[i] = found
+            if xy is not None:
+                # One point per LK call: a stack of them gives other shifts (OpenCV's LK is
+                # not separable over the stacked tiles), and the tracks would change.
                 shift, ok = im.lk_align(gray, self.reference_big[i][None], xy[None],
-                                      cfg.patch_radius_px, 2.0, self.warp[i][None])
+                                        cfg.patch_radius_px, 2.0, self.warp[i][None])
                 self.xy[i] = xy + shift[0] if ok[0] else xy
                 self.visible[i] = True
 
@@ -250,13 +270,15 @@ class PointSet:
         evidence by itself.
         """
         cfg = self.cfg
+        gray32 = self._frame32(gray)
         for i in idx:
-            found = im.match_template(gray, self.reference[i], self.xy[i], cfg.local_search_radius_px)
-            if found is None or found[1] < cfg.prior_min_ncc:
+            found = im.match_template(gray32, self.reference[i], self.xy[i],
+                                      cfg.local_search_radius_px, accept=cfg.prior_min_ncc)
+            if found is None or found[0] is None:
                 continue
             xy = found[0]
             shift, ok = im.lk_align(gray, self.reference_big[i][None], xy[None],
-                                  cfg.patch_radius_px, 2.0)
+                                    cfg.patch_radius_px, 2.0)
             self.xy[i] = xy + shift[0] if ok[0] else xy
             self.visible[i] = True
             self.acquired[i] = True
@@ -314,11 +336,12 @@ class PointSet:
             sim_angle = float(np.angle(np.mean(np.exp(1j * dtheta[inl]))))
             i = lost[p]
             template = im.warp_patch(self.f["patches"][i], sim_scale, sim_angle, cfg.patch_radius_px, r2)
-            found = im.match_template(gray, template, guess, cfg.acquire_search_radius_px)
+            found = im.match_template(self._frame32(gray), template, guess,
+                                      cfg.acquire_search_radius_px, accept=cfg.acquire_min_ncc)
             if found is None:
                 continue
             xy, score = found
-            if score >= cfg.acquire_min_ncc:
+            if xy is not None:
                 # Correlation peaks of smooth patches are broad; LK against the warped query
                 # patch puts the point to a fraction of a pixel.
                 big = im.warp_patch(self.f["patches"][i], sim_scale, sim_angle, r2, r2)
@@ -331,3 +354,23 @@ class PointSet:
                 # From now on the point must look like it looks in *this* video.
                 self._renew_reference(gray, np.array([i]))
                 self.ncc[i] = 1.0
+
+
+def masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per row of `mask` [L, S] bool (each row with at least one True), the median of the rows
+    of `values` [S, C] it selects, per column -> [L, C] in values' dtype. The middle one of an
+    odd count, the mean of the two middle ones of an even count: what `np.nanmedian` gives
+    for the same selection, without building the [L, S, C] masked array it sorts."""
+    count = mask.sum(axis=1)
+    lo_rank, hi_rank = (count - 1) // 2, count // 2  # 0-based ranks of the middle ones
+    out = np.empty((mask.shape[0], values.shape[1]), values.dtype)
+    for c in range(values.shape[1]):
+        order = np.argsort(values[:, c], kind="stable")
+        # Rank of each selected value among its row's selection, in sorted order.
+        rank = np.cumsum(mask[:, order], axis=1) - 1
+        sorted_vals = values[order, c]
+        pick = mask[:, order]
+        lo = sorted_vals[np.argmax(pick & (rank == lo_rank[:, None]), axis=1)]
+        hi = sorted_vals[np.argmax(pick & (rank == hi_rank[:, None]), axis=1)]
+        out[:, c] = np.where(count % 2 == 1, lo, (lo + hi) / values.dtype.type(2))
+    return out
