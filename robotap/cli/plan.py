@@ -28,6 +28,7 @@ import numpy as np
 
 from robotap.algorithms.clustering import ClusterParams, cluster_tracks
 from robotap.atomic import atomic_path
+from robotap.planning.dense_tracking import default_workers
 
 
 class InputError(ValueError):
@@ -80,6 +81,7 @@ def cmd_cluster(args: argparse.Namespace) -> int:
         result = cluster_tracks(
             tracks, visible, image_size, args.max_clusters, params, seed=args.seed,
             final_clusters=args.final_clusters, episode_starts=starts,
+            threads=default_workers(),
         )
     except ValueError as err:
         raise InputError(f"{args.tracks}: {err}") from err

@@ -370,6 +370,10 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         bar.update(done, label)
 
     cache = Path(cfg.planning.cache_dir)
+    if cfg.planning.compile_cache:
+        from robotap.planning.compile_cache import keep_compiled_programs
+
+        keep_compiled_programs(cache / "xla")
     segments = plan_segments(demos, names, cfg.planning)
     anchors = segment_anchors(segments, demos)
     workers = cfg.planning.workers
@@ -415,9 +419,11 @@ def planning_settings(params: PlanningSection,
     values (a plan keeps them in `task_config["planning"]`; the sim runtime rebuilds a plan
     made with others)."""
     settings = msgspec.to_builtins(params)
-    # Where the caches live and how many processes track do not change the plan.
+    # Where the caches live, how many processes track and whether compiled programs are
+    # kept do not change the plan.
     settings.pop("cache_dir", None)
     settings.pop("workers", None)
+    settings.pop("compile_cache", None)
     # A setting added later, at its default, is left out: plans made before it existed (with
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:

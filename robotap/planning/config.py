@@ -46,6 +46,10 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # Demos tracked at once, each in its own process, by a tracker that tracks whole videos
     # (the classical one); 0 = one per CPU this process may use. The plan does not depend on it.
     workers: Annotated[int, msgspec.Meta(ge=0, le=256)] = 0
+    # Keep the clustering's compiled programs in `cache_dir`/xla (JAX's persistent
+    # compilation cache): a rebuild of a plan with the same problem sizes skips ~17 s of
+    # compiling. The programs are the same either way, so the plan does not depend on it.
+    compile_cache: bool = True
     # paper selection: the clustering and the thresholds (None: picked automatically from
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6

@@ -13,7 +13,7 @@ from robotap.algorithms.active_points import ActivePointSelection
 from robotap.atomic import atomic_path
 from robotap.demo_format import Demo
 from robotap.planning.config import PlanningSection, Selector
-from robotap.planning.dense_tracking import DenseTracks
+from robotap.planning.dense_tracking import DenseTracks, default_workers
 
 
 def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: PlanningSection,
@@ -71,7 +71,8 @@ def _cluster_cached(tracks: np.ndarray, visible: np.ndarray, dense: DenseTracks,
 
         result = cluster_tracks(tracks, visible, image_size, params.max_clusters, params.cluster,
                                 params.seed, episode_starts=starts,
-                                final_clusters=params.final_clusters, progress=report)
+                                final_clusters=params.final_clusters, progress=report,
+                                threads=params.workers or default_workers())
     labels, errors, m = np.asarray(result.labels), np.asarray(result.errors), result.motions
     if cached is not None:
         cached.parent.mkdir(parents=True, exist_ok=True)

@@ -235,3 +235,25 @@ def test_recovers_rigid_bodies_on_a_generated_scene():
         good.labels[kept],
         np.argmin(good.sum_errors[kept], axis=1),
     )
+
+
+def test_restarts_in_threads_give_the_same_clustering():
+    """Restarts fitted side by side (`threads`) are the same fits as one after another: the
+    same labels, errors and motions, bit for bit, and a report per phase of each."""
+    scene = make_rigid_scene(3, 96, 40, seed=2)
+    params = ClusterParams(steps_per_phase=20, loss_frames=16, train_centroids=False,
+                           restarts=2, refine_steps=10, max_points=64, assign_steps=20)
+    runs = []
+    for threads in (1, 2):
+        reports = []
+        result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 3, params,
+                                seed=3, threads=threads, progress=lambda *r: reports.append(r))
+        runs.append(result)
+        assert [r[0] for r in reports] == list(range(1, 9)) and {r[1] for r in reports} == {8}
+        assert sum("restart 2/2" in r[2] for r in reports) == 4
+    a, b = runs
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.sum_errors, b.sum_errors)
+    assert a.final_loss == b.final_loss
+    for name in ("cos", "sin", "trans"):
+        np.testing.assert_array_equal(getattr(a.motions, name), getattr(b.motions, name))

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -256,6 +258,7 @@ def cluster_tracks(
     final_clusters: int | None = None,
     episode_starts: np.ndarray | None = None,
     progress: Callable[[int, int, str], None] | None = None,
+    threads: int = 1,
 ) -> ClusterResult:
     """Rigid-motion segmentation of point tracks by reprojection error (paper Sec. "Clustering").
 
@@ -271,6 +274,8 @@ def cluster_tracks(
         same result on the same machine).
     progress: called after each phase with (phases done, phases in all, what just ran), over
         all restarts (a phase is `steps_per_phase` compiled steps: minutes for big problems).
+    threads: restarts fitted at once, each in its own thread (XLA runs a step's small ops
+        on one core; the restarts are independent, so the result does not depend on it).
     """
     params = params or ClusterParams()
     tracks = np.asarray(tracks, dtype=np.float32)
@@ -327,12 +332,16 @@ def cluster_tracks(
     padded = (points, vis, layout, point_mask, frame_mask)
 
     phases = (2 * k_max - k_fin - 1) + int(params.fit_first) + int(bool(params.refine_steps or k_max == 1))
-    best = None
-    for r in range(params.restarts):
-        def on_phase(done: int, label: str, r: int = r) -> None:
+    lock = threading.Lock()
+    finished = [0]  # phases done over all restarts
+
+    def fit_restart(r: int) -> tuple[float, np.ndarray, tuple]:
+        def on_phase(done: int, label: str) -> None:
             if progress is not None:
-                progress(r * phases + done, params.restarts * phases,
-                         f"restart {r + 1}/{params.restarts}: {label}")
+                with lock:
+                    finished[0] += 1
+                    progress(finished[0], params.restarts * phases,
+                             f"restart {r + 1}/{params.restarts}: {label}")
 
         errors_all, motions = _fit_once(padded, num_fit, k_max, k_fin, params, seed + r,
                                         on_phase)
@@ -344,9 +353,16 @@ def cluster_tracks(
             )
             errors_all = np.concatenate([errors_all, np.asarray(rest)])
         # Mean squared error per visible observation under the points' best clusters.
-        score = float(errors_all.min(axis=1).sum() / max(seen.sum(), 1.0))
-        if best is None or score < best[0]:
-            best = (score, errors_all, motions)
+        return float(errors_all.min(axis=1).sum() / max(seen.sum(), 1.0)), errors_all, motions
+
+    workers = max(1, min(int(threads), params.restarts))
+    if workers == 1:
+        fits = [fit_restart(r) for r in range(params.restarts)]
+    else:
+        with ThreadPoolExecutor(workers, thread_name_prefix="cluster-restart") as pool:
+            fits = list(pool.map(fit_restart, range(params.restarts)))
+    # The first restart of the lowest error, as when they ran one after another.
+    best = min(fits, key=lambda fit: fit[0])
     fit_error, errors_all, motions = best
     labels_kept = np.argmin(errors_all, axis=1)
     counts = np.maximum(visible[order].sum(1), 1)
