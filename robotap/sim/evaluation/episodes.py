@@ -36,6 +36,7 @@ from robotap.config import plan_path
 from robotap.messages import PlanOutcome
 from robotap.motion_plan import plan_digest
 from robotap.sim.config import EpisodesSection  # noqa: F401 (re-exported)
+from robotap.sim.tasks.base import Task
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -249,7 +250,17 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
     res = open_resources(this_cfg, actor_names, run_dir, world=world, plan=plan)
     res.tracker = tracker if "tracker" in actor_names else None
     t0 = world.clock.now_ns()
-    report = await run(this_cfg, actor_names, res, stop_on_protective_stop=True)
+    observer = None
+    if type(world.task).observe is not Task.observe:
+        # A task scored along the way (press_slide's contact along the path) observes every
+        # control period, as under the scripted demonstrator; the others are scored on the
+        # final state and get no extra wake-ups (their episodes stay exactly as they were).
+        observer = asyncio.create_task(_observe_task(world, round(1e9 / cfg.sim.control_hz)))
+    try:
+        report = await run(this_cfg, actor_names, res, stop_on_protective_stop=True)
+    finally:
+        if observer is not None:
+            observer.cancel()
     sim_s = (world.clock.now_ns() - t0) / 1e9
     # Let the scene come to rest with the arm stopped before scoring.
     world.clock.advance_to(world.clock.now_ns() + int(cfg.episodes.settle_s * 1e9))
@@ -268,6 +279,15 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
         plan_digest=plan_digest(plan) if digest is None else digest,
         state_digest=physics_state_digest(world.physics),
         recording=str(getattr(monitor_actor, "recording_path", "") or ""))
+
+
+async def _observe_task(world, period_ns: int) -> None:
+    """Call the task's `observe` every `period_ns` of simulated time until cancelled."""
+    t = world.clock.now_ns()
+    while True:
+        t += period_ns
+        await world.clock.sleep_until(t)
+        world.task.observe(world.physics)
 
 
 def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: list[int],
