@@ -247,7 +247,7 @@ def test_restarts_in_threads_give_the_same_clustering():
     for threads in (1, 2):
         reports = []
         result = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 3, params,
-                                seed=3, threads=threads, progress=lambda *r: reports.append(r))
+                                seed=3, threads=threads, progress=lambda *r, out=reports: out.append(r))
         runs.append(result)
         assert [r[0] for r in reports] == list(range(1, 9)) and {r[1] for r in reports} == {8}
         assert sum("restart 2/2" in r[2] for r in reports) == 4
