@@ -370,10 +370,6 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         bar.update(done, label)
 
     cache = Path(cfg.planning.cache_dir)
-    if cfg.planning.compile_cache:
-        from robotap.planning.compile_cache import keep_compiled_programs
-
-        keep_compiled_programs(cache / "xla")
     segments = plan_segments(demos, names, cfg.planning)
     anchors = segment_anchors(segments, demos)
     workers = cfg.planning.workers

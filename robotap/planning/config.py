@@ -44,7 +44,8 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     seed: int = 0
     cache_dir: str = "cache/tracks"
     # Demos tracked at once, each in its own process, by a tracker that tracks whole videos
-    # (the classical one); 0 = one per CPU this process may use. The plan does not depend on it.
+    # (the classical one), and clustering restarts fitted at once, each in its own thread;
+    # 0 = one per CPU this process may use. The plan does not depend on it.
     workers: Annotated[int, msgspec.Meta(ge=0, le=256)] = 0
     # Keep the clustering's compiled programs in `cache_dir`/xla (JAX's persistent
     # compilation cache): a rebuild of a plan with the same problem sizes skips ~17 s of

@@ -76,7 +76,6 @@ class PointSet:
             raise ValueError(f"frame size changed from {self.prev_gray.shape} to {gray.shape}")
         motion = np.zeros_like(self.xy)
         moved = np.zeros(self.xy.shape[0], bool)
-        self._frame32(gray)
         tracked = np.flatnonzero(self.visible & self.active)
         if self.prev_gray is not None and tracked.size:
             p0 = self.xy[tracked].reshape(-1, 1, 2)

@@ -274,8 +274,9 @@ def cluster_tracks(
         same result on the same machine).
     progress: called after each phase with (phases done, phases in all, what just ran), over
         all restarts (a phase is `steps_per_phase` compiled steps: minutes for big problems).
-    threads: restarts fitted at once, each in its own thread (XLA runs a step's small ops
-        on one core; the restarts are independent, so the result does not depend on it).
+    threads: restarts fitted at once, each in its own thread (one fit's small ops leave
+        part of a second core idle: 0.85x the wall time with 2 on 2 cores, docs/planning.md;
+        the restarts are independent, so the result does not depend on it).
     """
     params = params or ClusterParams()
     tracks = np.asarray(tracks, dtype=np.float32)

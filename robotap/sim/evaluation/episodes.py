@@ -36,7 +36,6 @@ from robotap.config import plan_path
 from robotap.messages import PlanOutcome
 from robotap.motion_plan import plan_digest
 from robotap.sim.config import EpisodesSection  # noqa: F401 (re-exported)
-from robotap.sim.tasks.base import Task
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -238,6 +237,7 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
     episode ended (callers may read more from it)."""
     from robotap.actor_registry import open_resources
     from robotap.runtime import run
+    from robotap.sim.tasks.base import Task
 
     ep_cfg = msgspec.structs.replace(
         cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))
