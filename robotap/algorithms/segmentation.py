@@ -277,7 +277,8 @@ def constant_motion(
     positions: [D, L] fractional frames of those samples (for the duration).
     rate_hz: [D] frames per second of each demo.
     v_max: the largest speed reached in the demos, m/s.
-    At sample t, with v_z the vertical velocity signed so the demos' median is positive:
+    At sample t, with v_z the vertical velocity signed so that the demos' first significant
+    vertical motion in the segment (median across demos above 0.03 v_max) is positive:
     reliable when v_min^t > 0.5 v_std^t and v_min^t > 0.03 v_max (v_min, v_std across demos).
     Returns the first contiguous reliable run, or None.
     """
@@ -285,7 +286,13 @@ def constant_motion(
     v = np.asarray(aligned_velocity, dtype=np.float64)
     if v.ndim != 3 or v.shape[2] != 3:
         raise ValueError(f"aligned_velocity must be [D, L, 3]; got shape {v.shape}")
-    vz = v[..., 2] * (1.0 if np.median(v[..., 2]) >= 0 else -1.0)
+    # The primitive is the motion that opens the segment (the lift after a grasp), so its
+    # direction comes from the segment's start. Signing by the whole segment's median missed a
+    # lift that is followed by a longer descent (press_slide: lift, then down to the board).
+    median_z = np.median(v[..., 2], axis=0)
+    significant = np.flatnonzero(np.abs(median_z) > params.max_factor * v_max)
+    first = median_z[significant[0]] if significant.size else 1.0
+    vz = v[..., 2] * (1.0 if first >= 0 else -1.0)
     v_min, v_std = vz.min(0), vz.std(0)
     reliable = (v_min > params.std_factor * v_std) & (v_min > params.max_factor * v_max)
     if not reliable.any():

@@ -123,3 +123,18 @@ def test_constant_motion_detects_shared_lift_only():
     # Too slow compared with the demos' top speed.
     v[0, :20, 2] = 0.05
     assert constant_motion(v, positions, [RATE] * demos, v_max=5.0) is None
+
+
+def test_constant_motion_is_the_lift_even_when_a_longer_descent_follows():
+    # press_slide's segment after the grasp: up for 15 samples, then down to the board for 25.
+    # The primitive is the lift that opens the segment, not the descent that outweighs it.
+    rng = np.random.default_rng(3)
+    demos, length = 6, 40
+    v = rng.normal(0, 0.002, (demos, length, 3))
+    v[:, 1:15, 2] = -0.13 + rng.normal(0, 0.01, (demos, 14))
+    v[:, 17:38, 2] = 0.09 + rng.normal(0, 0.01, (demos, 21))
+    positions = np.tile(np.linspace(0, 78, length), (demos, 1))
+    found = constant_motion(v, positions, [RATE] * demos, v_max=0.15)
+    assert found is not None
+    assert found.start == 1 and found.end == 15
+    assert found.velocity[2] == pytest.approx(-0.13, abs=0.01)
