@@ -2,7 +2,11 @@
 step (100 ms of physics + one 640x480 frame), measured while the scripted demonstrator runs
 pick_place (so contacts and grasps are part of the cost). Bar: control step < 20 ms.
 
-    robotap-bench sim [--task pick_place] [--steps 30]
+    robotap-bench sim [--task pick_place] [--steps 30] [--robot gantry|panda]
+
+With `--robot panda` the arm is the Franka Panda under joint-torque Cartesian impedance
+(robotap/sim/panda.py): the physics step includes the controller, the render its link
+meshes when in view. The JSON line names the robot.
 """
 
 from __future__ import annotations
@@ -26,10 +30,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="robotap-bench sim", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="pick_place")
     p.add_argument("--steps", type=int, default=40, help="control steps to time")
+    p.add_argument("--robot", choices=("gantry", "panda"), default="gantry")
     args = p.parse_args(argv)
 
     task = make_task(args.task)
-    cfg = SimConfig(task=args.task)
+    cfg = SimConfig(task=args.task, robot=args.robot)
     physics = build_world(cfg, task.add_objects)
     task.reset(physics, 0)
     rng = np.random.default_rng(0)
@@ -59,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         "control_step_ms": round(statistics.median(control_ms), 2),
         "render_ms_640x480": round(statistics.median(render_ms), 2),
     }
-    print(f"sim benchmark: task {args.task}, timestep {cfg.timestep * 1e3:g} ms, "
+    print(f"sim benchmark: {args.robot}, task {args.task}, timestep {cfg.timestep * 1e3:g} ms, "
           f"{n} physics steps per control step, {len(control_ms)} control steps, shadows off")
     print(f"{'':28}{'median':>10}{'p90':>10}")
     for name, xs in (("physics per control step ms", physics_ms),
@@ -68,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'physics steps per s':28}{figures['physics_steps_per_s']:10.0f}")
     print(f"{'real-time factor':28}{100.0 / figures['control_step_ms']:10.1f}x  (bar: >= 5x)")
     physics.close()
-    print(json.dumps({"bench": "sim", **figures}))
+    print(json.dumps({"bench": "sim", "robot": args.robot, **figures}))
     return 0
 
 

@@ -106,5 +106,7 @@ class RuntimeConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
 def plan_path(cfg: RuntimeConfig) -> Path:
     """The plan a run uses: `plan.path`, or the simulated task's default
-    `plans/sim_<task>_<tracker backend>.plan`."""
-    return Path(cfg.plan.path or f"plans/sim_{cfg.sim.task}_{cfg.tracker.backend}.plan")
+    `plans/sim_<task>_<tracker backend>.plan` (`plans/sim_<task>_panda_<tracker>.plan` on the
+    simulated Panda: its demos are other demos)."""
+    robot = "" if cfg.sim.robot == "gantry" else f"{cfg.sim.robot}_"
+    return Path(cfg.plan.path or f"plans/sim_{cfg.sim.task}_{robot}{cfg.tracker.backend}.plan")

@@ -26,6 +26,9 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """Simulator settings.
 
     task: which task to build.
+    robot: "gantry" (a 4-DoF x, y, z, yaw wrist, exact and fast: the default) or "panda" (a
+        Franka Panda under Cartesian impedance torque control, robotap/sim/panda.py; needs
+        `robotap-sim assets` once). Both carry the same gripper, F/T sensor and camera.
     seed: first episode seed; demo `i` of a recording uses `seed + i`.
     camera_width, camera_height: wrist camera image size in pixels.
     camera_fovy_deg: vertical field of view of the wrist camera.
@@ -45,6 +48,7 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """
 
     task: TaskName = "pick_place"
+    robot: Literal["gantry", "panda"] = "gantry"
     seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     camera_width: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 640
     camera_height: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 480

@@ -354,6 +354,9 @@ def generator_signature(physics: Physics, task: str) -> str:
     # The scripted demonstrator never runs a tracker: perception latency is not part of what
     # a demo shows (the signature of demos recorded before the setting existed still holds).
     config.pop("perception_latency_s")
+    # Demos of the gantry, the only robot before `sim.robot` existed, keep their signature.
+    if config["robot"] == "gantry":
+        config.pop("robot")
     h = hashlib.sha256(physics.model_digest().encode())
     h.update(msgspec.json.encode(config))
     h.update(f"{task}:{SCRIPT_REVISION}".encode())

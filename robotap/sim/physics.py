@@ -82,8 +82,14 @@ def build_world(config: SimConfig, add_objects: Callable[[mujoco.MjSpec], None])
     world.add_light(name="key", pos=[0.3, -0.3, 1.5], dir=[-0.2, 0.2, -1],
                     type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=config.shadows,
                     diffuse=[0.6, 0.6, 0.6], specular=[0.1, 0.1, 0.1])
-    robot.add_robot(spec, finger_material="finger", body_material="robot_body",
-                    camera_fovy_deg=config.camera_fovy_deg)
+    if config.robot == "panda":
+        from robotap.sim import panda  # needs the fetched model files (robotap/sim/assets.py)
+
+        panda.add_panda(spec, finger_material="finger", body_material="robot_body",
+                        camera_fovy_deg=config.camera_fovy_deg)
+    else:
+        robot.add_robot(spec, finger_material="finger", body_material="robot_body",
+                        camera_fovy_deg=config.camera_fovy_deg)
     add_objects(spec)
     model = spec.compile()
     return Physics(model, config)
@@ -100,9 +106,22 @@ class Physics:
         self.model = model
         self.data = mujoco.MjData(model)
         self.config = config
-        self.controller = robot.ImpedanceController(model)
-        self._arm_qadr = np.array([model.jnt_qposadr[model.joint(j).id] for j in robot.ARM_JOINTS])
-        self._arm_dadr = np.array([model.jnt_dofadr[model.joint(j).id] for j in robot.ARM_JOINTS])
+        if config.robot == "panda":
+            from robotap.sim import panda
+
+            # The Franka driver's default caps (drivers/franka/config.py), so a plan meets the
+            # same limits here as on the real arm.
+            factor = 0.1
+            self.controller = panda.PandaController(
+                model, max_linear=0.15, max_angular=0.6,
+                max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
+                max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL)
+        else:
+            self.controller = robot.ImpedanceController(model)
+            self._arm_qadr = np.array([model.jnt_qposadr[model.joint(j).id]
+                                       for j in robot.ARM_JOINTS])
+            self._arm_dadr = np.array([model.jnt_dofadr[model.joint(j).id]
+                                       for j in robot.ARM_JOINTS])
         self._finger_qadr = [model.jnt_qposadr[model.joint(f"finger_{s}").id]
                              for s in ("left", "right")]
         self._gripper_act = model.actuator("gripper").id
@@ -112,7 +131,10 @@ class Physics:
         self._ft_torque = model.sensor_adr[model.sensor("ft_torque").id]
         self._ft_bias = np.zeros(6)
         self._grip_target = robot.MAX_WIDTH / 2
-        self._renders = CameraRenders(model, CAMERA)
+        # The Panda's link meshes (126k triangles) are drawn only when in view.
+        arm_geoms = [g for g in range(model.ngeom)
+                     if model.body(int(model.geom_bodyid[g])).name.startswith("panda/")]
+        self._renders = CameraRenders(model, CAMERA, cull=np.array(arm_geoms, dtype=np.int64))
         self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
         # Sensor noise; tasks reseed it on reset so episodes stay deterministic per seed.
         self.noise_rng = np.random.default_rng(0)
@@ -155,9 +177,12 @@ class Physics:
     def reset_robot(self, ee_pos: np.ndarray, yaw: float = 0.0, width: float = robot.MAX_WIDTH
                     ) -> None:
         """Teleport the wrist to an EE (camera) pose with zero velocity and open the gripper."""
-        wrist = robot.wrist_from_ee(ee_pos, yaw)
-        self.data.qpos[self._arm_qadr] = (*wrist, yaw)
-        self.data.qvel[self._arm_dadr] = 0.0
+        if self.config.robot == "panda":
+            self.controller.teleport(self.data, ee_pos, yaw)
+        else:
+            wrist = robot.wrist_from_ee(ee_pos, yaw)
+            self.data.qpos[self._arm_qadr] = (*wrist, yaw)
+            self.data.qvel[self._arm_dadr] = 0.0
         half = float(np.clip(width, 0, robot.MAX_WIDTH)) / 2
         self.data.qpos[self._finger_qadr] = half
         self.data.ctrl[self._gripper_act] = half
@@ -191,6 +216,9 @@ class Physics:
         return pos, r_world_mjcam * np.array([1.0, -1.0, -1.0])[None, :]
 
     def ee_yaw(self) -> float:
+        """The camera's yaw about world z (rad), continuous (not wrapped to +-pi)."""
+        if self.config.robot == "panda":
+            return self.controller.yaw(self.data)
         return float(self.data.qpos[self._arm_qadr[3]])
 
     def ee_velocity(self) -> np.ndarray:

@@ -4,7 +4,10 @@ the servo-ablation scene (`servo_bench.scene.ServoScene`)."""
 
 from __future__ import annotations
 
+import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import mujoco
 import numpy as np
@@ -12,11 +15,57 @@ import numpy as np
 from robotap.sim import GL_INSTALL_HINT
 
 
+def outside_frustum(centres: np.ndarray, radii: np.ndarray, cam_pos: np.ndarray,
+                    cam_mat: np.ndarray, fovy_deg: float, aspect: float, znear: float
+                    ) -> np.ndarray:
+    """Which spheres lie wholly outside a MuJoCo camera's view (conservative: a sphere that
+    touches the view is kept).
+
+    centres: [N, 3] world; radii: [N]; cam_pos: [3]; cam_mat: [3, 3] camera-to-world (MuJoCo's
+    camera axes: x right, y up, looking along -z); aspect: width / height. Returns [N] bool.
+    """
+    p = (np.asarray(centres) - cam_pos) @ np.asarray(cam_mat)  # camera coordinates
+    tan_v = math.tan(math.radians(fovy_deg) / 2)
+    tan_h = tan_v * aspect
+    depth = -p[:, 2]
+    r = np.asarray(radii)
+    out = depth + r < znear
+    for k, tan in ((0, tan_h), (1, tan_v)):
+        norm = math.sqrt(1.0 + tan * tan)
+        out |= (np.abs(p[:, k]) - tan * depth) / norm > r
+    return out
+
+
 class CameraRenders:
-    def __init__(self, model: mujoco.MjModel, camera: str) -> None:
+    """`cull`: geoms to leave out of a render while their bounding sphere is wholly outside
+    the camera's view (an arm's high-polygon link meshes, mostly behind the wrist camera):
+    the image is the same, the render cheaper."""
+
+    def __init__(self, model: mujoco.MjModel, camera: str, cull: np.ndarray | None = None
+                 ) -> None:
         self.model = model
         self.camera = camera
+        self._cam = model.camera(camera).id
+        self._cull = np.asarray([] if cull is None else cull, dtype=np.int64)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+
+    @contextmanager
+    def _culled(self, data: mujoco.MjData, width: int, height: int) -> Iterator[None]:
+        """Geoms out of view get alpha 0 while the scene is built (MuJoCo skips them)."""
+        if self._cull.size == 0:
+            yield
+            return
+        m = self.model
+        out = self._cull[outside_frustum(
+            data.geom_xpos[self._cull], m.geom_rbound[self._cull], data.cam_xpos[self._cam],
+            data.cam_xmat[self._cam].reshape(3, 3), float(m.cam_fovy[self._cam]),
+            width / height, float(m.vis.map.znear * m.stat.extent))]
+        alpha = m.geom_rgba[out, 3].copy()
+        m.geom_rgba[out, 3] = 0.0
+        try:
+            yield
+        finally:
+            m.geom_rgba[out, 3] = alpha
 
     def _renderer(self, width: int, height: int) -> mujoco.Renderer:
         key = (width, height)
@@ -32,7 +81,8 @@ class CameraRenders:
     def rgb(self, data: mujoco.MjData, width: int, height: int) -> np.ndarray:
         """[H, W, 3] uint8."""
         r = self._renderer(width, height)
-        r.update_scene(data, camera=self.camera)
+        with self._culled(data, width, height):
+            r.update_scene(data, camera=self.camera)
         return r.render()
 
     def depth(self, data: mujoco.MjData, width: int, height: int) -> np.ndarray:
@@ -40,7 +90,8 @@ class CameraRenders:
         r = self._renderer(width, height)
         r.enable_depth_rendering()
         try:
-            r.update_scene(data, camera=self.camera)
+            with self._culled(data, width, height):
+                r.update_scene(data, camera=self.camera)
             return r.render().copy()
         finally:
             r.disable_depth_rendering()
@@ -50,7 +101,8 @@ class CameraRenders:
         r = self._renderer(width, height)
         r.enable_segmentation_rendering()
         try:
-            r.update_scene(data, camera=self.camera)
+            with self._culled(data, width, height):
+                r.update_scene(data, camera=self.camera)
             seg = r.render()
         finally:
             r.disable_segmentation_rendering()

@@ -62,7 +62,6 @@ def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str,
               camera_fovy_deg: float = 58.0) -> None:
     """Add the wrist chain, gripper, sensor and camera to `spec` (camera named `wrist_cam`,
     vertical field of view `camera_fovy_deg`)."""
-    box = mujoco.mjtGeom.mjGEOM_BOX
     parent = spec.worldbody
     axes = {"arm_x": (1, 0, 0), "arm_y": (0, 1, 0), "arm_z": (0, 0, 1)}
     for i, (name, axis) in enumerate(axes.items()):
@@ -79,8 +78,41 @@ def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str,
     wrist.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.035, 0.01, 0], pos=[0, 0, 0.01],
                    material=body_material, contype=0, conaffinity=0)
 
+    add_gripper(spec, wrist, finger_material, body_material, camera_fovy_deg)
+
+    # Impedance: a position spring (kp) plus a damper on the velocity error, per joint.
+    gains = {"arm_x": (KP_XY, FORCE_LIMIT), "arm_y": (KP_XY, FORCE_LIMIT),
+             "arm_z": (KP_Z, FORCE_LIMIT), "arm_yaw": (KP_YAW, TORQUE_LIMIT)}
+    moving = {"arm_x": 1.1, "arm_y": 1.05, "arm_z": 1.0, "arm_yaw": 0.0065}
+    for joint, (kp, limit) in gains.items():
+        kv = 2.0 * math.sqrt(kp * moving[joint])
+        a = spec.add_actuator(name=f"{joint}_spring", target=joint,
+                              trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_position(kp=kp)
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.forcerange = [-limit, limit]
+        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        d = spec.add_actuator(name=f"{joint}_damper", target=joint,
+                              trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        d.set_to_velocity(kv=kv)
+        d.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        d.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        d.forcerange = [-limit, limit]
+    add_gripper_drive(spec)
+
+
+def add_gripper(spec: mujoco.MjSpec, parent: mujoco.MjsBody, finger_material: str,
+                body_material: str, camera_fovy_deg: float,
+                pos: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)) -> None:
+    """The flange's payload under `parent` (its frame at `pos`, `quat` in the parent's, z away
+    from the fingers): the F/T sensor site, the 2F-85-like gripper with its actuator, the
+    camera (`wrist_cam`) and the TCP site; `add_gripper_drive` adds its actuator and sensor
+    readings. Every robot carries the same one, so the camera sees the fingertips from the
+    same place whatever arm holds it."""
+    box = mujoco.mjtGeom.mjGEOM_BOX
     # The gripper hangs rigidly under the flange; the sensor site measures what flows between.
-    gripper = wrist.add_body(name="gripper", gravcomp=1.0)
+    gripper = parent.add_body(name="gripper", gravcomp=1.0, pos=list(pos), quat=list(quat))
     gripper.add_site(name="ft_site", quat=[0, 1, 0, 0], size=[0.005, 0, 0], group=4)
     gripper.add_geom(name="palm", type=box, size=list(PALM_HALF), pos=[0, 0, PALM_Z],
                      mass=_MASSES["gripper"], material=body_material)
@@ -110,24 +142,10 @@ def add_robot(spec: mujoco.MjSpec, finger_material: str, body_material: str,
     tendon.wrap_joint("finger_left", 0.5)
     tendon.wrap_joint("finger_right", 0.5)
 
-    # Impedance: a position spring (kp) plus a damper on the velocity error, per joint.
-    gains = {"arm_x": (KP_XY, FORCE_LIMIT), "arm_y": (KP_XY, FORCE_LIMIT),
-             "arm_z": (KP_Z, FORCE_LIMIT), "arm_yaw": (KP_YAW, TORQUE_LIMIT)}
-    moving = {"arm_x": 1.1, "arm_y": 1.05, "arm_z": 1.0, "arm_yaw": 0.0065}
-    for joint, (kp, limit) in gains.items():
-        kv = 2.0 * math.sqrt(kp * moving[joint])
-        a = spec.add_actuator(name=f"{joint}_spring", target=joint,
-                              trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        a.set_to_position(kp=kp)
-        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        a.forcerange = [-limit, limit]
-        a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-        d = spec.add_actuator(name=f"{joint}_damper", target=joint,
-                              trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        d.set_to_velocity(kv=kv)
-        d.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-        d.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        d.forcerange = [-limit, limit]
+
+def add_gripper_drive(spec: mujoco.MjSpec) -> None:
+    """The gripper's actuator and the F/T sensor readings (after the arm's actuators, so the
+    gantry's model is the one its demos were recorded with)."""
     g = spec.add_actuator(name="gripper", target="grip", trntype=mujoco.mjtTrn.mjTRN_TENDON)
     g.set_to_position(kp=2000.0, kv=40.0)
     g.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE

@@ -83,7 +83,10 @@ def physics_state_digest(physics) -> str:
 
 
 def demos_dir(cfg: RuntimeConfig) -> Path:
-    return Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
+    """`episodes.demos_dir` (default demos/<task>); on a robot other than the gantry, its
+    `<robot>/` subfolder: the same config teaches each robot from its own demos."""
+    folder = Path(cfg.episodes.demos_dir or f"demos/{cfg.sim.task}")
+    return folder if cfg.sim.robot == "gantry" else folder / cfg.sim.robot
 
 
 def ensure_demos(cfg: RuntimeConfig) -> list[Path]:
