@@ -29,6 +29,10 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     robot: "gantry" (a 4-DoF x, y, z, yaw wrist, exact and fast: the default) or "panda" (a
         Franka Panda under Cartesian impedance torque control, robotap/sim/panda.py; needs
         `robotap-sim assets` once). Both carry the same gripper, F/T sensor and camera.
+    teaching: how the scripted demonstrator moves an arm that has a guiding mode (the Panda):
+        "hand" pushes its cuff with the arm in guiding mode, as kinesthetic teaching does;
+        "setpoint" commands the impedance controller as a robot moving itself. The gantry
+        has no guiding mode: its demos are the setpoint's either way.
     seed: first episode seed; demo `i` of a recording uses `seed + i`.
     camera_width, camera_height: wrist camera image size in pixels.
     camera_fovy_deg: vertical field of view of the wrist camera.
@@ -49,6 +53,7 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
 
     task: TaskName = "pick_place"
     robot: Literal["gantry", "panda"] = "gantry"
+    teaching: Literal["hand", "setpoint"] = "hand"
     seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     camera_width: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 640
     camera_height: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 480

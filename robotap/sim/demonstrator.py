@@ -186,12 +186,21 @@ class Demonstrator:
         """
         yaw = self.tcp_yaw()
         baseline = float(self.physics.wrench()[2])
+        # A hand pushing a compliant arm (guiding mode) trails where it means the arm to be
+        # by its damping over its stiffness (6 mm at 20 mm/s): touching down at full speed
+        # would hit with that spring wound up. A person slows to a touch in the last mm.
+        by_hand = bool(getattr(self.physics.controller, "teaching", False))
         # Descend until the sensor feels contact.
         for _ in range(int(6.0 / self.dt)):
             f = float(self.physics.wrench()[2]) - baseline
             if f > 0.5 * force:
                 break
-            yield self._act(np.array([0.0, 0.0, approach_speed, 0.0]))
+            v = approach_speed
+            if by_hand:
+                gap = float(self.physics.tcp_position()[2] + self.tcp_offset_to_tool()[2]
+                            - path[0][2])
+                v = float(np.clip(2.0 * gap, 0.003, approach_speed))
+            yield self._act(np.array([0.0, 0.0, v, 0.0]))
         # Slide along the path with force control in z and P control in x, y.
         tool_offset = self.tcp_offset_to_tool
         # A hand wobbles across the line and presses a little harder or softer than asked.
@@ -278,6 +287,9 @@ def run_episode(physics: Physics, task: Task, seed: int, *, render: bool = False
     Each tick: observe (and render if asked), then apply the action for one control period.
     `render=False` runs physics only (the cheap mode used by tests)."""
     task.reset(physics, seed)
+    # A person teaches by hand: on an arm with a guiding mode (the Panda) the script's
+    # motions are the hand's, pushing the arm, as in kinesthetic teaching on the real one.
+    physics.set_teaching(physics.config.teaching == "hand")
     rng = np.random.default_rng([seed, 7919])
     demo = Demonstrator(physics, rng, Style.sample(rng))
     steps: list[StepRecord] = []
@@ -294,6 +306,7 @@ def run_episode(physics: Physics, task: Task, seed: int, *, render: bool = False
     physics.set_ee_velocity(np.zeros(4))
     if record:  # the state the last action led to, one control period after it
         steps.append(record_step(physics, np.zeros(4), render))
+    physics.set_teaching(False)
     return EpisodeResult(task.name, seed, steps, bool(task.success(physics)), task.score(physics))
 
 
@@ -354,9 +367,11 @@ def generator_signature(physics: Physics, task: str) -> str:
     # The scripted demonstrator never runs a tracker: perception latency is not part of what
     # a demo shows (the signature of demos recorded before the setting existed still holds).
     config.pop("perception_latency_s")
-    # Demos of the gantry, the only robot before `sim.robot` existed, keep their signature.
+    # Demos of the gantry, the only robot before `sim.robot` existed, keep their signature;
+    # it has no guiding mode, so how a demonstrator teaches does not change its demos.
     if config["robot"] == "gantry":
         config.pop("robot")
+        config.pop("teaching")
     h = hashlib.sha256(physics.model_digest().encode())
     h.update(msgspec.json.encode(config))
     h.update(f"{task}:{SCRIPT_REVISION}".encode())

@@ -7,6 +7,11 @@ R_world_ee = Rz(yaw) @ diag(1, -1, -1) with the camera looking straight down; th
 command [vx, vy, vz, wz] moves an equilibrium pose (position and yaw; roll and pitch held
 level) that the impedance pulls the camera towards.
 
+Teaching (`set_teaching`): Franka's guiding mode, the arm free but for its compensated
+weight and joint friction, moved by a simulated hand on the cuff: a force and torque at the
+camera from a spring-damper towards where the person means the camera to be (the same
+integrated command), so what the arm does is what a hand pushing it makes it do.
+
 Control, every physics step (the real arm's loop runs at 1 kHz, this one at the physics
 rate, 500 Hz by default):
 - the command is limited as the Franka driver limits it (drivers/franka/config.py: speed caps,
@@ -49,6 +54,11 @@ POSTURE = np.array([0.0, -0.2, 0.0, -2.0, 0.0, 1.8, 0.0])
 # Cartesian impedance (the Franka driver's defaults: drivers/franka/config.py).
 STIFFNESS = np.array([2000.0, 2000.0, 2000.0, 200.0, 200.0, 200.0])
 DAMPING_RATIO = 1.0
+# Teaching (Franka's guiding mode): the motors only hold the arm's weight (the model's
+# gravity compensation) and a person's hand on the cuff moves it. The hand is modelled as a
+# person's arm is: a spring-damper (N/m, N m/rad; critically damped on the arm's inertia)
+# pulling the camera towards where the person means it to be, softer than the controller.
+HAND_STIFFNESS = np.array([400.0, 400.0, 400.0, 12.0, 12.0, 12.0])
 POSTURE_STIFFNESS = 8.0  # N m/rad
 POSTURE_DAMPING = 1.5  # N m s/rad
 LEASH_M = robot.LEASH_M
@@ -153,6 +163,7 @@ class PandaController:
         self._motors = np.array([model.actuator(f"{j}_motor").id for j in ARM_JOINTS])
         self._cam = model.camera("wrist_cam").id
         self._cam_body = int(model.cam_bodyid[self._cam])
+        self._cuff = model.body("panda/panda_link7").id
         self._range = model.jnt_range[self._joints].copy()
         self.limits = (max_linear, max_angular, max_linear_accel, max_angular_accel)
         self._sp = (0.0, 0.0, 0.0)  # the equilibrium's camera position (world, m)
@@ -166,6 +177,9 @@ class PandaController:
         self._unit[np.arange(7), self._dadr] = 1.0
         self._minv = np.zeros((7, model.nv))
         self.saturated = 0  # physics steps with a joint torque at its limit
+        # Guiding mode: the arm follows the hand (`HAND_STIFFNESS`), its motors idle.
+        self.teaching = False
+        self._hand_gain = np.zeros((6, 20))  # the hand's wrench per entry of the state x
         self._gain = np.zeros((7, 20))
         self._x = np.zeros(20)
         self._tau = np.zeros(7)
@@ -264,6 +278,30 @@ class PandaController:
         self._velocity = (ux + dx, uy + dy, uz + dz, uw + dw)
         return self._velocity
 
+    def set_teaching(self, data: mujoco.MjData, enabled: bool) -> None:
+        """Guiding mode on or off. On: the motors go idle (the arm's weight stays
+        compensated) and the equilibrium becomes where the hand means the camera to be;
+        off: the hand lets go and the impedance holds the camera where it stands."""
+        pos, _ = self.camera_pose(data)
+        self._sp, self.setpoint_yaw = tuple(pos.tolist()), self.yaw(data)
+        self._velocity = (0.0, 0.0, 0.0, 0.0)
+        self.teaching = bool(enabled)
+        self._since_refresh = 0
+        data.ctrl[self._motor_slice] = 0.0
+        data.xfrc_applied[self._cuff] = 0.0
+
+    def _push(self, data: mujoco.MjData, wrench: np.ndarray) -> None:
+        """The hand's wrench [6] (force, torque; world; about the camera) applied to the cuff:
+        link 7, above the F/T sensor, so the sensor feels contact as when a person presses
+        the arm onto something (MuJoCo applies `xfrc_applied` at the body's centre of
+        mass, hence the moment of the force about it)."""
+        b = self._cuff
+        arm = data.cam_xpos[self._cam] - data.xipos[b]
+        out = data.xfrc_applied[b]
+        out[:3] = wrench[:3]
+        out[3:] = wrench[3:] + np.cross(arm, wrench[:3])
+        data.ctrl[self._motor_slice] = 0.0
+
     def _refresh_dynamics(self, data: mujoco.MjData) -> None:
         """The posture-dependent terms, kept for `DYNAMICS_EVERY` physics steps. With J the
         camera's Jacobian, D = 2 sqrt(K diag(Lambda)) and N^T the nullspace projector,
@@ -280,6 +318,10 @@ class PandaController:
         self._gain[:, 0:6] = j.T * STIFFNESS
         self._gain[:, 6:13] = -((j.T * damping) @ j + POSTURE_DAMPING * null_t)
         self._gain[:, 13:20] = POSTURE_STIFFNESS * null_t
+        if self.teaching:
+            hand_damping = 2.0 * np.sqrt(HAND_STIFFNESS * np.clip(np.diag(lam), 1e-6, None))
+            self._hand_gain[:, 0:6] = np.diag(HAND_STIFFNESS)
+            self._hand_gain[:, 6:13] = -(j * hand_damping[:, None])
 
     def apply(self, data: mujoco.MjData, dt: float) -> None:
         if self._since_refresh == 0:
@@ -309,6 +351,9 @@ class PandaController:
         x[0], x[1], x[2] = sx - px, sy - py, sz - pz
         x[6:13] = data.qvel[self._dofs]
         np.subtract(POSTURE, data.qpos[self._qpos], out=x[13:20])
+        if self.teaching:
+            self._push(data, self._hand_gain @ x)
+            return
         tau = self._gain @ x
         np.clip(tau, -TORQUE_LIMITS, TORQUE_LIMITS, out=self._tau)
         if not np.array_equal(self._tau, tau):

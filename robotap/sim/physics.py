@@ -202,6 +202,13 @@ class Physics:
             samples.append(self._raw_wrench())
         self._ft_bias = np.mean(samples, axis=0)
 
+    def set_teaching(self, enabled: bool) -> None:
+        """Kinesthetic teaching: on the Panda, guiding mode (the arm moved by a hand on the
+        cuff, robotap/sim/panda.py); `set_ee_velocity` is then where the hand moves the
+        camera. The gantry has no such mode: its hand is the setpoint itself."""
+        if self.config.robot == "panda":
+            self.controller.set_teaching(self.data, enabled)
+
     def set_ee_velocity(self, command: np.ndarray) -> None:
         """Hold EE-frame velocity [vx, vy, vz, wz] (m/s, rad/s) until the next command."""
         c = np.asarray(command, dtype=float)

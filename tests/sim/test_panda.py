@@ -159,3 +159,29 @@ def test_the_scalar_orientation_error_is_the_matrix_one():
         expected = panda._rotvec(robot.ee_rotation(yaw_d) @ r_optical.T)
         got = panda.orientation_error(float(yaw_d), tuple(float(v) for v in cam_xmat))
         np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+@needs_panda
+def test_guiding_mode_the_hand_moves_the_arm_and_the_sensor_feels_its_press():
+    _, ph = _panda()
+    ph.set_teaching(True)
+    p0, _ = ph.ee_pose()
+    _run(ph, np.zeros(4), 1.0)  # let go: the arm holds its own weight
+    assert np.linalg.norm(ph.ee_pose()[0] - p0) < 1e-3
+    _run(ph, [0.0, 0.05, 0.0, 0.0], 2.0)  # the hand moves it: 10 cm towards image -y
+    assert np.all(ph.data.ctrl[ph.controller._motor_slice] == 0.0)  # motors idle
+    _run(ph, np.zeros(4), 1.5)
+    moved = ph.ee_pose()[0] - p0
+    assert moved[1] == pytest.approx(-0.10, abs=0.005), moved
+    assert _tilt_deg(ph) < 3.0
+    # Pressed onto the table by hand: the hand is on the cuff, above the F/T sensor, so the
+    # sensor feels the press (hand stiffness 400 N/m * the 3 cm leash: 12 N).
+    _run(ph, [0.0, 0.0, 0.1, 0.0], 5.0)
+    assert ph.tcp_position()[2] < 0.02
+    assert ph.wrench()[2] == pytest.approx(12.0, abs=2.0)
+    # Teaching off: the impedance controller has the arm again and lifts it off the table.
+    ph.set_teaching(False)
+    z = ph.ee_pose()[0][2]
+    _run(ph, [0.0, 0.0, -0.05, 0.0], 1.0)
+    _run(ph, np.zeros(4), 0.5)
+    assert ph.ee_pose()[0][2] - z > 0.03 and abs(ph.wrench()[2]) < 0.5

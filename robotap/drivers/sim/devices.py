@@ -102,6 +102,8 @@ class SimArm:
         if enabled:
             await self.stop()
         self.teaching = enabled
+        # The Panda goes into guiding mode (its motors idle, the hand pushes the cuff).
+        self.world.physics.set_teaching(enabled)
 
     def hand_velocity(self, velocity: np.ndarray) -> None:
         """The person's hand moving the wrist in teaching mode: [4] m/s, rad/s."""
