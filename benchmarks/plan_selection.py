@@ -96,9 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             on = np.isin(bodies[result.indices], wanted)
             tracked = {}
             for name, frac in (("start", 0.0), ("middle", 0.5), ("end", 1.0)):
-                frames = [at[int(round(frac * (len(at) - 1)))].round().astype(int)
-                          for at in segments.resampled[s]]
-                hit, seen = tracked_on_body(world, demos, dense, frames, result.indices, wanted)
+                at_frames = [at[int(round(frac * (len(at) - 1)))].round().astype(int)
+                             for at in segments.resampled[s]]
+                hit, seen = tracked_on_body(world, demos, dense, at_frames, result.indices, wanted)
                 tracked[name] = round(hit / seen, 4) if seen else None
             picked = {p.name: round(p.value, 6) for p in result.picked}
             others = np.unique(bodies[result.indices][~on], return_counts=True)

@@ -15,29 +15,35 @@ import numpy as np
 from robotap.sim import GL_INSTALL_HINT
 
 
-def outside_frustum(centres: np.ndarray, radii: np.ndarray, cam_pos: np.ndarray,
-                    cam_mat: np.ndarray, fovy_deg: float, aspect: float, znear: float
-                    ) -> np.ndarray:
-    """Which spheres lie wholly outside a MuJoCo camera's view (conservative: a sphere that
-    touches the view is kept).
+_CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).T.reshape(-1, 3)
 
-    centres: [N, 3] world; radii: [N]; cam_pos: [3]; cam_mat: [3, 3] camera-to-world (MuJoCo's
-    camera axes: x right, y up, looking along -z); aspect: width / height. Returns [N] bool.
+
+def outside_frustum(centres: np.ndarray, rotations: np.ndarray, half_sizes: np.ndarray,
+                    cam_pos: np.ndarray, cam_mat: np.ndarray, fovy_deg: float, aspect: float,
+                    znear: float) -> np.ndarray:
+    """Which boxes lie wholly outside a MuJoCo camera's view: all 8 corners beyond one of
+    its planes (near, left, right, top, bottom). Conservative: a box that only straddles a
+    corner of the view is kept.
+
+    centres: [N, 3] world; rotations: [N, 3, 3] box-to-world; half_sizes: [N, 3]; cam_pos:
+    [3]; cam_mat: [3, 3] camera-to-world (MuJoCo's camera axes: x right, y up, looking along
+    -z); aspect: width / height. Returns [N] bool.
     """
-    p = (np.asarray(centres) - cam_pos) @ np.asarray(cam_mat)  # camera coordinates
+    corners = (np.asarray(centres)[:, None, :]
+               + np.einsum("nij,nkj->nki", rotations, _CORNERS[None] * half_sizes[:, None, :]))
+    p = (corners - cam_pos) @ np.asarray(cam_mat)  # [N, 8, 3] camera coordinates
     tan_v = math.tan(math.radians(fovy_deg) / 2)
     tan_h = tan_v * aspect
-    depth = -p[:, 2]
-    r = np.asarray(radii)
-    out = depth + r < znear
+    depth = -p[..., 2]
+    out = np.all(depth < znear, axis=1)
     for k, tan in ((0, tan_h), (1, tan_v)):
-        norm = math.sqrt(1.0 + tan * tan)
-        out |= (np.abs(p[:, k]) - tan * depth) / norm > r
+        out |= np.all(p[..., k] > tan * depth, axis=1)
+        out |= np.all(-p[..., k] > tan * depth, axis=1)
     return out
 
 
 class CameraRenders:
-    """`cull`: geoms to leave out of a render while their bounding sphere is wholly outside
+    """`cull`: geoms to leave out of a render while their bounding box is wholly outside
     the camera's view (an arm's high-polygon link meshes, mostly behind the wrist camera):
     the image is the same, the render cheaper."""
 
@@ -55,9 +61,12 @@ class CameraRenders:
         if self._cull.size == 0:
             yield
             return
-        m = self.model
-        out = self._cull[outside_frustum(
-            data.geom_xpos[self._cull], m.geom_rbound[self._cull], data.cam_xpos[self._cam],
+        m, g = self.model, self._cull
+        aabb = m.geom_aabb[g]  # [centre offset, half sizes] in each geom's frame
+        rot = data.geom_xmat[g].reshape(-1, 3, 3)
+        centres = data.geom_xpos[g] + np.einsum("nij,nj->ni", rot, aabb[:, :3])
+        out = g[outside_frustum(
+            centres, rot, aabb[:, 3:], data.cam_xpos[self._cam],
             data.cam_xmat[self._cam].reshape(3, 3), float(m.cam_fovy[self._cam]),
             width / height, float(m.vis.map.znear * m.stat.extent))]
         alpha = m.geom_rgba[out, 3].copy()

@@ -42,11 +42,17 @@ def test_frustum_keeps_what_touches_the_view():
     centres = np.array([[0, 0, -1.0],     # straight ahead
                         [0, 0, 1.0],      # behind
                         [3.0, 0, -1.0],   # far right
-                        [1.3, 0, -1.0],   # just right of the edge, radius reaches in
-                        [0, 1.5, -1.0]])  # above, out
-    radii = np.array([0.1, 0.5, 0.5, 0.3, 0.2])
-    out = outside_frustum(centres, radii, np.zeros(3), eye, 90.0, 1.0, 0.01)
-    assert out.tolist() == [False, True, True, False, True]
+                        [1.3, 0, -1.0],   # just right of the edge, its half size reaches in
+                        [0, 1.5, -1.0],   # above, out
+                        [0, 0, 0.2]])     # straddles the camera plane: its far half is seen
+    half = np.array([[0.1] * 3, [0.5] * 3, [0.5] * 3, [0.4] * 3, [0.2] * 3, [0.3] * 3])
+    rotations = np.tile(eye, (6, 1, 1))
+    out = outside_frustum(centres, rotations, half, np.zeros(3), eye, 90.0, 1.0, 0.01)
+    assert out.tolist() == [False, True, True, False, True, False]
+    # Turned 45 deg about z, the box just right of the edge reaches further in: still kept.
+    c, s = math.cos(math.pi / 4), math.sin(math.pi / 4)
+    rotations[3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    assert not outside_frustum(centres, rotations, half, np.zeros(3), eye, 90.0, 1.0, 0.01)[3]
 
 
 def _panda(task_name="pick_place", seed=1000, **kw):
