@@ -14,7 +14,6 @@ import numpy as np
 
 from robotap.sim import GL_INSTALL_HINT
 
-
 _CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).T.reshape(-1, 3)
 
 
