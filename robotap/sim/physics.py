@@ -107,13 +107,15 @@ class Physics:
         self.data = mujoco.MjData(model)
         self.config = config
         if config.robot == "panda":
+            from robotap.drivers.franka.config import FrankaConfig
             from robotap.sim import panda
 
-            # The Franka driver's default caps (drivers/franka/config.py), so a plan meets the
-            # same limits here as on the real arm.
-            factor = 0.1
+            # The Franka driver's default caps, so a plan meets the same limits here as on
+            # the real arm.
+            franka = FrankaConfig()
+            factor = franka.relative_dynamics_factor
             self.controller = panda.PandaController(
-                model, max_linear=0.15, max_angular=0.6,
+                model, max_linear=franka.max_linear_speed, max_angular=franka.max_angular_speed,
                 max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
                 max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL)
         else:
