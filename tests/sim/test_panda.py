@@ -191,3 +191,13 @@ def test_guiding_mode_the_hand_moves_the_arm_and_the_sensor_feels_its_press():
     _run(ph, [0.0, 0.0, -0.05, 0.0], 1.0)
     _run(ph, np.zeros(4), 0.5)
     assert ph.ee_pose()[0][2] - z > 0.03 and abs(ph.wrench()[2]) < 0.5
+
+
+def test_the_sim_panda_has_the_franka_drivers_limits():
+    from robotap.drivers.franka.config import FrankaConfig
+    from robotap.sim import panda
+
+    franka = FrankaConfig()
+    assert (panda.MAX_LINEAR_SPEED, panda.MAX_ANGULAR_SPEED, panda.RELATIVE_DYNAMICS_FACTOR) == (
+        franka.max_linear_speed, franka.max_angular_speed, franka.relative_dynamics_factor)
+    assert list(panda.STIFFNESS) == franka.cartesian_stiffness
