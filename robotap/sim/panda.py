@@ -67,6 +67,12 @@ LEASH_RAD = robot.LEASH_RAD
 # rad/s^2; the driver lets the trajectory generator use `relative_dynamics_factor` of them.
 PANDA_MAX_LINEAR_ACCEL = 13.0
 PANDA_MAX_ANGULAR_ACCEL = 25.0
+# The Franka driver's defaults (drivers/franka/config.py; tests/sim/test_panda.py holds them
+# equal): speed caps (m/s, rad/s) and the share of the robot's dynamics limits it lets the
+# trajectory generator use.
+MAX_LINEAR_SPEED = 0.15
+MAX_ANGULAR_SPEED = 0.6
+RELATIVE_DYNAMICS_FACTOR = 0.1
 # J is recomputed every physics step; the operational-space inertia and the nullspace
 # projector, which change only as the posture does, every this many (100 Hz at 2 ms): they
 # cost 5x the rest of the step in Python, and move < 1 % in 10 ms at the arm's speeds.

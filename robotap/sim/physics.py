@@ -107,15 +107,14 @@ class Physics:
         self.data = mujoco.MjData(model)
         self.config = config
         if config.robot == "panda":
-            from robotap.drivers.franka.config import FrankaConfig
             from robotap.sim import panda
 
-            # The Franka driver's default caps, so a plan meets the same limits here as on
+            # The Franka driver's default caps (drivers/franka/config.py; equal, tested: the
+            # simulator may not import a driver), so a plan meets the same limits here as on
             # the real arm.
-            franka = FrankaConfig()
-            factor = franka.relative_dynamics_factor
+            factor = panda.RELATIVE_DYNAMICS_FACTOR
             self.controller = panda.PandaController(
-                model, max_linear=franka.max_linear_speed, max_angular=franka.max_angular_speed,
+                model, max_linear=panda.MAX_LINEAR_SPEED, max_angular=panda.MAX_ANGULAR_SPEED,
                 max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
                 max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL)
         else:
