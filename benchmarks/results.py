@@ -104,6 +104,13 @@ def _failure(o: dict) -> str:
     return f"{o['seed']}: {o['reason']}"[:170]
 
 
+def _task(row: dict) -> str:
+    """The task, and the robot where it is not the gantry (summaries before `sim.robot`
+    existed have no robot: the gantry)."""
+    robot = row.get("robot", "gantry")
+    return row["task"] if robot == "gantry" else f"{row['task']} ({robot})"
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| task | tracker | latency (s) | seeds | success | score medians | plan digest "
              "| failures (seed: reason) |",
@@ -117,7 +124,7 @@ def table(rows: list[dict]) -> str:
         seeds = f"{outcomes[0]['seed']}-{outcomes[-1]['seed']}" if outcomes else "-"
         fails = "; ".join(_failure(o) for o in outcomes if not o["success"]) or "-"
         lines.append(
-            f"| {r['task']} | {r['tracker']} | {r['perception_latency_s']} | {seeds} | "
+            f"| {_task(r)} | {r['tracker']} | {r['perception_latency_s']} | {seeds} | "
             f"{r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) | "
             f"{_fmt_scores(r['score_medians'])} | {r['plan_digest'][:12]} | {fails} |")
     return "\n".join(lines)
@@ -153,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({
         "bench": "results", "commit": commit, "dirty": dirty, "episodes": args.episodes,
         "first_seed": args.first_seed,
-        "rows": [{k: r.get(k) for k in ("task", "tracker", "latency", "perception_latency_s",
+        "rows": [{k: r.get(k) for k in ("task", "robot", "tracker", "latency",
+                                          "perception_latency_s",
                                           "successes", "episodes", "success_rate",
                                           "score_medians", "plan_digest", "latency_ms_p99",
                                           "wall_s", "error")} for r in rows],

@@ -321,7 +321,8 @@ def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: 
     if recs:
         print(f"Rerun recordings: {run_root}/episode_*/ (view: rerun {recs[0]})")
     summary = {
-        "task": cfg.sim.task, "tracker": cfg.tracker.backend, "episodes": n, "successes": k,
+        "task": cfg.sim.task, "robot": cfg.sim.robot, "tracker": cfg.tracker.backend,
+        "episodes": n, "successes": k,
         "success_rate": round(k / n, 4) if n else None,
         "placement_error_mm_median": None if median_err is None else round(median_err, 2),
         "latency_ms_p99": None if p99 is None else round(p99, 3),
