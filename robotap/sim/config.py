@@ -33,6 +33,10 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         "hand" pushes its cuff with the arm in guiding mode, as kinesthetic teaching does;
         "setpoint" commands the impedance controller as a robot moving itself. The gantry
         has no guiding mode: its demos are the setpoint's either way.
+    teaching_axes: the axes (x, y, z, roll, pitch, yaw) the Panda's guiding mode frees for the
+        hand, as `[devices.franka] teaching_axes` on the real arm; the others stay under
+        impedance. Default: roll and pitch held, as a 4-DoF plan cannot reproduce them (a
+        demo taught with the camera tilted by hand shows views the servo cannot reach).
     seed: first episode seed; demo `i` of a recording uses `seed + i`.
     camera_width, camera_height: wrist camera image size in pixels.
     camera_fovy_deg: vertical field of view of the wrist camera.
@@ -54,6 +58,8 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     task: TaskName = "pick_place"
     robot: Literal["gantry", "panda"] = "gantry"
     teaching: Literal["hand", "setpoint"] = "hand"
+    teaching_axes: Annotated[list[bool], msgspec.Meta(min_length=6, max_length=6)] = \
+        msgspec.field(default_factory=lambda: [True, True, True, False, False, True])
     seed: Annotated[int, msgspec.Meta(ge=0)] = 0
     camera_width: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 640
     camera_height: Annotated[int, msgspec.Meta(ge=16, le=4096)] = 480

@@ -372,6 +372,7 @@ def generator_signature(physics: Physics, task: str) -> str:
     if config["robot"] == "gantry":
         config.pop("robot")
         config.pop("teaching")
+        config.pop("teaching_axes")
     h = hashlib.sha256(physics.model_digest().encode())
     h.update(msgspec.json.encode(config))
     h.update(f"{task}:{SCRIPT_REVISION}".encode())

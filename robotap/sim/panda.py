@@ -59,6 +59,7 @@ DAMPING_RATIO = 1.0
 # person's arm is: a spring-damper (N/m, N m/rad; critically damped on the arm's inertia)
 # pulling the camera towards where the person means it to be, softer than the controller.
 HAND_STIFFNESS = np.array([400.0, 400.0, 400.0, 12.0, 12.0, 12.0])
+HAND_DAMPING_RATIO = 1.0  # 2 and 3 made hand-taught presses worse (fewer demos pass)
 POSTURE_STIFFNESS = 8.0  # N m/rad
 POSTURE_DAMPING = 1.5  # N m s/rad
 LEASH_M = robot.LEASH_M
@@ -161,7 +162,8 @@ class PandaController:
     `max_angular_accel`: how fast the equilibrium's velocity may change (m/s^2, rad/s^2)."""
 
     def __init__(self, model: mujoco.MjModel, max_linear: float, max_angular: float,
-                 max_linear_accel: float, max_angular_accel: float) -> None:
+                 max_linear_accel: float, max_angular_accel: float,
+                 guiding_axes: tuple[bool, ...] = (True,) * 6) -> None:
         self.model = model
         self._joints = [model.joint(j).id for j in ARM_JOINTS]
         self._qadr = np.array([model.jnt_qposadr[j] for j in self._joints])
@@ -186,6 +188,13 @@ class PandaController:
         # Guiding mode: the arm follows the hand (`HAND_STIFFNESS`), its motors idle.
         self.teaching = False
         self._hand_gain = np.zeros((6, 20))  # the hand's wrench per entry of the state x
+        # Guiding mode's free axes (x, y, z, roll, pitch, yaw; world axes at the camera, as
+        # Franka's setGuidingMode): the hand moves those, the impedance holds the others.
+        if len(guiding_axes) != 6:
+            raise ValueError(f"guiding_axes needs 6 flags (x, y, z, roll, pitch, yaw), got "
+                             f"{guiding_axes!r}")
+        self._free = np.array(guiding_axes, dtype=float)
+        self._held_gain = np.zeros((7, 20))
         self._gain = np.zeros((7, 20))
         self._x = np.zeros(20)
         self._tau = np.zeros(7)
@@ -285,9 +294,10 @@ class PandaController:
         return self._velocity
 
     def set_teaching(self, data: mujoco.MjData, enabled: bool) -> None:
-        """Guiding mode on or off. On: the motors go idle (the arm's weight stays
-        compensated) and the equilibrium becomes where the hand means the camera to be;
-        off: the hand lets go and the impedance holds the camera where it stands."""
+        """Guiding mode on or off. On: the motors go idle on the free axes (the arm's weight
+        stays compensated; the held axes stay under impedance) and the equilibrium becomes
+        where the hand means the camera to be; off: the hand lets go and the impedance
+        holds the camera where it stands."""
         pos, _ = self.camera_pose(data)
         self._sp, self.setpoint_yaw = tuple(pos.tolist()), self.yaw(data)
         self._velocity = (0.0, 0.0, 0.0, 0.0)
@@ -306,7 +316,6 @@ class PandaController:
         out = data.xfrc_applied[b]
         out[:3] = wrench[:3]
         out[3:] = wrench[3:] + np.cross(arm, wrench[:3])
-        data.ctrl[self._motor_slice] = 0.0
 
     def _refresh_dynamics(self, data: mujoco.MjData) -> None:
         """The posture-dependent terms, kept for `DYNAMICS_EVERY` physics steps. With J the
@@ -325,9 +334,14 @@ class PandaController:
         self._gain[:, 6:13] = -((j.T * damping) @ j + POSTURE_DAMPING * null_t)
         self._gain[:, 13:20] = POSTURE_STIFFNESS * null_t
         if self.teaching:
-            hand_damping = 2.0 * np.sqrt(HAND_STIFFNESS * np.clip(np.diag(lam), 1e-6, None))
-            self._hand_gain[:, 0:6] = np.diag(HAND_STIFFNESS)
-            self._hand_gain[:, 6:13] = -(j * hand_damping[:, None])
+            free, held = self._free, 1.0 - self._free
+            hand_damping = 2.0 * HAND_DAMPING_RATIO * np.sqrt(
+                HAND_STIFFNESS * np.clip(np.diag(lam), 1e-6, None))
+            self._hand_gain[:, 0:6] = np.diag(HAND_STIFFNESS * free)
+            self._hand_gain[:, 6:13] = -(j * (hand_damping * free)[:, None])
+            # The axes guiding mode does not free stay under the impedance controller.
+            self._held_gain[:, 0:6] = j.T * (STIFFNESS * held)
+            self._held_gain[:, 6:13] = -((j.T * (damping * held)) @ j)
 
     def apply(self, data: mujoco.MjData, dt: float) -> None:
         if self._since_refresh == 0:
@@ -359,6 +373,8 @@ class PandaController:
         np.subtract(POSTURE, data.qpos[self._qpos], out=x[13:20])
         if self.teaching:
             self._push(data, self._hand_gain @ x)
+            np.clip(self._held_gain @ x, -TORQUE_LIMITS, TORQUE_LIMITS, out=self._tau)
+            data.ctrl[self._motor_slice] = self._tau
             return
         tau = self._gain @ x
         np.clip(tau, -TORQUE_LIMITS, TORQUE_LIMITS, out=self._tau)

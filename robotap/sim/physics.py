@@ -116,7 +116,8 @@ class Physics:
             self.controller = panda.PandaController(
                 model, max_linear=panda.MAX_LINEAR_SPEED, max_angular=panda.MAX_ANGULAR_SPEED,
                 max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
-                max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL)
+                max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL,
+                guiding_axes=tuple(config.teaching_axes))
         else:
             self.controller = robot.ImpedanceController(model)
             self._arm_qadr = np.array([model.jnt_qposadr[model.joint(j).id]

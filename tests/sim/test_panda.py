@@ -175,11 +175,11 @@ def test_guiding_mode_the_hand_moves_the_arm_and_the_sensor_feels_its_press():
     _run(ph, np.zeros(4), 1.0)  # let go: the arm holds its own weight
     assert np.linalg.norm(ph.ee_pose()[0] - p0) < 1e-3
     _run(ph, [0.0, 0.05, 0.0, 0.0], 2.0)  # the hand moves it: 10 cm towards image -y
-    assert np.all(ph.data.ctrl[ph.controller._motor_slice] == 0.0)  # motors idle
+    # Roll and pitch stay under impedance (sim.teaching_axes): the camera stays level.
+    assert _tilt_deg(ph) < 0.3
     _run(ph, np.zeros(4), 1.5)
     moved = ph.ee_pose()[0] - p0
     assert moved[1] == pytest.approx(-0.10, abs=0.005), moved
-    assert _tilt_deg(ph) < 3.0
     # Pressed onto the table by hand: the hand is on the cuff, above the F/T sensor, so the
     # sensor feels the press (hand stiffness 400 N/m * the 3 cm leash: 12 N).
     _run(ph, [0.0, 0.0, 0.1, 0.0], 5.0)
@@ -201,3 +201,12 @@ def test_the_sim_panda_has_the_franka_drivers_limits():
     assert (panda.MAX_LINEAR_SPEED, panda.MAX_ANGULAR_SPEED, panda.RELATIVE_DYNAMICS_FACTOR) == (
         franka.max_linear_speed, franka.max_angular_speed, franka.relative_dynamics_factor)
     assert list(panda.STIFFNESS) == franka.cartesian_stiffness
+
+
+@needs_panda
+def test_guiding_mode_with_every_axis_free_leaves_the_motors_idle():
+    _, ph = _panda(teaching_axes=[True] * 6)
+    ph.set_teaching(True)
+    _run(ph, [0.03, 0.0, 0.02, 0.2], 1.0)
+    assert np.all(ph.data.ctrl[ph.controller._motor_slice] == 0.0)
+    assert np.abs(ph.data.xfrc_applied[ph.controller._cuff]).max() > 0.0  # the hand pushes
