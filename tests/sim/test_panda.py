@@ -210,3 +210,16 @@ def test_guiding_mode_with_every_axis_free_leaves_the_motors_idle():
     _run(ph, [0.03, 0.0, 0.02, 0.2], 1.0)
     assert np.all(ph.data.ctrl[ph.controller._motor_slice] == 0.0)
     assert np.abs(ph.data.xfrc_applied[ph.controller._cuff]).max() > 0.0  # the hand pushes
+
+
+@needs_panda
+def test_a_hand_taught_demo_is_the_same_twice():
+    from robotap.sim.demonstrator import run_episode
+
+    task, ph = _panda()
+    first = run_episode(ph, task, 3, render=False)
+    second = run_episode(ph, task, 3, render=False)
+    assert first.success and len(first.steps) == len(second.steps)
+    for a, b in zip(first.steps, second.steps, strict=True):
+        np.testing.assert_array_equal(a.qpos, b.qpos)
+        np.testing.assert_array_equal(a.wrench, b.wrench)
