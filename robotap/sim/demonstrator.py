@@ -375,6 +375,10 @@ def generator_signature(physics: Physics, task: str) -> str:
         config.pop("teaching_axes")
     h = hashlib.sha256(physics.model_digest().encode())
     h.update(msgspec.json.encode(config))
+    if physics.config.robot == "panda":
+        from robotap.sim import panda  # its controller shapes what a demo taught on it shows
+
+        h.update(f"panda-control:{panda.CONTROL_REVISION}".encode())
     h.update(f"{task}:{SCRIPT_REVISION}".encode())
     return f"sim:{task}:{h.hexdigest()[:16]}"
 

@@ -74,6 +74,20 @@ PANDA_MAX_ANGULAR_ACCEL = 25.0
 MAX_LINEAR_SPEED = 0.15
 MAX_ANGULAR_SPEED = 0.6
 RELATIVE_DYNAMICS_FACTOR = 0.1
+# The Panda's Cartesian velocity limits (drivers/franka/config.py): the driver caps at
+# min(its cap, the robot's limit x the dynamics factor), 0.15 m/s and 0.25 rad/s by default.
+PANDA_MAX_LINEAR_SPEED = 1.7
+PANDA_MAX_ANGULAR_SPEED = 2.5
+# Bump when the arm's control changes what a demo taught on it shows (the demo cache keys on
+# it: robotap/sim/demonstrator.generator_signature). 2: the driver's effective yaw cap.
+CONTROL_REVISION = 2
+
+
+def driver_caps() -> tuple[float, float]:
+    """(m/s, rad/s) the Franka driver lets through with its default config (FrankaArm's
+    `_connect`: its caps, and the robot's limits times the dynamics factor)."""
+    return (min(MAX_LINEAR_SPEED, PANDA_MAX_LINEAR_SPEED * RELATIVE_DYNAMICS_FACTOR),
+            min(MAX_ANGULAR_SPEED, PANDA_MAX_ANGULAR_SPEED * RELATIVE_DYNAMICS_FACTOR))
 # J is recomputed every physics step; the operational-space inertia and the nullspace
 # projector, which change only as the posture does, every this many (100 Hz at 2 ms): they
 # cost 5x the rest of the step in Python, and move < 1 % in 10 ms at the arm's speeds.
@@ -292,6 +306,13 @@ class PandaController:
         dw = max(-max_alpha * dt, min(max_alpha * dt, dw))
         self._velocity = (ux + dx, uy + dy, uz + dz, uw + dw)
         return self._velocity
+
+    def set_guiding_axes(self, axes: tuple[bool, ...]) -> None:
+        """Which axes (x, y, z, roll, pitch, yaw) guiding mode frees from now on."""
+        if len(axes) != 6:
+            raise ValueError(f"guiding axes need 6 flags (x, y, z, roll, pitch, yaw), got {axes!r}")
+        self._free = np.array(axes, dtype=float)
+        self._since_refresh = 0
 
     def set_teaching(self, data: mujoco.MjData, enabled: bool) -> None:
         """Guiding mode on or off. On: the motors go idle on the free axes (the arm's weight

@@ -113,8 +113,9 @@ class Physics:
             # simulator may not import a driver), so a plan meets the same limits here as on
             # the real arm.
             factor = panda.RELATIVE_DYNAMICS_FACTOR
+            max_linear, max_angular = panda.driver_caps()
             self.controller = panda.PandaController(
-                model, max_linear=panda.MAX_LINEAR_SPEED, max_angular=panda.MAX_ANGULAR_SPEED,
+                model, max_linear=max_linear, max_angular=max_angular,
                 max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
                 max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL,
                 guiding_axes=tuple(config.teaching_axes))

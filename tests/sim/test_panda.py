@@ -102,9 +102,14 @@ def test_twists_are_followed_level_and_capped_like_the_franka_driver():
     assert _tilt_deg(ph) < 0.5
     # Yaw: +wz about the optical axis (down) turns the camera clockwise seen from above.
     y0 = ph.ee_yaw()
-    _run(ph, [0.0, 0.0, 0.0, 0.3], 2.0)
+    _run(ph, [0.0, 0.0, 0.0, 0.2], 2.0)
     _run(ph, np.zeros(4), 1.0)
-    assert ph.ee_yaw() - y0 == pytest.approx(-0.6, abs=0.02)
+    assert ph.ee_yaw() - y0 == pytest.approx(-0.4, abs=0.02)
+    # Faster than the driver's 0.25 rad/s (0.6 rad/s cap, 2.5 rad/s x 0.1): capped.
+    y0 = ph.ee_yaw()
+    _run(ph, [0.0, 0.0, 0.0, 0.5], 2.0)
+    _run(ph, np.zeros(4), 1.0)
+    assert ph.ee_yaw() - y0 == pytest.approx(-0.5, abs=0.02)
     assert _tilt_deg(ph) < 1.0
     # A 1 m/s command moves at the driver's 0.15 m/s cap, in the commanded direction.
     _run(ph, np.zeros(4), 0.5)
@@ -194,13 +199,17 @@ def test_guiding_mode_the_hand_moves_the_arm_and_the_sensor_feels_its_press():
 
 
 def test_the_sim_panda_has_the_franka_drivers_limits():
+    from robotap.drivers.franka import config as franka_config
     from robotap.drivers.franka.config import FrankaConfig
     from robotap.sim import panda
 
     franka = FrankaConfig()
     assert (panda.MAX_LINEAR_SPEED, panda.MAX_ANGULAR_SPEED, panda.RELATIVE_DYNAMICS_FACTOR) == (
         franka.max_linear_speed, franka.max_angular_speed, franka.relative_dynamics_factor)
+    assert (panda.PANDA_MAX_LINEAR_SPEED, panda.PANDA_MAX_ANGULAR_SPEED) == (
+        franka_config.PANDA_MAX_LINEAR_SPEED, franka_config.PANDA_MAX_ANGULAR_SPEED)
     assert list(panda.STIFFNESS) == franka.cartesian_stiffness
+    assert panda.driver_caps() == (0.15, 0.25)
 
 
 @needs_panda

@@ -1,0 +1,108 @@
+"""The real Franka driver (`FrankaArm`: twist expansion, caps, camera-to-tool conversion, the
+dead-man hold, guiding mode) driving the simulated Panda through `SimPandaBackend`: camera
+twists come out as camera motion on an arm with kinematics."""
+
+import math
+
+import numpy as np
+import pytest
+
+import robotap.sim  # noqa: F401  (headless GL before mujoco)
+from robotap.drivers.frames import Extrinsics, matrix_to_quat
+from robotap.drivers.franka.arm import FrankaArm
+from robotap.drivers.franka.config import FrankaConfig
+from robotap.drivers.protocols import Arm
+from robotap.sim import assets
+from robotap.sim.config import SimConfig
+from robotap.sim.physics import build_world
+from robotap.sim.tasks import make_task
+
+try:
+    assets.panda_dir()
+    MISSING = ""
+except assets.MissingAssets as e:
+    MISSING = str(e)
+pytestmark = pytest.mark.skipif(bool(MISSING), reason=MISSING)
+
+
+def _rig(**franka):
+    from robotap.drivers.sim.franka_backend import SimPandaBackend
+
+    task = make_task("pick_place")
+    ph = build_world(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                               camera_height=120), task.add_objects)
+    task.reset(ph, 1000)
+    backend = SimPandaBackend(ph)
+    mount = backend.t_flange_camera()
+    camera = Extrinsics(translation=mount[:3, 3].tolist(),
+                        quaternion_wxyz=matrix_to_quat(mount[:3, :3]).tolist())
+    config = FrankaConfig(camera=camera, realtime="ignore", **franka)
+    return ph, backend, FrankaArm(config, backend)
+
+
+def _camera_displacement(ph, before):
+    """How far the camera moved, in the camera's axes at the start."""
+    pos, _ = ph.ee_pose()
+    return before[1].T @ (pos - before[0])
+
+
+@pytest.mark.parametrize("twist, axis", [([0.04, 0, 0, 0], 0), ([0, 0.04, 0, 0], 1),
+                                         ([0, 0, 0.04, 0], 2)])
+async def test_camera_twists_move_the_camera_along_its_axes(twist, axis):
+    ph, backend, arm = _rig()
+    async with arm:
+        assert isinstance(arm, Arm) and arm.dof == 4
+        before = ph.ee_pose()
+        for _ in range(10):  # 1 s of 10 Hz commands
+            await arm.command_velocity(np.array(twist, dtype=float))
+            backend.advance(0.1)
+        await arm.stop()
+        backend.advance(1.0)
+        moved = _camera_displacement(ph, before)
+    assert moved[axis] == pytest.approx(0.04, abs=0.003), moved
+    others = np.delete(moved, axis)
+    assert np.all(np.abs(others) < 0.002), moved
+
+
+async def test_a_yaw_twist_turns_the_camera_about_its_optical_axis():
+    ph, backend, arm = _rig()
+    async with arm:
+        p0, _ = ph.ee_pose()
+        y0 = ph.ee_yaw()
+        for _ in range(10):
+            await arm.command_velocity(np.array([0.0, 0.0, 0.0, 0.2]))
+            backend.advance(0.1)
+        await arm.stop()
+        backend.advance(1.0)
+        # +wz about the optical axis (down) is clockwise seen from above: world yaw falls.
+        assert ph.ee_yaw() - y0 == pytest.approx(-0.2, abs=0.02)
+        # The camera turns about its own centre: the tool point swings, the lens stays.
+        assert np.linalg.norm(ph.ee_pose()[0] - p0) < 0.003
+        state = await arm.read()
+        np.testing.assert_allclose(state.position, ph.ee_pose()[0] - np.array(
+            [-0.45, 0.0, 0.0]), atol=1e-9)  # the driver's camera pose, in the arm's base frame
+
+
+async def test_the_driver_caps_speed_and_the_hold_stops_a_silent_arm():
+    ph, backend, arm = _rig(max_linear_speed=0.1, hold_s=0.3)
+    async with arm:
+        before = ph.ee_pose()
+        await arm.command_velocity(np.array([0.0, 0.0, 1.0, 0.0]))  # capped to 0.1 m/s
+        assert arm.clipped == 1
+        backend.advance(2.0)  # no further command: the hold ends the motion after 0.3 s
+        moved = _camera_displacement(ph, before)
+    assert moved[2] == pytest.approx(0.1 * 0.3, abs=0.006), moved
+    first = backend.sent[0]  # the capped command (the stops come after it)
+    assert first[1] == 0.3 and math.isclose(np.linalg.norm(first[0][:3]), 0.1, rel_tol=1e-6)
+
+
+async def test_guiding_mode_through_the_driver():
+    ph, backend, arm = _rig(teaching_axes=[True, True, True, False, False, True])
+    async with arm:
+        await arm.set_teaching(True)
+        assert ph.controller.teaching
+        with pytest.raises(Exception, match="teaching"):
+            await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+        await arm.set_teaching(False)
+        await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+        assert not ph.controller.teaching  # a motion takes the arm out of guiding mode
