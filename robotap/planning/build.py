@@ -101,6 +101,24 @@ def demo_signals(demo: Demo) -> DemoSignals:
                        force_z=demo.array("wrench")[:, 2].astype(np.float64))
 
 
+def agreeing_demos(demos: list[Demo], names: list[str], params: PlanningSection
+                   ) -> tuple[list[Demo], list[str], list[str]]:
+    """(demos, names, left out): the demos whose events agree with the majority's. Demos that
+    differ are left out while `params.min_demos` remain; otherwise PlanBuildError names them."""
+    signals = {n: demo_signals(d) for n, d in zip(names, demos, strict=True)}
+    seg_params = SegmentationParams(block_length=params.resample_frames)
+    try:
+        segment_demos(signals, params.gripper_open, params.max_force, seg_params)
+        return demos, names, []
+    except SegmentCountMismatch as exc:
+        odd = set(exc.names)
+        keep = [i for i, n in enumerate(names) if n not in odd]
+        if len(keep) < params.min_demos:
+            raise PlanBuildError(f"{exc}; leaving them out would leave {len(keep)} demos "
+                                 f"(planning.min_demos = {params.min_demos})") from exc
+        return [demos[i] for i in keep], [names[i] for i in keep], sorted(odd)
+
+
 def plan_segments(demos: list[Demo], names: list[str], params: PlanningSection) -> PlanSegments:
     """Segment every demo at its gripper and force events (`algorithms.segmentation`), align
     each segment along the distance travelled, and find the constant-motion primitive after
@@ -370,6 +388,10 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
         bar.update(done, label)
 
     cache = Path(cfg.planning.cache_dir)
+    demos, names, left_out = agreeing_demos(demos, names, cfg.planning)
+    if left_out:
+        print(f"left out of the plan: {', '.join(left_out)} (their grasp, release or contact "
+              f"events differ from the other {len(names)} demos'; retake them)", flush=True)
     segments = plan_segments(demos, names, cfg.planning)
     anchors = segment_anchors(segments, demos)
     workers = cfg.planning.workers
@@ -397,10 +419,14 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
                                                workers=workers))
         bar.close()
         select = selector(dense)
-    return build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
+    plan = build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
                       {"gripper_open": cfg.planning.gripper_open,
                        "planning": planning_settings(cfg.planning, selection)}, segments,
                       selection.name)
+    if left_out:
+        plan = msgspec.structs.replace(plan, notes={
+            **plan.notes, "left out": ", ".join(left_out) + " (events differ from the others')"})
+    return plan
 
 
 # Where the selection's entries sit in a plan's recorded settings: after the `[planning]`
@@ -418,6 +444,9 @@ def planning_settings(params: PlanningSection,
     # Where the caches live, how many processes track and whether compiled programs are
     # kept do not change the plan.
     settings.pop("cache_dir", None)
+    # How many demos must agree changes a plan only through the demos it uses, and those
+    # are in the plan (`demo_names`); a plan made before the setting keeps its digest.
+    settings.pop("min_demos", None)
     settings.pop("workers", None)
     settings.pop("compile_cache", None)
     # A setting added later, at its default, is left out: plans made before it existed (with

@@ -41,6 +41,11 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     resample_frames: Annotated[int, msgspec.Meta(ge=2, le=500)] = 40
     max_points: Annotated[int, msgspec.Meta(ge=8, le=256)] = 128
     min_points: Annotated[int, msgspec.Meta(ge=1)] = 12
+    # Demos whose events (grasp, release, contact) differ from the majority's are left out
+    # of the plan, named in its notes, while at least this many agree (the paper teaches with
+    # 4-6); fewer agreeing is an error naming them. A person retakes such a demo; a plan from
+    # the others is what they would build meanwhile. The plan's demo list says which it used.
+    min_demos: Annotated[int, msgspec.Meta(ge=1, le=100)] = 4
     seed: int = 0
     cache_dir: str = "cache/tracks"
     # Demos tracked at once, each in its own process, by a tracker that tracks whole videos

@@ -110,6 +110,24 @@ def test_demos_that_disagree_on_their_events_are_named():
         plan_segments(demos, ["a", "b", "c"], PlanningSection(resample_frames=20))
 
 
+def test_a_demo_that_disagrees_is_left_out_while_enough_others_agree():
+    from robotap.planning.build import agreeing_demos
+
+    good = [(40, "close"), (80, "open")]
+    demos = [demo(good, seed=i) for i in range(4)] + [demo([(40, "close")], seed=9)]
+    names = ["a", "b", "c", "d", "odd"]
+    kept, kept_names, left_out = agreeing_demos(demos, names, PlanningSection(
+        resample_frames=20, min_demos=4))
+    assert kept_names == ["a", "b", "c", "d"] and left_out == ["odd"]
+    assert [d is demos[i] for i, d in enumerate(kept)] == [True] * 4
+    plan_segments(kept, kept_names, PlanningSection(resample_frames=20))  # they agree
+    # Asked for 5 agreeing demos, 4 are not enough: an error naming the odd one.
+    with pytest.raises(PlanBuildError, match=r"odd.*planning.min_demos = 5"):
+        agreeing_demos(demos, names, PlanningSection(resample_frames=20, min_demos=5))
+    # All agreeing: nothing left out.
+    assert agreeing_demos(demos[:4], names[:4], PlanningSection(resample_frames=20))[2] == []
+
+
 def test_too_few_active_points_is_an_error_naming_the_stage():
     demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(2)]
     with pytest.raises(PlanBuildError, match=r"servo stage 0 \(reach 0\): only 3 active points"):
