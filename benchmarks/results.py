@@ -61,7 +61,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def run_row(task: str, latency: float | str | None, args: argparse.Namespace) -> dict:
     label = "config" if latency is None else f"{latency}"
-    runs_dir = Path(args.runs_dir) / f"{task}_lat{label}"
+    # Absolute: the runtime runs in the checkout (its demos/, plans/), which need not be
+    # where this was started from; the summary is read back from here.
+    runs_dir = Path(args.runs_dir).resolve() / f"{task}_lat{label}"
     cmd = [sys.executable, "-m", "robotap.cli.runtime", "--config",
            str(REPO / "configs" / f"sim_{task}.toml"),
            "--set", f"episodes.count={args.episodes}",
