@@ -17,11 +17,7 @@ from robotap.sim.config import SimConfig
 from robotap.sim.physics import build_world
 from robotap.sim.tasks import make_task
 
-try:
-    assets.panda_dir()
-    MISSING = ""
-except assets.MissingAssets as e:
-    MISSING = str(e)
+MISSING = assets.panda_missing()
 pytestmark = pytest.mark.skipif(bool(MISSING), reason=MISSING)
 
 

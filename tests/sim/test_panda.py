@@ -14,11 +14,7 @@ from robotap.sim.physics import build_world
 from robotap.sim.rendering import outside_frustum
 from robotap.sim.tasks import make_task
 
-try:
-    assets.panda_dir()
-    MISSING = ""
-except assets.MissingAssets as e:
-    MISSING = str(e)
+MISSING = assets.panda_missing()
 needs_panda = pytest.mark.skipif(bool(MISSING), reason=MISSING)
 
 
