@@ -123,11 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.episodes.count > 0 and set(actors) & HARDWARE:
         from robotap.demo_format import DemoFormatError
         from robotap.planning.build import PlanBuildError
+        from robotap.sim.assets import MissingAssets
         from robotap.sim.evaluation.episodes import main_episodes
 
         try:
             return main_episodes(cfg, actors)
-        except StartupError as exc:
+        except (StartupError, MissingAssets) as exc:
             print(f"robotap-runtime: could not start: {exc}", file=sys.stderr)
             return EXIT_START
         except (PlanBuildError, DemoFormatError) as exc:

@@ -95,3 +95,14 @@ def test_each_run_gets_its_own_folder_with_config_log_and_summary(tmp_path):
     p = runtime("--config", "configs/demo.toml", "--print-config", "--set",
                 'sim.perception_latency_s="measured"')
     assert p.returncode == 0 and json.loads(p.stdout)["sim"]["perception_latency_s"] == "measured"
+
+
+def test_the_panda_without_its_model_files_exits_3_saying_how_to_fetch_them(tmp_path):
+    env = {**ENV, "ROBOTAP_ASSETS": str(tmp_path / "none")}
+    p = subprocess.run([sys.executable, "-m", "robotap.cli.runtime", "--config",
+                        str(REPO / "configs" / "sim_pick_place.toml"), "--set", "sim.robot=panda",
+                        "--set", "episodes.count=1", "--set", f"episodes.demos_dir={tmp_path}/d"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 3, p.stderr[-2000:]
+    assert "could not start" in p.stderr and "robotap-sim assets" in p.stderr
+    assert "Traceback" not in p.stderr
