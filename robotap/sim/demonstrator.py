@@ -189,7 +189,7 @@ class Demonstrator:
         # A hand pushing a compliant arm (guiding mode) trails where it means the arm to be
         # by its damping over its stiffness (6 mm at 20 mm/s): touching down at full speed
         # would hit with that spring wound up. A person slows to a touch in the last mm.
-        by_hand = bool(getattr(self.physics.controller, "teaching", False))
+        by_hand = self.physics.controller.teaching
         # Descend until the sensor feels contact.
         for _ in range(int(6.0 / self.dt)):
             f = float(self.physics.wrench()[2]) - baseline

@@ -88,9 +88,10 @@ def driver_caps() -> tuple[float, float]:
     `_connect`: its caps, and the robot's limits times the dynamics factor)."""
     return (min(MAX_LINEAR_SPEED, PANDA_MAX_LINEAR_SPEED * RELATIVE_DYNAMICS_FACTOR),
             min(MAX_ANGULAR_SPEED, PANDA_MAX_ANGULAR_SPEED * RELATIVE_DYNAMICS_FACTOR))
-# J is recomputed every physics step; the operational-space inertia and the nullspace
-# projector, which change only as the posture does, every this many (100 Hz at 2 ms): they
-# cost 5x the rest of the step in Python, and move < 1 % in 10 ms at the arm's speeds.
+# The Jacobian, the operational-space inertia and the nullspace projector change only as
+# the posture does: they are recomputed every this many physics steps (100 Hz at 2 ms), the
+# errors and velocities they multiply every step. They cost 5x the rest of the step in
+# Python and move < 1 % in 10 ms at the arm's speeds.
 DYNAMICS_EVERY = 5
 _FLIP = np.array([1.0, -1.0, -1.0])
 
@@ -128,7 +129,7 @@ def add_panda(spec: mujoco.MjSpec, finger_material: str, body_material: str,
 def _rotvec_from(e00: float, e11: float, e22: float, ax: float, ay: float, az: float
                  ) -> tuple[float, float, float]:
     """Rotation vector of a rotation matrix given its diagonal and (e21 - e12, e02 - e20,
-    e10 - e01): scalar Python for the per-step controller (same maths as `_rotvec`)."""
+    e10 - e01); scalar Python, for the per-step controller."""
     cos = max(-1.0, min(1.0, (e00 + e11 + e22 - 1.0) / 2.0))
     angle = math.acos(cos)
     sin = math.sin(angle)
@@ -152,13 +153,9 @@ def orientation_error(yaw: float, cam_xmat: tuple[float, ...]) -> tuple[float, f
 
 def _rotvec(r: np.ndarray) -> np.ndarray:
     """Rotation vector [3] of rotation matrix `r` [3, 3] (axis * angle, angle < pi)."""
-    cos = max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))
-    angle = math.acos(cos)
-    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    s = math.sin(angle)
-    if s < 1e-9:
-        return 0.5 * v
-    return v * (angle / (2.0 * s))
+    r = np.asarray(r, dtype=float)
+    return np.array(_rotvec_from(r[0, 0], r[1, 1], r[2, 2], r[2, 1] - r[1, 2],
+                                 r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]))
 
 
 def _as_slice(index: np.ndarray) -> slice | np.ndarray:
@@ -199,16 +196,12 @@ class PandaController:
         self._unit[np.arange(7), self._dadr] = 1.0
         self._minv = np.zeros((7, model.nv))
         self.saturated = 0  # physics steps with a joint torque at its limit
-        # Guiding mode: the arm follows the hand (`HAND_STIFFNESS`), its motors idle.
+        # Guiding mode: the hand (`HAND_STIFFNESS`) moves the free axes, the motors hold the
+        # others (world axes at the camera, as Franka's setGuidingMode).
         self.teaching = False
         self._hand_gain = np.zeros((6, 20))  # the hand's wrench per entry of the state x
-        # Guiding mode's free axes (x, y, z, roll, pitch, yaw; world axes at the camera, as
-        # Franka's setGuidingMode): the hand moves those, the impedance holds the others.
-        if len(guiding_axes) != 6:
-            raise ValueError(f"guiding_axes needs 6 flags (x, y, z, roll, pitch, yaw), got "
-                             f"{guiding_axes!r}")
-        self._free = np.array(guiding_axes, dtype=float)
         self._held_gain = np.zeros((7, 20))
+        self.set_guiding_axes(guiding_axes)
         self._gain = np.zeros((7, 20))
         self._x = np.zeros(20)
         self._tau = np.zeros(7)
@@ -218,6 +211,17 @@ class PandaController:
         self._qpos = _as_slice(self._qadr)
         self._motor_slice = _as_slice(self._motors)
         self._since_refresh = 0
+
+    @classmethod
+    def for_sim(cls, model: mujoco.MjModel, guiding_axes: list[bool]) -> PandaController:
+        """With the Franka driver's default caps and acceleration limits (held equal to
+        drivers/franka/config.py by a test: the simulator may not import a driver), so a
+        plan meets the same limits here as on the real arm."""
+        max_linear, max_angular = driver_caps()
+        return cls(model, max_linear=max_linear, max_angular=max_angular,
+                   max_linear_accel=RELATIVE_DYNAMICS_FACTOR * PANDA_MAX_LINEAR_ACCEL,
+                   max_angular_accel=RELATIVE_DYNAMICS_FACTOR * PANDA_MAX_ANGULAR_ACCEL,
+                   guiding_axes=tuple(guiding_axes))
 
     @property
     def setpoint_pos(self) -> np.ndarray:

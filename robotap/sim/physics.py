@@ -109,22 +109,9 @@ class Physics:
         if config.robot == "panda":
             from robotap.sim import panda
 
-            # The Franka driver's default caps (drivers/franka/config.py; equal, tested: the
-            # simulator may not import a driver), so a plan meets the same limits here as on
-            # the real arm.
-            factor = panda.RELATIVE_DYNAMICS_FACTOR
-            max_linear, max_angular = panda.driver_caps()
-            self.controller = panda.PandaController(
-                model, max_linear=max_linear, max_angular=max_angular,
-                max_linear_accel=factor * panda.PANDA_MAX_LINEAR_ACCEL,
-                max_angular_accel=factor * panda.PANDA_MAX_ANGULAR_ACCEL,
-                guiding_axes=tuple(config.teaching_axes))
+            self.controller = panda.PandaController.for_sim(model, config.teaching_axes)
         else:
             self.controller = robot.ImpedanceController(model)
-            self._arm_qadr = np.array([model.jnt_qposadr[model.joint(j).id]
-                                       for j in robot.ARM_JOINTS])
-            self._arm_dadr = np.array([model.jnt_dofadr[model.joint(j).id]
-                                       for j in robot.ARM_JOINTS])
         self._finger_qadr = [model.jnt_qposadr[model.joint(f"finger_{s}").id]
                              for s in ("left", "right")]
         self._gripper_act = model.actuator("gripper").id
@@ -180,12 +167,7 @@ class Physics:
     def reset_robot(self, ee_pos: np.ndarray, yaw: float = 0.0, width: float = robot.MAX_WIDTH
                     ) -> None:
         """Teleport the wrist to an EE (camera) pose with zero velocity and open the gripper."""
-        if self.config.robot == "panda":
-            self.controller.teleport(self.data, ee_pos, yaw)
-        else:
-            wrist = robot.wrist_from_ee(ee_pos, yaw)
-            self.data.qpos[self._arm_qadr] = (*wrist, yaw)
-            self.data.qvel[self._arm_dadr] = 0.0
+        self.controller.teleport(self.data, ee_pos, yaw)
         half = float(np.clip(width, 0, robot.MAX_WIDTH)) / 2
         self.data.qpos[self._finger_qadr] = half
         self.data.ctrl[self._gripper_act] = half
@@ -209,8 +191,7 @@ class Physics:
         """Kinesthetic teaching: on the Panda, guiding mode (the arm moved by a hand on the
         cuff, robotap/sim/panda.py); `set_ee_velocity` is then where the hand moves the
         camera. The gantry has no such mode: its hand is the setpoint itself."""
-        if self.config.robot == "panda":
-            self.controller.set_teaching(self.data, enabled)
+        self.controller.set_teaching(self.data, enabled)
 
     def set_ee_velocity(self, command: np.ndarray) -> None:
         """Hold EE-frame velocity [vx, vy, vz, wz] (m/s, rad/s) until the next command."""
@@ -227,9 +208,7 @@ class Physics:
 
     def ee_yaw(self) -> float:
         """The camera's yaw about world z (rad), continuous (not wrapped to +-pi)."""
-        if self.config.robot == "panda":
-            return self.controller.yaw(self.data)
-        return float(self.data.qpos[self._arm_qadr[3]])
+        return self.controller.yaw(self.data)
 
     def ee_velocity(self) -> np.ndarray:
         """Measured EE twist [vx, vy, vz, wx, wy, wz] in the EE frame (m/s, rad/s)."""

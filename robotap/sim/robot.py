@@ -182,11 +182,28 @@ class ImpedanceController:
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self._qadr = [int(model.jnt_qposadr[model.joint(j).id]) for j in ARM_JOINTS]
+        self._dadr = [int(model.jnt_dofadr[model.joint(j).id]) for j in ARM_JOINTS]
+        # The gantry has no guiding mode: a teaching hand moves its setpoint (set_teaching).
+        self.teaching = False
         self._spring = [model.actuator(f"{j}_spring").id for j in ARM_JOINTS]
         self._damper = [model.actuator(f"{j}_damper").id for j in ARM_JOINTS]
         self.setpoint_pos = np.zeros(3)
         self.setpoint_yaw = 0.0
         self.command = np.zeros(4)
+
+    def teleport(self, data: mujoco.MjData, ee_pos: np.ndarray, yaw: float) -> None:
+        """Put the wrist at rest with the camera at `ee_pos`, yawed `yaw`."""
+        wrist = wrist_from_ee(ee_pos, yaw)
+        data.qpos[self._qadr] = (*wrist, yaw)
+        data.qvel[self._dadr] = 0.0
+
+    def yaw(self, data: mujoco.MjData) -> float:
+        """The camera's yaw (the yaw joint: continuous)."""
+        return float(data.qpos[self._qadr[3]])
+
+    def set_teaching(self, data: mujoco.MjData, enabled: bool) -> None:
+        """No guiding mode: a hand's motion is the setpoint's, as a command is."""
+        return None
 
     def reset(self, ee_pos: np.ndarray, yaw: float) -> None:
         self.setpoint_pos = np.asarray(ee_pos, dtype=float).copy()

@@ -17,6 +17,7 @@ driver's calls and every run is the same.
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from robotap.drivers.errors import ArmFault
@@ -86,8 +87,6 @@ class SimPandaBackend:
 
     def tool_twist(self) -> np.ndarray:
         """[6] the tool point's measured twist (linear, angular) in base-parallel axes."""
-        import mujoco
-
         vel = np.zeros(6)  # [angular, linear] at the flange body's origin, world axes
         mujoco.mj_objectVelocity(self.physics.model, self.physics.data, mujoco.mjtObj.mjOBJ_BODY,
                                  self._flange, vel, 0)
@@ -108,7 +107,7 @@ class SimPandaBackend:
         if np.hypot(w_c[0], w_c[1]) > 1e-6:
             raise ArmFault("sim panda", f"the simulated Panda holds the camera level: no roll "
                            f"or pitch rate ({w_c[:2]!r} rad/s)", "command", True)
-        if getattr(self.physics.controller, "teaching", False):
+        if self.physics.controller.teaching:
             self.physics.set_teaching(False)
         self.physics.set_ee_velocity(np.array([*v_c, w_c[2]]))
         self._hold_until_ns = self.physics.time_ns + round(hold_s * 1e9)
