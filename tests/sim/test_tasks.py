@@ -85,3 +85,20 @@ def test_demonstrator_releases_square_to_the_target(name, target, held, symmetry
         if held is not None:
             placed = wrap_angle(ph.body_yaw(held) - base, symmetry)
             assert abs(np.degrees(placed)) < 5.0, (seed, np.degrees(placed))
+
+
+def test_press_slide_tool_slides_on_the_boards_own_friction():
+    # MuJoCo uses the larger of two geoms' frictions unless one has priority: the tool's
+    # 0.8 (for the grasp) must not be what it slides on across the board.
+    task, ph = _world("press_slide")
+    task.reset(ph, 0)
+    board = ph.body_position("board")
+    ph.set_free_body_pose("tool", board + np.array([0.0, 0.0, 0.005 + 0.03 + 0.0005]), 0.0)
+    ph.step(100)
+    m, d = ph.model, ph.data
+    tool, plate = m.body("tool").id, m.body("board").id
+    frictions = [float(d.contact[i].friction[0]) for i in range(d.ncon)
+                 if {int(m.geom_bodyid[d.contact[i].geom1]),
+                     int(m.geom_bodyid[d.contact[i].geom2])} == {tool, plate}]
+    assert frictions, "the tool does not rest on the board"
+    assert frictions == pytest.approx([0.3] * len(frictions))

@@ -37,8 +37,14 @@ class PressSlide(Task):
         add_textured_material(spec, "board", textures.path_board_texture(42))
         body = spec.worldbody.add_body(name="board", pos=[0, 0, BOARD_HALF[2]])
         body.add_freejoint(name="board")
-        body.add_geom(name="board", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(BOARD_HALF),
-                      mass=1.5, material="board", friction=[0.3, 0.005, 0.0001])
+        geom = body.add_geom(name="board", type=mujoco.mjtGeom.mjGEOM_BOX,
+                             size=list(BOARD_HALF), mass=1.5, material="board",
+                             friction=[0.3, 0.005, 0.0001])
+        # MuJoCo takes the larger friction of two geoms unless one has priority: without it
+        # the tool's 0.8 (kept for the grasp) applied on the board, and on the Panda its
+        # friction moment rocked the sliding tool between edge contacts (the contact force
+        # jumping 1.2 <-> 2.1 N each control period).
+        geom.priority = 1
         add_distractors(spec, 1, seed=140)
 
     def place_objects(self, physics: Physics, rng: np.random.Generator) -> None:
