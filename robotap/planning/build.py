@@ -302,6 +302,13 @@ def segment_start_features(demos: list[Demo], tracker: Tracker, tracks: list[np.
     d_count, length, n = visible.shape
     first = max(1, int(np.ceil(window * length)))
     seen = visible[:, :first] >= 0.5  # [D, L', N]
+    # A point tracked as visible right at the border can sit a fraction of a pixel outside
+    # the image (tracker noise): that position is no place to query it from.
+    h, w = demos[0].frames.shape[1:3]
+    for d in range(d_count):
+        at = tracks[d][:, np.round(resampled[d][:first]).astype(int)]  # [N, L', 2]
+        inside = ((at[..., 0] >= 0) & (at[..., 0] < w) & (at[..., 1] >= 0) & (at[..., 1] < h))
+        seen[d] &= inside.T
     # Earliest frame over demos, ties to the most confident demo.
     score = np.where(seen, 2.0 - np.arange(first)[None, :, None] / first + visible[:, :first], -1)
     flat = score.reshape(d_count * first, n)

@@ -16,7 +16,7 @@ HZ = 10.0
 
 def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | None = None,
          press_n: float = 1.5,
-         seed: int = 0) -> Demo:
+         seed: int = 0, size: int = 8) -> Demo:
     """Gripper open 1.0 / closed 0.5; moves down (camera +z) before a grasp, up after it."""
     rng = np.random.default_rng(seed)
     opening = np.ones(t)
@@ -33,7 +33,7 @@ def demo(events: list[tuple[int, str]], t: int = 120, press: tuple[int, int] | N
         wrench[press[0]:press[1], 2] = press_n
     meta = make_metadata("synthetic", HZ, np.arange(t) * 100_000_000, np.zeros((t, 7)), vel,
                          opening, opening * 0.085, wrench)
-    return Demo(meta, np.zeros((t, 8, 8, 3), np.uint8))
+    return Demo(meta, np.zeros((t, size, size, 3), np.uint8))
 
 
 def dense(n: int, t: int, d: int) -> DenseTracks:
@@ -166,7 +166,8 @@ def test_dense_tracking_takes_a_bounded_tracker_s_points_in_chunks():
 
 
 def test_stage_points_are_queried_where_their_segment_starts():
-    demos = [demo([(40, "close"), (80, "open")], seed=i) for i in range(3)]
+    # 304 px frames: the fake tracks of the 300 points, (i, i), all lie inside.
+    demos = [demo([(40, "close"), (80, "open")], seed=i, size=304) for i in range(3)]
     params = PlanningSection(resample_frames=20, min_points=4)
     segments = plan_segments(demos, ["a", "b", "c"], params)
     plan = build_plan(demos, ["a", "b", "c"], dense(300, 120, 3), FakeTracker(), params,
@@ -183,6 +184,24 @@ def test_stage_points_are_queried_where_their_segment_starts():
         np.testing.assert_array_equal(q[:, 0], start)
         np.testing.assert_array_equal(q[:, 1], ids)
         np.testing.assert_array_equal(q[:, 2], ids)
+
+
+def test_a_point_tracked_just_outside_the_image_is_queried_where_it_is_inside():
+    # Tracker noise can put a visible point at the border a fraction of a pixel outside
+    # the image; the query must come from a frame where its position is in the image.
+    demos = [demo([(40, "close"), (80, "open")], seed=i, size=304) for i in range(3)]
+    tracks = dense(300, 120, 3)
+    tracks.tracks[0][7, :, 0] = -0.14  # point 7, every frame of demo 0, left of the image
+    params = PlanningSection(resample_frames=20, min_points=4)
+    segments = plan_segments(demos, ["a", "b", "c"], params)
+    plan = build_plan(demos, ["a", "b", "c"], tracks, FakeTracker(), params,
+                      lambda tr, vis, s: np.arange(240), "synthetic", segments=segments)
+    stage = next(st for st in plan.stages if isinstance(st, ServoStage))
+    ids = unpack(stage.segment.point_ids)
+    q = unpack(stage.segment.features.arrays["query"])
+    row = q[np.flatnonzero(ids == 7)[0]]
+    assert row[2] == 7.0  # x from demo 1, not demo 0's -0.14
+    assert (q[:, 2] >= 0).all()
 
 
 def test_cluster_deletion_and_named_threshold_rows_are_settings():
