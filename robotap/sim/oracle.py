@@ -48,6 +48,13 @@ class OracleTracker:
         self._body_id = np.zeros(0, np.int32)
         self._local = np.zeros((0, 3))
 
+    def begin_episode(self, seed: int) -> None:
+        """Draw this episode's noise from (config seed, episode seed) alone. One generator
+        running on through a batch made an episode's tracks, and so its outcome, depend on
+        how many frames the episodes before it had tracked (insert seed 1018 on the Panda
+        failed as the 19th of 20 and succeeded alone)."""
+        self._rng = np.random.default_rng([self.config.seed, int(seed)])
+
     def fingerprint(self) -> str:
         c = self.config
         return (f"oracle/{_model_signature(self.physics)}/noise={c.noise_px}"

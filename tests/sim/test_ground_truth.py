@@ -91,3 +91,28 @@ def test_oracle_noise_and_dropout(world):
     assert 0.3 < v1.sum() / v0.sum() < 0.7
     with pytest.raises(ValueError, match="never registered"):
         clean.query_features(np.zeros((1, H, W, 3), np.uint8), q[:1])
+
+
+def test_an_oracle_episode_s_noise_depends_on_its_seed_not_on_what_came_before(world):
+    task, ph = world
+    task.reset(ph, 1)
+    frame = ph.render(W, H)
+    grid = np.stack(np.meshgrid(np.arange(20, 140, 20), np.arange(20, 100, 20)), -1).reshape(-1, 2)
+    q = np.concatenate([np.zeros((len(grid), 1)), grid[:, ::-1] + 0.5], axis=1)
+    config = OracleConfig(noise_px=1.0, outlier_prob=0.1, dropout_prob=0.1, seed=3)
+
+    def episode(tracker, seed, frames_before):
+        tracker.register_frames(frame[None], ph.qpos()[None])
+        tracker.set_queries(tracker.query_features(frame[None], q))
+        for _ in range(frames_before):  # an earlier episode's frames
+            tracker.step(frame)
+        tracker.begin_episode(seed)
+        return [tracker.step(frame) for _ in range(3)]
+
+    first = episode(OracleTracker(ph, config), 7, 0)
+    later = episode(OracleTracker(ph, config), 7, 5)
+    other = episode(OracleTracker(ph, config), 8, 0)
+    for (p0, v0), (p1, v1) in zip(first, later, strict=True):
+        np.testing.assert_array_equal(p0, p1)
+        np.testing.assert_array_equal(v0, v1)
+    assert not np.array_equal(first[0][0], other[0][0])

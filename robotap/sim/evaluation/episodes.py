@@ -36,6 +36,7 @@ from robotap.config import plan_path
 from robotap.messages import PlanOutcome
 from robotap.motion_plan import plan_digest
 from robotap.sim.config import EpisodesSection  # noqa: F401 (re-exported)
+from robotap.sim.oracle import OracleTracker
 
 if TYPE_CHECKING:
     from robotap.config import RuntimeConfig
@@ -245,6 +246,8 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
     ep_cfg = msgspec.structs.replace(
         cfg, runtime=msgspec.structs.replace(cfg.runtime, duration_s=cfg.episodes.max_seconds))
     world.reset(seed)
+    if isinstance(tracker, OracleTracker):
+        tracker.begin_episode(seed)
     if cfg.sim.realtime:
         world.clock.pace_realtime()
     run_dir = run_root / f"episode_{seed:05d}"
