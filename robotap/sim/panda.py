@@ -62,6 +62,10 @@ HAND_STIFFNESS = np.array([400.0, 400.0, 400.0, 12.0, 12.0, 12.0])
 HAND_DAMPING_RATIO = 1.0  # 2 and 3 made hand-taught presses worse (fewer demos pass)
 POSTURE_STIFFNESS = 8.0  # N m/rad
 POSTURE_DAMPING = 1.5  # N m s/rad
+# A joint this close to an end of its range trips the limit reflex (the real arm stops with
+# joint_position_limits_violation, drivers/franka/faults.py). Inside the 1 mrad that
+# `teleport` keeps a reset pose from the ends.
+LIMIT_MARGIN_RAD = 5e-4
 LEASH_M = robot.LEASH_M
 LEASH_RAD = robot.LEASH_RAD
 # The Panda's Cartesian limits (Franka "Robot and interface specifications"): m/s^2 and
@@ -310,6 +314,18 @@ class PandaController:
         dw = max(-max_alpha * dt, min(max_alpha * dt, dw))
         self._velocity = (ux + dx, uy + dy, uz + dz, uw + dw)
         return self._velocity
+
+    def limit_violation(self, data: mujoco.MjData) -> str | None:
+        """What Franka's joint-position-limit reflex would say now, or None: the first arm
+        joint within `LIMIT_MARGIN_RAD` of (or past) an end of its range."""
+        q = data.qpos[self._qadr]
+        lo, hi = self._range[:, 0], self._range[:, 1]
+        at = np.flatnonzero((q < lo + LIMIT_MARGIN_RAD) | (q > hi - LIMIT_MARGIN_RAD))
+        if at.size == 0:
+            return None
+        j = int(at[0])
+        return (f"joint {j + 1} reached its position limit ({q[j]:.3f} rad; range "
+                f"{lo[j]:.3f} to {hi[j]:.3f})")
 
     def set_guiding_axes(self, axes: tuple[bool, ...]) -> None:
         """Which axes (x, y, z, roll, pitch, yaw) guiding mode frees from now on."""

@@ -200,6 +200,10 @@ class Physics:
             raise ValueError(f"EE velocity command must be 4 finite numbers, got {command!r}")
         self.controller.command = c
 
+    def limit_violation(self) -> str | None:
+        """Why the arm's joint-limit reflex would stop it now (the Panda), or None."""
+        return self.controller.limit_violation(self.data)
+
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera (EE) frame in world: position [3] m, rotation matrix [3, 3] (R_world_ee)."""
         pos = self.data.cam_xpos[self._cam].copy()

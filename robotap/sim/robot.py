@@ -205,6 +205,10 @@ class ImpedanceController:
         """No guiding mode: a hand's motion is the setpoint's, as a command is."""
         return None
 
+    def limit_violation(self, data: mujoco.MjData) -> str | None:
+        """No joint-limit reflex: the gantry's slides span the workspace."""
+        return None
+
     def reset(self, ee_pos: np.ndarray, yaw: float) -> None:
         self.setpoint_pos = np.asarray(ee_pos, dtype=float).copy()
         self.setpoint_yaw = float(yaw)

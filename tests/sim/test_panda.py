@@ -228,3 +228,30 @@ def test_a_hand_taught_demo_is_the_same_twice():
     for a, b in zip(first.steps, second.steps, strict=True):
         np.testing.assert_array_equal(a.qpos, b.qpos)
         np.testing.assert_array_equal(a.wrench, b.wrench)
+
+
+@needs_panda
+def test_a_joint_at_the_end_of_its_range_trips_the_limit_reflex():
+    import asyncio
+
+    import mujoco
+
+    from robotap.drivers.errors import ArmFault
+    from robotap.drivers.sim.devices import SimWorld
+
+    world = SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                      camera_height=120))
+    ph = world.physics
+    assert ph.limit_violation() is None  # the reset pose keeps clear of every end
+    arm = world.arm
+    asyncio.run(arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0])))
+    assert ph.controller.command[0] == pytest.approx(0.01)
+    # The elbow folded to its end, as a camera pose too close to the base folds it.
+    c = ph.controller
+    ph.data.qpos[c._qadr[3]] = c._range[3, 0] + 1e-4
+    mujoco.mj_forward(ph.model, ph.data)
+    assert ph.limit_violation().startswith("joint 4 reached its position limit")
+    with pytest.raises(ArmFault, match="joint 4 reached its position limit") as fault:
+        asyncio.run(arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0])))
+    assert fault.value.kind == "limit" and fault.value.recoverable
+    assert np.all(c.command == 0.0)  # stopped, as the real arm's reflex stops it
