@@ -6,6 +6,9 @@ process, read back from the run's `summary.json` (robotap/sim/evaluation/episode
     robotap-bench results --tasks pick_place,stack,insert,press_slide --episodes 20 \
         --first-seed 2000 --out docs/results.md
 
+`--busy N` runs N busy-loop processes alongside every row (capture-to-command latency under
+load: `--busy 2` keeps both cores of this project's machine busy; the outcomes stay the same).
+
 Each (task, latency) pair is one row; `--set key=value` goes to every run. Runs go to
 `<runs-dir>/<task>_lat<latency>/`. Prints the table (Markdown: success, the task's score
 medians, the plan's digest, each failure's seed and reason), the commit, the date and the
@@ -40,6 +43,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="first evaluation seed (2000-2999: held out from tuning; default 2000)")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
     ap.add_argument("--runs-dir", default="runs/results")
+    ap.add_argument("--busy", type=int, default=0, metavar="N",
+                    help="run N busy-loop processes alongside every row (default 0)")
     ap.add_argument("--out", default="", help="also write the Markdown table to this file")
     ap.add_argument("--render", nargs="+", default=None, metavar="SUMMARY_JSON",
                     help="only print the table of finished runs' summary.json files")
@@ -50,6 +55,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         ap.error(f"--tasks: unknown task(s) {bad}; choose from {', '.join(TASKS)}")
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    if not 0 <= args.busy <= 64:
+        ap.error("--busy must be 0-64 processes")
     try:
         args.latency_list = [float(x) if x.strip() != "measured" else "measured"
                              for x in args.latencies.split(",") if x.strip()] or [None]
@@ -77,7 +84,14 @@ def run_row(task: str, latency: float | str | None, args: argparse.Namespace) ->
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     started = time.monotonic()
     print(f"running {task} (latency {label}): {' '.join(cmd[3:])}", flush=True)
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            for _ in range(args.busy)]
+    try:
+        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
     wall = time.monotonic() - started
     summary_file = runs_dir / f"sim_{task}" / "summary.json"
     if proc.returncode != 0 or not summary_file.exists():
@@ -149,23 +163,26 @@ def main(argv: list[str] | None = None) -> int:
     date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     header = (f"commit {commit}{' (with uncommitted changes)' if dirty else ''}, {date}, "
               f"{os.cpu_count()} CPUs, load average {load_before[0]:.1f} before, "
-              f"{load_after[0]:.1f} after; {args.episodes} episodes from seed {args.first_seed}")
+              f"{load_after[0]:.1f} after; {args.episodes} episodes from seed {args.first_seed}"
+              + (f"; {args.busy} busy-loop processes alongside" if args.busy else ""))
     print()
     print(header)
     print(text)
     for r in rows:
         if "error" not in r:
-            print(f"{r['task']} latency {r['latency']}: p99 capture->command "
-                  f"{r['latency_ms_p99']} ms, {r['wall_s']} s wall")
+            print(f"{r['task']} latency {r['latency']}: capture->command p50 "
+                  f"{r.get('latency_ms_p50')} ms, p99 {r['latency_ms_p99']} ms, "
+                  f"{r['wall_s']} s wall")
     if args.out:
         Path(args.out).write_text(f"{header}\n\n{text}\n")
     print(json.dumps({
         "bench": "results", "commit": commit, "dirty": dirty, "episodes": args.episodes,
-        "first_seed": args.first_seed,
+        "first_seed": args.first_seed, "busy": args.busy,
         "rows": [{k: r.get(k) for k in ("task", "robot", "tracker", "latency",
                                           "perception_latency_s",
                                           "successes", "episodes", "success_rate",
-                                          "score_medians", "plan_digest", "latency_ms_p99",
+                                          "score_medians", "plan_digest", "latency_ms_p50",
+                                          "latency_ms_p99",
                                           "wall_s", "error")} for r in rows],
     }))
     return 0 if all("error" not in r for r in rows) else 1

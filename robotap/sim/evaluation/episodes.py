@@ -329,6 +329,7 @@ def summarize(cfg: RuntimeConfig, outcomes: list[EpisodeOutcome], latencies_ns: 
         "success_rate": round(k / n, 4) if n else None,
         "placement_error_mm_median": None if median_err is None else round(median_err, 2),
         "latency_ms_p99": None if p99 is None else round(p99, 3),
+        "latency_ms_p50": None if p99 is None else round(float(np.percentile(lat_ms, 50)), 3),
         "score_medians": score_medians,
         "perception_latency_s": cfg.sim.perception_latency_s,
         "first_seed": cfg.episodes.first_seed,
