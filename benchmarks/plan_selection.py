@@ -92,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
             result = select_active_points(tracks, visible, labels, errors, thresholds,
                                           seed=cfg.planning.seed + s,
                                           consistent_bank=cfg.planning.consistent_bank,
-                                          rigid_bank_px=cfg.planning.rigid_bank_px)
+                                          rigid_bank_px=cfg.planning.rigid_bank_px,
+                                          bank_from=cfg.planning.bank_from)
             on = np.isin(bodies[result.indices], wanted)
             tracked = {}
             for name, frac in (("start", 0.0), ("middle", 0.5), ("end", 1.0)):

@@ -70,6 +70,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_SELECTION}: every point of the voted clusters"),
     PaperConstant("planning.rigid_bank_px", 0.0,
                   f"{_SELECTION}: every point of the voted clusters"),
+    PaperConstant("planning.bank_from", "clusters",
+                  f"{_SELECTION}: the voted clusters' points"),
     PaperConstant("planning.clean_tracks", False, f"{_SELECTION}: no track cleaning"),
     PaperConstant("planning.stage_queries", "dense", "Sec. Temporal and Spatial Decomposition: one query per point"),
     PaperConstant("planning.densify_points", 0, "Sec. Temporal and Spatial Decomposition: randomly selected points"),

@@ -145,6 +145,7 @@ def select_active_points(
     seed: int = 0,
     consistent_bank: bool = False,
     rigid_bank_px: float = 0.0,
+    bank_from: str = "clusters",
 ) -> ActivePointSelection:
     """The active points of one servo segment.
 
@@ -170,6 +171,12 @@ def select_active_points(
         that never moves shares its motion cluster with the table it stands on; the demos
         put it at different places on that table. Not applied with fewer than
         `rigid_bank.MIN_ANCHORS` candidates.
+    bank_from: "clusters" (the paper): the bank is every clean point of the voted clusters;
+        "candidates", an extension: the first-pass candidates themselves (clean ones), with
+        no cluster around them. Where a static target shares its cluster with the static
+        background (press_slide's board, which the classical tracker sees as the table's
+        cluster), the voted cluster is mostly background, and the candidates, which the demos
+        agree end at one image place, are the target.
     """
     labels = np.asarray(labels)
     errors = np.asarray(errors, dtype=np.float64)
@@ -215,8 +222,13 @@ def select_active_points(
                 judged = members & measured if (members & measured).any() else members
                 if np.mean(moving[judged]) >= MOVING_CLUSTER_SHARE:
                     clusters.append(int(cid))
+    if bank_from not in ("clusters", "candidates"):
+        raise ValueError(f"bank_from must be 'clusters' or 'candidates', not {bank_from!r}")
     bank = clean & np.isin(labels, clusters)
     counts["multi_cluster"] = int(bank.sum())
+    if bank_from == "candidates":
+        bank = voters.copy()
+        counts["candidates_bank"] = int(bank.sum())
     if consistent_bank:
         # "Still" where the path was measured: visible at the end, or for most of the segment
         # (a finger point the tracker loses as the jaws close at the grasp is still for all

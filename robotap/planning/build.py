@@ -462,6 +462,8 @@ def planning_settings(params: PlanningSection,
         settings.pop("final_clusters", None)
     if settings.get("rigid_bank_px") == 0.0:
         settings.pop("rigid_bank_px", None)
+    if settings.get("bank_from") == "clusters":
+        settings.pop("bank_from", None)
     if settings["dense"].get("mode") == "online":
         settings["dense"].pop("mode")
     own = {"selection": selection.name, **selection.settings}

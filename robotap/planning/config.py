@@ -81,6 +81,10 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # of the segment's end view (a target that never moves shares its motion cluster with the
     # table around it; the demos put it at different places on that table).
     rigid_bank_px: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 0.0
+    # An extension (`select_active_points(bank_from=...)`): "clusters" (the paper) banks the
+    # voted clusters' points; "candidates" banks the first-pass candidates alone (a static
+    # target whose motion cluster is the table's).
+    bank_from: Literal["clusters", "candidates"] = "clusters"
     # Extra queries inside the active object's region where its points are scarce
     # (`densify_queries`); 0 disables.
     densify_points: Annotated[int, msgspec.Meta(ge=0, le=20000)] = 384

@@ -105,7 +105,8 @@ def paper_selector(dense: DenseTracks, demos: list[Demo], params: PlanningSectio
         result = select_active_points(tracks.transpose(0, 2, 1, 3), visible.transpose(0, 2, 1) > 0.5,
                                       labels, errors, thresholds, seed=params.seed + s,
                                       consistent_bank=params.consistent_bank,
-                                      rigid_bank_px=params.rigid_bank_px)
+                                      rigid_bank_px=params.rigid_bank_px,
+                                      bank_from=params.bank_from)
         select.report[s] = selection_note(result)
         return np.asarray(result.indices, dtype=np.int64)
 

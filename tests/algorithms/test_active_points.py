@@ -212,3 +212,22 @@ def test_otsu_effectiveness_tells_two_kinds_from_one_bulk():
     bulk = np.clip(rng.normal(0.85, 0.04, 150), 0, 1)
     trimmed = auto_second_pass_saliency(bulk)
     assert trimmed.method.startswith("median") and trimmed.value < np.percentile(bulk, 1)
+
+
+def test_a_bank_of_candidates_leaves_out_the_background_the_target_was_clustered_with():
+    # The whole table put into the target's cluster (a static target and the static table
+    # share one motion): the clusters' bank is mostly table, the candidates are the target.
+    demos = make_servo_demos(4, 600, 60, 2)
+    labels, errors = _cluster_output(demos.labels, 2)
+    labels[demos.labels == 2] = TARGET_BODY
+    base = msgspec.structs.replace(PRESETS["lego_stack"], second_pass_saliency=0.0,
+                                   dist=1e9, max_points=600)
+    plain = select_active_points(demos.tracks, demos.visible, labels, errors, base)
+    own = select_active_points(demos.tracks, demos.visible, labels, errors, base,
+                               bank_from="candidates")
+    assert np.mean(demos.labels[plain.indices] == TARGET_BODY) < 0.7
+    assert np.mean(demos.labels[own.indices] == TARGET_BODY) >= 0.95
+    assert set(own.indices) <= set(np.flatnonzero(own.candidates))
+    assert own.counts["candidates_bank"] >= 20
+    with pytest.raises(ValueError, match="bank_from"):
+        select_active_points(demos.tracks, demos.visible, labels, errors, base, bank_from="x")

@@ -218,6 +218,8 @@ def test_cluster_deletion_and_named_threshold_rows_are_settings():
     # The rigid bank (an extension) likewise: off is left out, on is recorded.
     assert "rigid_bank_px" not in planning_settings(PlanningSection())
     assert planning_settings(PlanningSection(rigid_bank_px=5.0))["rigid_bank_px"] == 5.0
+    assert "bank_from" not in planning_settings(PlanningSection())
+    assert planning_settings(PlanningSection(bank_from="candidates"))["bank_from"] == "candidates"
     with pytest.raises(ValueError, match="final_clusters = 9 exceeds max_clusters = 6"):
         PlanningSection(final_clusters=9)
     with pytest.raises(msgspec.ValidationError):
