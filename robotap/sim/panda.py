@@ -44,9 +44,13 @@ from robotap.sim import assets, robot
 ARM_JOINTS = tuple(f"panda/panda_joint{i}" for i in range(1, 8))
 # Franka's datasheet: joint torque limits (N m).
 TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
-# The base on the table's -x edge, facing +x: the tasks' spawn area (|x| <= 0.15, |y| <= 0.1)
-# is 0.35-0.65 m in front of it, inside the Panda's 0.855 m reach with the camera looking down.
-BASE_POS = (-0.45, 0.0, 0.0)
+# The base behind the table's -x edge, facing +x: the tasks' spawn area (|x| <= 0.15,
+# |y| <= 0.1) is 0.375-0.675 m in front of it. With the camera looking down 0.15-0.3 m above
+# the table the elbow reaches from 0.30 m (joint 4 folded to its end closer in) to 0.75 m
+# (inverse kinematics, `teleport`), so this centres that band on the spawn area with 7.5 cm
+# to spare each side. At 0.45 m the near edge was at the band's end: 9 of 20 press_slide
+# episodes folded the elbow to its limit approaching a board near the base.
+BASE_POS = (-0.525, 0.0, 0.0)
 # The posture the nullspace term pulls towards (elbow up, wrist over the table), and where
 # inverse kinematics starts. Joint 7 sits mid-range here so the yaw can turn either way.
 POSTURE = np.array([0.0, -0.2, 0.0, -2.0, 0.0, 1.8, 0.0])

@@ -12,7 +12,7 @@ from robotap.drivers.frames import Extrinsics, matrix_to_quat
 from robotap.drivers.franka.arm import FrankaArm
 from robotap.drivers.franka.config import FrankaConfig
 from robotap.drivers.protocols import Arm
-from robotap.sim import assets
+from robotap.sim import assets, panda
 from robotap.sim.config import SimConfig
 from robotap.sim.physics import build_world
 from robotap.sim.tasks import make_task
@@ -76,7 +76,7 @@ async def test_a_yaw_twist_turns_the_camera_about_its_optical_axis():
         assert np.linalg.norm(ph.ee_pose()[0] - p0) < 0.003
         state = await arm.read()
         np.testing.assert_allclose(state.position, ph.ee_pose()[0] - np.array(
-            [-0.45, 0.0, 0.0]), atol=1e-9)  # the driver's camera pose, in the arm's base frame
+            panda.BASE_POS), atol=1e-9)  # the driver's camera pose, in the arm's base frame
 
 
 async def test_the_driver_caps_speed_and_the_hold_stops_a_silent_arm():
