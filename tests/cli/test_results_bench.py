@@ -41,3 +41,11 @@ def test_busy_processes_run_during_the_row_and_are_stopped_after_it(monkeypatch,
 def test_busy_must_be_a_small_count():
     with pytest.raises(SystemExit):
         results.parse_args(["--busy", "-1"])
+
+
+def test_a_run_stopped_by_the_arm_says_why_not_that_it_ran_out_of_time():
+    base = {"seed": 2000, "success": False, "plan_outcome": "running", "score": {}}
+    assert "time limit" in results._failure({**base, "reason": "duration 90 s reached"})
+    stop = results._failure({**base, "reason": "protective stop: sim arm: joint 4 reached "
+                                              "its position limit"})
+    assert stop.startswith("2000: protective stop: sim arm: joint 4")
