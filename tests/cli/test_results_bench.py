@@ -1,10 +1,16 @@
 """`robotap-bench results`: the busy-loop processes of `--busy` run for exactly each row."""
 
+import importlib.util
 import subprocess
+from pathlib import Path
 
 import pytest
 
-from benchmarks import results
+# Loaded by path: benchmarks/ is not a package on the test workers' path.
+_SPEC = importlib.util.spec_from_file_location(
+    "results_bench", Path(__file__).resolve().parents[2] / "benchmarks" / "results.py")
+results = importlib.util.module_from_spec(_SPEC)
+_SPEC.loader.exec_module(results)
 
 
 class FakeHog:
