@@ -115,6 +115,8 @@ def _failure(o: dict) -> str:
         scores = ", ".join(f"{k} {'n/a' if v is None else f'{v:.1f}'}"  # JSON null: inf
                            for k, v in sorted(o["score"].items()))
         return f"{o['seed']}: plan ran to its end, task not done ({scores})"
+    # "duration N s reached" is the supervisor's reason for the time limit; any other reason
+    # of a run left running (a protective stop) is why it stopped.
     if o["plan_outcome"] == "running" and (not o["reason"] or o["reason"].startswith("duration")):
         return f"{o['seed']}: plan still running at the time limit"
     return f"{o['seed']}: {o['reason']}"[:170]

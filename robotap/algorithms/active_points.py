@@ -14,6 +14,8 @@ extension) picks each from the distribution it thresholds.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import msgspec
 import numpy as np
 
@@ -145,7 +147,7 @@ def select_active_points(
     seed: int = 0,
     consistent_bank: bool = False,
     rigid_bank_px: float = 0.0,
-    bank_from: str = "clusters",
+    bank_from: Literal["clusters", "candidates"] = "clusters",
 ) -> ActivePointSelection:
     """The active points of one servo segment.
 
@@ -178,6 +180,8 @@ def select_active_points(
         cluster), the voted cluster is mostly background, and the candidates, which the demos
         agree end at one image place, are the target.
     """
+    if bank_from not in ("clusters", "candidates"):
+        raise ValueError(f"bank_from must be 'clusters' or 'candidates', not {bank_from!r}")
     labels = np.asarray(labels)
     errors = np.asarray(errors, dtype=np.float64)
     q = segment_quantities(tracks, visible)
@@ -222,10 +226,8 @@ def select_active_points(
                 judged = members & measured if (members & measured).any() else members
                 if np.mean(moving[judged]) >= MOVING_CLUSTER_SHARE:
                     clusters.append(int(cid))
-    if bank_from not in ("clusters", "candidates"):
-        raise ValueError(f"bank_from must be 'clusters' or 'candidates', not {bank_from!r}")
     bank = clean & np.isin(labels, clusters)
-    counts["multi_cluster"] = int(bank.sum())
+    counts["multi_cluster"] = int(bank.sum())  # kept with "candidates": what it replaces
     if bank_from == "candidates":
         bank = voters.copy()
         counts["candidates_bank"] = int(bank.sum())
