@@ -40,6 +40,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_CONTROLLER}, Eq. velocity_controller: (v_vs - v_bar_vs) / 2"),
     PaperConstant("control.servo.law.orthogonalize", True,
                   f"{_CONTROLLER}: Gram-Schmidt of the last columns against x, y"),
+    PaperConstant("control.servo.approach_gate_px", 0.0,
+                  f"{_CONTROLLER}: every axis from the law alone"),
     PaperConstant("control.targets.error_percentile", 30.0,
                   f"{_CONTROLLER}, Target selection: the 30th percentile"),
     PaperConstant("control.targets.final_error_percentile", 30.0,

@@ -23,6 +23,7 @@ import numpy as np
 
 from robotap.algorithms.jacobian import (
     CameraModel,
+    focal_length_px,
     image_jacobian,
     normalize_points,
     orthogonalize_jacobian,
@@ -43,6 +44,7 @@ __all__ = [
     "bidirectional_servo_step",
     "servo_velocity",
     "gain_vector",
+    "gate_approach",
 ]
 
 
@@ -88,10 +90,20 @@ class ServoGains(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
 
 class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """law, gains, selection, camera: see their types.
+
+    approach_gate_px: an extension (0, off, in the paper's controller): the approach (the
+        zoom-in, -z in the action frame) is scaled by max(0, 1 - e / approach_gate_px), e the
+        lateral correction the law commands (its x, y output) in image pixels, so the camera
+        closes in only as fast as the points come onto their goals. A retreat (+z) is never
+        gated. See `gate_approach`.
+    """
+
     law: ServoLaw = ServoLaw()
     gains: ServoGains = ServoGains()
     selection: PointSelectionParams = PointSelectionParams()
     camera: CameraModel = CameraModel()
+    approach_gate_px: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
 
 
 _DEFAULT_SERVO = ServoParams()  # frozen: safe to share as a default
@@ -118,6 +130,24 @@ def gain_vector(gains: ServoGains, dof: int) -> np.ndarray:
     if dof == 6:
         return np.array([gains.translation, gains.translation, kz, kt, kt, gains.rotation])
     raise ValueError(f"gain_vector: dof must be 4 or 6, got {dof}")
+
+
+def gate_approach(velocity: np.ndarray, lateral_px: float, gate_px: float) -> np.ndarray:
+    """The approach held back while the points are off their goals sideways.
+
+    velocity: [dof] action-frame command (index 2 is z, +z the zoom-out); lateral_px: the
+    lateral error in pixels (>= 0); gate_px: where the approach stops (0: no gate). Returns a
+    [dof] copy whose z, when it approaches (< 0), is scaled by max(0, 1 - lateral_px / gate_px).
+
+    Why: the law's z comes from the zoom error alone, so a camera that lags sideways (an arm
+    under impedance control, a perception delay) still descends at the speed limit; an insert
+    that comes down 20 mm off the hole's axis jams on its rim. Stopping the approach until the
+    lateral error is small turns the descent into align-then-approach, as a person would.
+    """
+    out = np.array(velocity, dtype=np.float64)
+    if gate_px > 0.0 and out[2] < 0.0:
+        out[2] *= max(0.0, 1.0 - float(lateral_px) / gate_px)
+    return out
 
 
 def _normal_equations(
@@ -221,4 +251,8 @@ def servo_velocity(
         return ServoResult(zeros, zeros, selection, f"servo solve failed: {exc}")
     if not np.isfinite(raw).all():
         return ServoResult(zeros, zeros, selection, f"servo solve gave a non-finite result {raw}")
-    return ServoResult(raw * gain_vector(params.gains, dof), raw, selection, "")
+    velocity = raw * gain_vector(params.gains, dof)
+    if params.approach_gate_px > 0.0:
+        lateral_px = float(np.hypot(raw[0], raw[1])) * focal_length_px(image_size, params.camera)
+        velocity = gate_approach(velocity, lateral_px, params.approach_gate_px)
+    return ServoResult(velocity, raw, selection, "")

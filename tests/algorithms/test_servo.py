@@ -20,6 +20,7 @@ from robotap.algorithms.servo import (
     ServoLaw,
     ServoParams,
     bidirectional_servo_step,
+    gate_approach,
     servo_step,
     servo_velocity,
     solve_servo_lstsq,
@@ -301,3 +302,34 @@ def test_nan_and_inf_tracks_give_zero_and_a_reason_not_nan():
     np.testing.assert_array_equal(res.velocity, 0.0)
     assert res.reason
 
+
+
+# --- the approach gate (an extension) ------------------------------------------------------
+
+def test_gate_approach_scales_only_an_approaching_z():
+    v = np.array([0.01, -0.02, -0.05, 0.1])
+    np.testing.assert_allclose(gate_approach(v, 5.0, 20.0), [0.01, -0.02, -0.0375, 0.1])
+    np.testing.assert_allclose(gate_approach(v, 40.0, 20.0), [0.01, -0.02, 0.0, 0.1])
+    np.testing.assert_allclose(gate_approach(v, 40.0, 0.0), v)  # 0: off
+    retreat = np.array([0.01, -0.02, 0.05, 0.1])
+    np.testing.assert_allclose(gate_approach(retreat, 40.0, 20.0), retreat)
+
+
+def test_approach_gate_holds_the_descent_until_the_points_are_on_their_goals():
+    """Goal seen from closer and shifted sideways: without the gate the law approaches at
+    once; with it, not while the shift is over the gate, and fully once it is gone."""
+    rng = np.random.default_rng(7)
+    pts = _cloud(rng, depth=(0.9, 1.1))
+    p, pv = project_points(pts, F_TRUE, SIZE)
+    closer = move_camera(pts, np.array([0.0, 0.0, -0.2, 0.0]), 1.0)
+    g_on, gv_on = project_points(closer, F_TRUE, SIZE)
+    g_off, gv_off = g_on + [30.0, 0.0], gv_on  # 30 px to the side of the closer view
+    gated = ServoParams(gains=UNIT.gains, approach_gate_px=20.0)
+    free = servo_velocity(p, pv, g_off, gv_off, SIZE, UNIT).velocity
+    held = servo_velocity(p, pv, g_off, gv_off, SIZE, gated).velocity
+    assert free[2] < 0 and held[2] == 0.0
+    np.testing.assert_allclose(held[[0, 1, 3]], free[[0, 1, 3]])  # only z is held back
+    on = servo_velocity(p, pv, g_on, gv_on, SIZE, gated)
+    lateral_px = np.hypot(*on.raw[:2]) * focal_length_px(SIZE, UNIT.camera)
+    assert lateral_px < 2.0  # parallax only
+    np.testing.assert_allclose(on.velocity[2], on.raw[2] * (1 - lateral_px / 20.0))
