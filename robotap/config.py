@@ -22,6 +22,7 @@ from robotap.bus.config import BusConfig
 from robotap.drivers.hardware_config import HardwareConfig
 from robotap.monitor_config import RerunConfig
 from robotap.planning.config import PlanningSection
+from robotap.scheduling import ProcessPriority
 from robotap.sim.config import EpisodesSection, SimConfig
 from robotap.tracking.config import TrackerSection
 
@@ -50,6 +51,10 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # run's folder (`robotap/runlog.py`; `robotap-replay` re-runs actors against it). Frames
     # are most of it: 0.9 MB each at 640x480, 9 MB/s at 10 Hz.
     bus_log: bool = False
+    # This process's CPU scheduling (`robotap/scheduling.py`): "default", "nice" or a
+    # real-time "fifo"/"rr". With both cores kept busy by other processes the sim's
+    # capture-to-command p99 was 11.2 ms at "default" and 4.5 ms at "fifo" (README, "Latency").
+    priority: ProcessPriority = ProcessPriority()
 
     def __post_init__(self) -> None:
         if len(set(self.actors)) != len(self.actors):

@@ -30,6 +30,7 @@ from robotap.atomic import write_atomic
 from robotap.config import RuntimeConfig
 from robotap.config_loader import ConfigError, load_config
 from robotap.runtime import RunReport, StartupError, effective_config_json, new_run_dir, run
+from robotap.scheduling import SchedulingError, apply_priority
 
 EXIT_OK, EXIT_FAILED, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
 
@@ -107,6 +108,12 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(effective_config_json(cfg).decode())
         return EXIT_OK
     sys.setswitchinterval(cfg.runtime.gil_switch_interval_s)
+    try:
+        # Before any thread exists (zenoh's, the Rerun logger's): they inherit it.
+        scheduling = apply_priority(cfg.runtime.priority)
+    except SchedulingError as exc:
+        print(f"robotap-runtime: {exc}", file=sys.stderr)
+        return EXIT_START
     logging.basicConfig(level=cfg.runtime.log_level.upper(),
                         format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
     if not actors:
@@ -114,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_CONFIG
     print(f"robotap-runtime: actors {', '.join(actors)}; bus {cfg.bus.backend} "
           f"mode={cfg.bus.mode} listen={cfg.bus.listen} connect={cfg.bus.connect} "
-          f"namespace={cfg.bus.namespace}", flush=True)
+          f"namespace={cfg.bus.namespace}"
+          + (f"; scheduling {scheduling}" if scheduling else ""), flush=True)
     if "arm" in actors:
         print(f"robotap-runtime: release a protective stop from this host with "
               f"`kill -USR1 {os.getpid()}`", flush=True)
