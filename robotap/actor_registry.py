@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,8 @@ class Resources:
     # Set by the local operator (SIGUSR1 to this process) to release a protective stop.
     release_stop: asyncio.Event | None = None
     run_dir: Path = Path("runs/latest")
+    # Drivers the run must open (`async with`) before its actors start and close after.
+    to_open: list[Any] = field(default_factory=list)
 
 
 Builder = Callable[[str, ActorContext, RuntimeConfig, Resources], Actor]
@@ -118,6 +120,11 @@ def open_resources(cfg: RuntimeConfig, actor_names: list[str], run_dir: Path,
         res.world, res.clock = world, world.clock
         res.perception_latency_s = cfg.sim.perception_latency_s
         res.camera, res.arm = world.camera, world.arm
+        if cfg.sim.arm_driver == "franka" and "arm" in names:
+            from robotap.drivers.sim.franka_backend import franka_arm_on
+
+            res.arm = franka_arm_on(world)
+            res.to_open.append(res.arm)
         res.gripper, res.force_torque = world.gripper, world.force_torque
     if names & NEEDS_PLAN:
         if plan is None:

@@ -128,6 +128,8 @@ async def run(cfg: RuntimeConfig, actor_names: list[str], resources: Resources |
                 hw = await stack.enter_async_context(open_hardware(cfg.devices))
                 devices.camera, devices.arm = hw.camera, hw.arm
                 devices.gripper, devices.force_torque = hw.gripper, hw.ft
+            for driver in devices.to_open:
+                await stack.enter_async_context(driver)
         except (ValueError, RuntimeError, OSError, DriverError) as exc:
             raise StartupError(str(exc)) from exc
         return await _run(cfg, actor_names, devices, clock, stop_on_protective_stop)

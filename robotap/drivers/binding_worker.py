@@ -4,6 +4,10 @@ The event loop never runs binding code: `call(fn, what)` runs `fn` on the worker
 awaits it at most `timeout_s`; a binding call that does not return in time is reported as
 `ArmFault(kind="connection")` while the loop keeps running. Calls run one at a time, in the
 order made, so a stop can never overtake the command before it.
+
+`inline=True` is for a simulated binding (`drivers/sim/franka_backend.py`): its calls are the
+simulator's own and must run on the loop, between physics steps, so a run stays the same run
+for run; they cannot hang, so there is no timeout. Exceptions come back the same way.
 """
 
 from __future__ import annotations
@@ -26,17 +30,22 @@ class BindingFailure:
 
 
 class BindingWorker:
-    def __init__(self, device: str, timeout_s: float, name: str) -> None:
+    def __init__(self, device: str, timeout_s: float, name: str, inline: bool = False) -> None:
         self.device = device
         self.timeout_s = timeout_s
         self.name = name
+        self.inline = inline
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._inline_running = False
 
     @property
     def running(self) -> bool:
-        return self._executor is not None
+        return self._executor is not None or self._inline_running
 
     def start(self) -> None:
+        if self.inline:
+            self._inline_running = True
+            return
         if self._executor is None:
             self._executor = concurrent.futures.ThreadPoolExecutor(
                 max_workers=1, thread_name_prefix=self.name)
@@ -44,6 +53,8 @@ class BindingWorker:
     async def call(self, fn: Callable[[], T], what: str) -> T | BindingFailure:
         """`fn()`'s result, or a `BindingFailure` with what it raised. Raises `ArmFault`
         itself when not started or when `fn` overruns `timeout_s`."""
+        if self.inline and self._inline_running:
+            return _capture(fn)()
         if self._executor is None:
             raise ArmFault(self.device, f"{what}: not connected (call connect() first)",
                            "connection")
@@ -56,6 +67,11 @@ class BindingWorker:
 
     async def close(self, last: Callable[[], object] | None = None) -> None:
         """Run `last` (e.g. the binding's disconnect) on the worker, then stop it."""
+        if self.inline:
+            was, self._inline_running = self._inline_running, False
+            if was and last is not None:
+                _capture(last)()
+            return
         executor, self._executor = self._executor, None
         if executor is None:
             return

@@ -37,17 +37,21 @@ class VelocityArm:
 
     config: the backend's config (`dof`, `max_linear_speed`, `max_angular_speed`);
     backend: its binding adapter (`poll`, `tool_pose`, `tool_twist`, `close`);
-    teaching_name: how the backend calls its hand-guiding mode, for the guard's error."""
+    teaching_name: how the backend calls its hand-guiding mode, for the guard's error;
+    inline: run the binding's calls on the loop (a simulated binding, `BindingWorker`);
+    clock_ns: the time `read()` stamps states with (a simulated arm's: the sim clock)."""
 
     teaching_name = "teaching mode"
 
     def __init__(self, config: Any, backend: Any, device: str, call_timeout_s: float,
-                 thread_name: str) -> None:
+                 thread_name: str, inline: bool = False,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.config = config
         self.dof = config.dof
         self.device = device
         self.backend = backend
-        self._worker = BindingWorker(device, call_timeout_s, thread_name)
+        self._worker = BindingWorker(device, call_timeout_s, thread_name, inline=inline)
+        self._clock_ns = clock_ns
         self.t_tool_cam: np.ndarray | None = None  # set by the subclass or its _connect
         self.max_linear_speed = config.max_linear_speed  # m/s
         self.max_angular_speed = config.max_angular_speed  # rad/s
@@ -131,7 +135,7 @@ class VelocityArm:
 
     def _read_state(self) -> tuple[int, np.ndarray, np.ndarray]:
         self.backend.poll()
-        return time.monotonic_ns(), self.backend.tool_pose(), self.backend.tool_twist()
+        return self._clock_ns(), self.backend.tool_pose(), self.backend.tool_twist()
 
     async def _call(self, fn: Callable[[], T], what: str, latch: bool = True) -> T:
         try:

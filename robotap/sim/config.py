@@ -53,6 +53,11 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         period also lowers the tracking rate. A number keeps runs deterministic; "measured"
         charges each step's actual compute time on this machine (realistic, not
         reproducible). 0 = the tracker is instantaneous (frozen physics while it computes).
+    arm_driver: what moves the arm in runtime episodes: "sim" (`drivers/sim.SimArm`, the
+        simulator's wrist interface) or "franka" (the real `drivers/franka.FrankaArm` on
+        `drivers/sim/franka_backend.SimPandaBackend`: its twist expansion, speed caps,
+        camera-to-tool conversion, dead-man hold and fault mapping run as on the robot;
+        `robot = "panda"` only). The scripted demonstrator moves the arm itself either way.
     """
 
     task: TaskName = "pick_place"
@@ -73,6 +78,12 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     realtime: bool = False
     ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
     perception_latency_s: PerceptionLatency = 0.0
+    arm_driver: Literal["sim", "franka"] = "sim"
+
+    def __post_init__(self) -> None:
+        if self.arm_driver == "franka" and self.robot != "panda":
+            raise ValueError(f"sim.arm_driver = 'franka' drives the simulated Panda: it needs "
+                             f"sim.robot = 'panda', not {self.robot!r}")
 
 
 class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

@@ -367,6 +367,7 @@ def generator_signature(physics: Physics, task: str) -> str:
     # The scripted demonstrator never runs a tracker: perception latency is not part of what
     # a demo shows (the signature of demos recorded before the setting existed still holds).
     config.pop("perception_latency_s")
+    config.pop("arm_driver")  # nor is the runtime's arm driver: the script moves the arm itself
     # Demos of the gantry, the only robot before `sim.robot` existed, keep their signature;
     # it has no guiding mode, so how a demonstrator teaches does not change its demos.
     if config["robot"] == "gantry":

@@ -128,6 +128,8 @@ class Physics:
         self.substeps = max(1, round(1.0 / (config.control_hz * config.timestep)))
         # Sensor noise; tasks reseed it on reset so episodes stay deterministic per seed.
         self.noise_rng = np.random.default_rng(0)
+        # A velocity held only until then (`hold_velocity_until`); None: until the next command.
+        self._hold_until_ns: int | None = None
 
     def model_digest(self) -> str:
         """sha256 of the compiled model (geometry, textures, cameras, physics options): what
@@ -151,6 +153,9 @@ class Physics:
         g = self._gripper_act
         max_dq = robot.FINGER_SPEED / 2 * dt
         for _ in range(n):
+            if self._hold_until_ns is not None and self.time_ns >= self._hold_until_ns:
+                self.controller.command = np.zeros(4)
+                self._hold_until_ns = None
             self.controller.apply(self.data, dt)
             dq = self._grip_target - ctrl[g]
             ctrl[g] += max(-max_dq, min(max_dq, dq))
@@ -168,6 +173,7 @@ class Physics:
                     ) -> None:
         """Teleport the wrist to an EE (camera) pose with zero velocity and open the gripper."""
         self.controller.teleport(self.data, ee_pos, yaw)
+        self._hold_until_ns = None
         half = float(np.clip(width, 0, robot.MAX_WIDTH)) / 2
         self.data.qpos[self._finger_qadr] = half
         self.data.ctrl[self._gripper_act] = half
@@ -194,11 +200,19 @@ class Physics:
         self.controller.set_teaching(self.data, enabled)
 
     def set_ee_velocity(self, command: np.ndarray) -> None:
-        """Hold EE-frame velocity [vx, vy, vz, wz] (m/s, rad/s) until the next command."""
+        """Hold EE-frame velocity [vx, vy, vz, wz] (m/s, rad/s) until the next command (or
+        the deadline a following `hold_velocity_until` sets)."""
         c = np.asarray(command, dtype=float)
         if c.shape != (4,) or not np.all(np.isfinite(c)):
             raise ValueError(f"EE velocity command must be 4 finite numbers, got {command!r}")
         self.controller.command = c
+        self._hold_until_ns = None
+
+    def hold_velocity_until(self, t_ns: int | None) -> None:
+        """End the current EE velocity at physics time `t_ns` (ns) unless a command comes
+        first: franky's `hold_s`, after which a velocity motion not renewed ramps to rest.
+        None: hold it until the next command (the default)."""
+        self._hold_until_ns = t_ns
 
     def limit_violation(self) -> str | None:
         """Why the arm's joint-limit reflex would stop it now (the Panda), or None."""

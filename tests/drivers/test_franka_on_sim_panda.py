@@ -4,6 +4,7 @@ twists come out as camera motion on an arm with kinematics."""
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -102,3 +103,79 @@ async def test_guiding_mode_through_the_driver():
         await arm.set_teaching(False)
         await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
         assert not ph.controller.teaching  # a motion takes the arm out of guiding mode
+
+
+# --- the driver in a runtime episode (sim.arm_driver = "franka") -------------------------
+
+def _world():
+    from robotap.drivers.sim.devices import SimWorld
+
+    return SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                     camera_height=120, arm_driver="franka"))
+
+
+async def test_the_runtime_opens_the_real_driver_on_the_loop_and_stamps_sim_time(tmp_path):
+    """open_resources gives the arm actor a FrankaArm to open; its binding calls run on the
+    loop (no worker thread touches the physics between steps) and its states carry sim time;
+    the hold ends a command that is not renewed, in sim time."""
+    import threading
+
+    from robotap.actor_registry import open_resources
+    from robotap.config import RuntimeConfig
+
+    world = _world()
+    cfg = msgspec.convert({"sim": {"task": "pick_place", "robot": "panda",
+                                   "camera_width": 160, "camera_height": 120,
+                                   "arm_driver": "franka"}}, RuntimeConfig)
+    res = open_resources(cfg, ["arm"], tmp_path, world=world)
+    arm = res.arm
+    assert isinstance(arm, FrankaArm) and res.to_open == [arm]
+    seen = []
+    poll = arm.backend.poll
+    arm.backend.poll = lambda: (seen.append(threading.get_ident()), poll())[1]
+    async with arm:
+        ph = world.physics
+        before = ph.ee_pose()
+        await arm.command_velocity(np.array([0.0, 0.0, 0.05, 0.0]))
+        world.clock.advance_to(world.clock.now_ns() + 2_000_000_000)  # no renewal for 2 s
+        state = await arm.read()
+    assert set(seen) == {threading.get_ident()}
+    assert state.t_ns == world.clock.now_ns()
+    moved = _camera_displacement(ph, before)
+    # Held for hold_s = 0.3 s at 0.05 m/s, then to rest: ~15 mm, not the 100 mm of 2 s.
+    assert moved[2] == pytest.approx(0.05 * 0.3, abs=0.004), moved
+
+
+async def test_the_joint_limit_reflex_reaches_the_runtime_as_a_limit_fault():
+    import mujoco
+
+    from robotap.drivers.errors import ArmFault
+
+    world = _world()
+    from robotap.drivers.sim.franka_backend import franka_arm_on
+
+    arm = franka_arm_on(world)
+    ph = world.physics
+    async with arm:
+        await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+        c = ph.controller
+        ph.data.qpos[c._qadr[3]] = c._range[3, 0] + 1e-4  # the elbow at its end
+        mujoco.mj_forward(ph.model, ph.data)
+        with pytest.raises(ArmFault, match="joint_position_limits_violation") as fault:
+            await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+        assert fault.value.kind == "limit" and fault.value.recoverable
+        assert np.all(c.command == 0.0)  # the reflex stopped it
+        with pytest.raises(ArmFault):  # latched until recovered, as on the robot
+            await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
+
+
+def test_arm_driver_franka_needs_the_panda_and_leaves_demo_signatures_alone():
+    from robotap.sim.demonstrator import generator_signature
+
+    with pytest.raises(ValueError, match="sim.arm_driver = 'franka'.*sim.robot = 'panda'"):
+        SimConfig(task="pick_place", arm_driver="franka")
+    task = make_task("pick_place")
+    cfg = dict(task="pick_place", robot="panda", camera_width=160, camera_height=120)
+    a = build_world(SimConfig(**cfg), task.add_objects)
+    b = build_world(SimConfig(**cfg, arm_driver="franka"), task.add_objects)
+    assert generator_signature(a, "pick_place") == generator_signature(b, "pick_place")

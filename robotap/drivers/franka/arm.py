@@ -28,6 +28,7 @@ call that finds it, and stays latched: `command_velocity` refuses motion until `
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
@@ -136,9 +137,12 @@ class FrankaArm(VelocityArm):
     """The `Arm` protocol on a Franka. `async with FrankaArm(cfg) as arm:`."""
 
     def __init__(self, config: FrankaConfig, backend: FrankaBackend | None = None,
-                 call_timeout_s: float = 2.0) -> None:
+                 call_timeout_s: float = 2.0, *, inline: bool = False,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        """inline, clock_ns: for a simulated backend (`VelocityArm`)."""
         super().__init__(config, backend if backend is not None else FrankyBackend(),
-                         f"franka at {config.host}", call_timeout_s, "franka")
+                         f"franka at {config.host}", call_timeout_s, "franka", inline=inline,
+                         clock_ns=clock_ns)
         self.t_flange_cam = config.camera.matrix()
         # max_linear_speed, max_angular_speed: after connect() also <= the robot's.
 

@@ -10,18 +10,25 @@ What franky does, and this does in its place:
   zero (franky ramps to rest when no new motion comes).
 - `tool_pose`, `tool_twist`: O_T_EE and the tool point's measured twist, from the model.
 - `set_guiding`: the Panda's guiding mode with those axes free.
+- `poll`: the joint-limit reflex. A joint at the end of its range stops the arm and raises
+  `ControlException` with libfranka's `joint_position_limits_violation`, so the driver maps it
+  (`franka/faults.arm_fault`) to the `ArmFault(kind="limit")` a real arm gives.
 
-Time passes only through `advance(seconds)`, so a test steps the physics between the
-driver's calls and every run is the same.
+Time is the physics': `advance(seconds)` steps it in a test, the sim clock in a runtime
+episode (`sim.arm_driver = "franka"`, where the driver runs its calls on the loop:
+`FrankaArm(..., inline=True)`), and every run is the same.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import mujoco
 import numpy as np
 
 from robotap.drivers.errors import ArmFault
-from robotap.drivers.frames import transform
+from robotap.drivers.frames import Extrinsics, matrix_to_quat, transform
+from robotap.drivers.franka.arm import FrankaArm
 from robotap.drivers.franka.config import (
     PANDA_MAX_ANGULAR_SPEED,
     PANDA_MAX_LINEAR_SPEED,
@@ -31,6 +38,10 @@ from robotap.sim.physics import Physics
 
 # franky's default end effector: the Franka Hand's TCP, 10.34 cm along the flange's z.
 DEFAULT_F_T_EE = transform(np.eye(3), np.array([0.0, 0.0, 0.1034]))
+
+
+class ControlException(RuntimeError):
+    """Named as franky's, so the driver's fault mapping is the one a real arm goes through."""
 
 
 class SimPandaBackend:
@@ -45,7 +56,6 @@ class SimPandaBackend:
         m = physics.model
         self._flange = m.body("panda/panda_link8").id
         self._base = m.body("panda/panda_link0").id
-        self._hold_until_ns: int | None = None
         self.sent: list[tuple[np.ndarray, float]] = []
         self.connected = False
 
@@ -110,11 +120,16 @@ class SimPandaBackend:
         if self.physics.controller.teaching:
             self.physics.set_teaching(False)
         self.physics.set_ee_velocity(np.array([*v_c, w_c[2]]))
-        self._hold_until_ns = self.physics.time_ns + round(hold_s * 1e9)
+        self.physics.hold_velocity_until(self.physics.time_ns + round(hold_s * 1e9))
         self.sent.append((twist.copy(), float(hold_s)))
 
     def poll(self) -> None:
-        return None
+        limit = self.physics.limit_violation()
+        if limit is not None:
+            # The reflex: the robot stops itself, then the binding reports why.
+            self.physics.set_ee_velocity(np.zeros(4))
+            raise ControlException(f"Motion aborted by reflex! [joint_position_limits_violation] "
+                                   f"({limit})")
 
     def recover(self) -> None:
         return None
@@ -128,12 +143,20 @@ class SimPandaBackend:
 
     # --- simulated time ---------------------------------------------------------------------
     def advance(self, seconds: float) -> None:
-        """Step the physics `seconds` (whole physics steps), ending the held twist at its
-        `hold_s` as franky does when no new motion comes."""
+        """Step the physics `seconds` (whole physics steps); the physics ends the held twist
+        at its `hold_s`, as franky does when no new motion comes."""
         ph = self.physics
-        end = ph.time_ns + round(seconds * 1e9)
-        while ph.time_ns < end:
-            if self._hold_until_ns is not None and ph.time_ns >= self._hold_until_ns:
-                ph.set_ee_velocity(np.zeros(4))
-                self._hold_until_ns = None
-            ph.step(1)
+        ph.step_until(ph.time_ns + round(seconds * 1e9))
+
+
+def franka_arm_on(world: Any) -> FrankaArm:
+    """The real Franka driver on `world`'s simulated Panda (a `drivers.sim.SimWorld`), stamped
+    with its clock and running its binding calls on the loop; `async with` connects it. Its
+    camera mount is the model's, as `[devices.franka] camera` gives it on the robot."""
+    backend = SimPandaBackend(world.physics)
+    mount = backend.t_flange_camera()
+    config = FrankaConfig(
+        host="simulated", camera=Extrinsics(translation=mount[:3, 3].tolist(),
+                                            quaternion_wxyz=matrix_to_quat(mount[:3, :3]).tolist()),
+        realtime="ignore", teaching_axes=list(world.physics.config.teaching_axes))
+    return FrankaArm(config, backend, inline=True, clock_ns=world.clock.now_ns)
