@@ -165,9 +165,12 @@ class PointTracks(Message, frozen=True, kw_only=True):
 
 
 class QuerySelection(Message, frozen=True, kw_only=True):
-    """Which plan stage's query set the tracker should run (-1: none)."""
+    """Which plan stage's query set the tracker should run (-1: none). generation: a new value
+    for the same stage makes the tracker find its points again from the query features (the
+    stage machine's re-acquisition after a stall)."""
 
     stage: StageIndex
+    generation: Annotated[int, msgspec.Meta(ge=0)] = 0
 
 
 ServoPhase = Literal["select", "follow", "final"]

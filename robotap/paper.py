@@ -58,6 +58,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_CONTROLLER}: the visibility-weighted average across demos"),
     PaperConstant("control.search.yaw_rate", 0.0, "Sec. Robot controller: no search when points are lost"),
     PaperConstant("control.retry.max_retries", 0, "Sec. Conclusion: executed without re-planning"),
+    PaperConstant("control.reacquire.after_s", 0.0,
+                  "Sec. TAPIR: every query matched against the whole frame at each step"),
     # The force phase.
     PaperConstant("control.force.target_force_n", 1.5, f"{_MOTION}: a force of 1.5 N"),
     PaperConstant("control.force.tolerance_n", 0.3, f"{_MOTION}: within +-0.3 N"),

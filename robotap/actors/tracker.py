@@ -47,6 +47,7 @@ class TrackerActor(Actor):
                              f"{latency_s!r}")
         self.latency_s = latency_s
         self.active_stage = -1
+        self.active_generation = 0
         self._ids = None
         self.frames_tracked = 0
         self.compute_ns_total = 0
@@ -67,13 +68,16 @@ class TrackerActor(Actor):
         self.dropped[kind] = self.dropped.get(kind, 0) + 1
         self._warn.warn(kind, msg, *args)
 
-    def _activate(self, stage_index: int) -> None:
+    def _activate(self, stage_index: int, generation: int = 0) -> None:
         """Run stage `stage_index`'s query set (callers check `_query_problem` first)."""
         stage = self.plan.stages[stage_index]
         self.tracker.set_queries(stage.segment.features)
         self._ids = stage.segment.arrays().point_ids
+        again = stage_index == self.active_stage
         self.active_stage = stage_index
-        self.log.info("tracking %d points of stage %d (%s)", len(self._ids), stage_index, stage.name)
+        self.active_generation = generation
+        self.log.info("%s %d points of stage %d (%s)", "finding again" if again else "tracking",
+                      len(self._ids), stage_index, stage.name)
 
     async def run(self) -> None:
         frames = self.subscribe(topics.CAMERA_FRAME)
@@ -82,13 +86,15 @@ class TrackerActor(Actor):
             selection = queries.latest()
             if selection is None or selection.stage < 0:
                 continue
-            if selection.stage != self.active_stage:
+            if (selection.stage, selection.generation) != (self.active_stage,
+                                                           self.active_generation):
                 problem = self._query_problem(selection.stage)
                 if problem:
                     self._drop("query", "ignored a query selection from %r: %s",
                                selection.source, problem)
                     continue
-                self._activate(selection.stage)
+                # A new generation of the same stage: find its points again from scratch.
+                self._activate(selection.stage, selection.generation)
             image = frame.image()
             want = self.plan.stages[self.active_stage].segment.image_size
             if image.shape[:2] != tuple(want):

@@ -70,6 +70,7 @@ __all__ = [
     "StageTimeouts",
     "StageMachineParams",
     "RetryParams",
+    "ReacquireParams",
     "Observation",
     "MachineState",
     "ServoTargetOut",
@@ -127,6 +128,26 @@ class RetryParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     max_retries: Annotated[int, msgspec.Meta(ge=0, le=20)] = 0
 
 
+class ReacquireParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An extension (off in the paper, whose TAPIR matches every query against the whole frame
+    at each step).
+
+    after_s: a servo/force stage whose point error has not fallen by `min_improvement` (a
+        fraction of its best) for this long on the same demo frame (follow phase) asks the
+        tracker to find its points again from the plan's query features (the
+        `query_generation` of the outputs goes up); 0 (default): never.
+    min_improvement: what counts as progress, relative to the best error since the last
+        progress.
+
+    Why: a tracker that follows its points frame to frame (the classical tracker's Lucas-
+    Kanade) can carry them onto the wrong texture, typically while the held object passes over
+    the target; the servo then sees tracks that fit no motion towards their goals and stalls.
+    """
+
+    after_s: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 0.0
+    min_improvement: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.1
+
+
 class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """Everything the stage machine needs besides the plan.
 
@@ -137,6 +158,7 @@ class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True
     servo: ServoParams = ServoParams()
     limits: ControlLimits = ControlLimits()
     targets: TargetParams = TargetParams()
+    reacquire: ReacquireParams = ReacquireParams()
     force: ForceParams = ForceParams()
     gripper: GripperParams = GripperParams()
     timeouts: StageTimeouts = StageTimeouts()
@@ -186,6 +208,9 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     lost_since_s: since when a servo/force stage that had chosen a demo has had too few of
         its points in view to servo (None: it has them); found_since_s: since when it has had
         them again (the search ends once that lasts `SearchParams.after_s`).
+    best_error_px, best_since_s: the lowest point error on the current demo frame (or in the
+        final phase) and since when it has stood (`ReacquireParams`); reacquisitions: how many
+        times the tracker was asked to find its points again in this run.
     """
 
     stage_index: int = 0
@@ -205,6 +230,9 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     last_failure: str = ""
     lost_since_s: float | None = None
     found_since_s: float | None = None
+    best_error_px: float = math.inf
+    best_since_s: float | None = None
+    reacquisitions: int = 0
 
 
 class ServoTargetOut(msgspec.Struct, frozen=True, kw_only=True):
@@ -257,8 +285,9 @@ class StepOutputs(msgspec.Struct, frozen=True, kw_only=True):
     `no_command_reason` saying why. clamp: what the limiter changed. servo_target: for servo and
     force stages. query_stage: the stage whose query features the tracker should be running now
     (the current servo/force stage, or the next one while a gripper/motion stage runs; None
-    when no servo stage is left). gripper: the gripper command of a gripper stage. force: set
-    during force stages. status, outcome, reason: where the run stands."""
+    when no servo stage is left); query_generation: goes up each time the tracker should find
+    that set's points again (`ReacquireParams`). gripper: the gripper command of a gripper
+    stage. force: set during force stages. status, outcome, reason: where the run stands."""
 
     velocity: tuple[float, ...] | None
     velocity_frame: VelocityFrame = "camera"
@@ -266,6 +295,7 @@ class StepOutputs(msgspec.Struct, frozen=True, kw_only=True):
     clamp: ClampReport | None = None
     servo_target: ServoTargetOut | None = None
     query_stage: int | None = None
+    query_generation: int = 0
     gripper: GripperCommandOut | None = None
     force: ForceOut | None = None
     status: StageStatusOut
@@ -380,6 +410,7 @@ class StageMachine:
             no_command_reason=no_command_reason,
             clamp=clamp,
             query_stage=self.query_stage(min(state.stage_index, len(self.plan.stages))),
+            query_generation=state.reacquisitions,
             status=status,
             outcome=state.outcome,
             reason=state.reason,
@@ -401,7 +432,7 @@ class StageMachine:
         return msgspec.structs.replace(
             state, stage_index=index, stage_started_s=None, phase=phase, demo_index=-1,
             frame_index=0, final_steps=0, frame_steps=0, still_since_s=None, lost_since_s=None,
-            found_since_s=None,
+            found_since_s=None, best_error_px=math.inf, best_since_s=None,
         )
 
     # -------------------------------------------------------------------------------- step
@@ -415,7 +446,7 @@ class StageMachine:
                 velocity=None, no_command_reason=f"observation time is not finite ({now})",
                 status=self._status(state, state.last_time_s or 0.0),
                 query_stage=self.query_stage(min(state.stage_index, len(self.plan.stages))),
-                outcome=state.outcome, reason=state.reason,
+                query_generation=state.reacquisitions, outcome=state.outcome, reason=state.reason,
             )
         if state.outcome != "running" or state.stage_index >= len(self.plan.stages):
             if state.outcome == "running":
@@ -555,8 +586,12 @@ class StageMachine:
         threshold = progress_threshold_px(progress, p.targets)
         status = self._status(state, now, error_px=error, threshold_px=threshold,
                               points_used=result.selection.count)
+        state = self._watch_stall(state, now, error)
         progress, done = advance_progress(progress, error < threshold and force_ok,
                                           seg.num_frames)
+        if (progress.phase, progress.frame_index) != (state.phase, state.frame_index):
+            # A new goal: its error is not comparable with the last one's.
+            state = msgspec.structs.replace(state, best_error_px=math.inf, best_since_s=None)
         state = msgspec.structs.replace(state, phase=progress.phase,
                                         frame_index=progress.frame_index,
                                         frame_steps=progress.frame_steps,
@@ -568,6 +603,22 @@ class StageMachine:
         if done:
             return self._advance_after(state_out, outputs)
         return state_out, outputs
+
+    def _watch_stall(self, state: MachineState, now: float, error: float) -> MachineState:
+        """`ReacquireParams`: note progress of the point error on this goal; after `after_s`
+        without any, count a re-acquisition (the tracker finds the points again) and start
+        watching afresh."""
+        r = self.params.reacquire
+        # The follow phase only: the final phase ends anyway as its threshold grows, and a
+        # tracker restarted next to the goal would cost the precision it is converging to.
+        if r.after_s <= 0.0 or state.phase != "follow" or not math.isfinite(error):
+            return state
+        if state.best_since_s is None or error < state.best_error_px * (1.0 - r.min_improvement):
+            return msgspec.structs.replace(state, best_error_px=error, best_since_s=now)
+        if now - state.best_since_s < r.after_s:
+            return state
+        return msgspec.structs.replace(state, best_error_px=math.inf, best_since_s=None,
+                                       reacquisitions=state.reacquisitions + 1)
 
     def _advance_after(self, state: MachineState, outputs: StepOutputs
                        ) -> tuple[MachineState, StepOutputs]:

@@ -60,6 +60,27 @@ async def test_tracker_runs_the_selected_stage_on_the_newest_frame_only():
     assert list(ids) == list(range(100, 116)) and tracker.set_calls == 1
 
 
+async def test_a_new_query_generation_makes_the_tracker_find_the_same_stage_again():
+    bus, clock = FakeBus(), FakeClock()
+    tracker = ScriptedTracker()
+    actor = TrackerActor("tracker", ActorContext(bus, clock), tracker, plan(), in_thread=False)
+    task = await start(actor)
+    for seq, generation in enumerate((0, 0, 1, 1, 2)):
+        bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0,
+                                                           generation=generation))
+        bus.publish(topics.CAMERA_FRAME, frame(seq, seq * 100 * MS))
+        await clock.advance(0)
+    await stop(task)
+    # Set once for the stage, then once per new generation: 0, 1, 2.
+    assert tracker.set_calls == 3 and len(bus.sent(topics.TRACKS)) == 5
+
+
+def test_a_negative_query_generation_does_not_decode():
+    raw = msgspec.msgpack.encode({"stamp_ns": 0, "stage": 0, "generation": -1})
+    with pytest.raises(msgspec.ValidationError, match="generation"):
+        msgspec.msgpack.decode(raw, type=m.QuerySelection)
+
+
 async def test_tracker_holds_tracks_for_the_perception_latency_and_takes_the_newest_frame_after():
     bus, clock = FakeBus(), FakeClock()
     actor = TrackerActor("tracker", ActorContext(bus, clock), ScriptedTracker(), plan(),

@@ -555,3 +555,59 @@ def test_a_glimpse_of_the_points_does_not_restart_the_look_around():
     for k in range(22, 35):  # in view for longer than after_s: the search is over
         state, out = machine.step(state, _obs(0.1 * k, tracks[0, 0]))
     assert state.lost_since_s is None and state.found_since_s is None
+
+
+# --- re-acquisition after a stall (an extension) --------------------------------------------
+
+def test_a_stalled_follow_asks_the_tracker_to_find_its_points_again_and_progress_does_not():
+    from robotap.algorithms.stage_machine import ReacquireParams
+
+    tracks, plan = _follow_plan()
+    params = StageMachineParams(reacquire=ReacquireParams(after_s=1.0, min_improvement=0.1))
+    sm = StageMachine(plan, params)
+    s = sm.initial_state()
+    s, out = sm.step(s, _obs(0.0, tracks[0, 0] + [3.0, 4.0]))  # frame 0 -> 1 (5 px)
+    assert s.frame_index == 1 and out.query_generation == 0
+    # Stuck 20 px off frame 1 (the threshold is 12 px): no progress for 1 s -> generation 1.
+    gens = []
+    for k in range(25):
+        s, out = sm.step(s, _obs((k + 1) / 10, tracks[0, 1] + [20.0, 0.0]))
+        gens.append(out.query_generation)
+    assert s.frame_index == 1
+    # The first stuck step sets the best (t 0.1); 1 s later (t 1.1) generation 1; watching
+    # starts afresh on the next step (t 1.2) and asks again at t 2.2: once per stalled second.
+    assert gens == [0] * 10 + [1] * 11 + [2] * 4
+    assert s.reacquisitions == 2
+    t = 2.6
+    # Shrinking by more than 10 % a step is progress: no request however long it lasts.
+    err = 20.0
+    for _ in range(15):
+        err *= 0.85
+        s, out = sm.step(s, _obs(t, tracks[0, 1] + [max(err, 12.5), 0.0]))
+        t += 0.1
+        if err < 12.5:
+            break
+    assert out.query_generation == 2
+    # Off by default (the paper): the same stall asks for nothing.
+    plain = StageMachine(plan)
+    s = plain.initial_state()
+    s, _ = plain.step(s, _obs(0.0, tracks[0, 0] + [3.0, 4.0]))
+    for k in range(30):
+        s, out = plain.step(s, _obs(0.1 + 0.1 * k, tracks[0, 1] + [20.0, 0.0]))
+        assert out.query_generation == 0
+
+
+def test_the_final_phase_never_asks_for_re_acquisition():
+    from robotap.algorithms.stage_machine import ReacquireParams
+
+    tracks, plan = _follow_plan()
+    sm = StageMachine(plan, StageMachineParams(reacquire=ReacquireParams(after_s=0.5)))
+    s = sm.initial_state()
+    s, _ = sm.step(s, _obs(0.0, tracks[0, 0]))
+    s, _ = sm.step(s, _obs(0.1, tracks[0, 1]))
+    s, _ = sm.step(s, _obs(0.2, tracks[0, 2]))
+    assert s.phase == "final"
+    goal = tracks[0, -1] + [4.0 / 3.0, 0.0]
+    for k in range(15):  # 2.4 px off, under the growing threshold only after a while
+        s, out = sm.step(s, _obs(0.3 + 0.1 * k, goal + [1.9 + 0.5, 0.0]))
+        assert out.query_generation == 0
