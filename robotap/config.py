@@ -53,7 +53,8 @@ class RunSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     bus_log: bool = False
     # This process's CPU scheduling (`robotap/scheduling.py`): "default", "nice" or a
     # real-time "fifo"/"rr". With both cores kept busy by other processes the sim's
-    # capture-to-command p99 was 11.2 ms at "default" and 4.5 ms at "fifo" (README, "Latency").
+    # capture-to-command p99 was 13.2 ms at "default" and 4.64 ms at "fifo" (one run pair,
+    # README, "Latency").
     priority: ProcessPriority = ProcessPriority()
 
     def __post_init__(self) -> None:

@@ -3,7 +3,7 @@
 A capture-to-command chain of a millisecond or two is only as fast as the scheduler lets it
 be: with other work on every core, a process at the default policy waits out the others'
 time slices mid-chain (measured on the 2-core sim with two busy-loop processes alongside:
-p50 3.2 ms, p99 11.2 ms; README, "Latency"). A real-time policy is how robot control processes
+p99 11.2 and 13.2 ms in two runs, 4.64 ms at "fifo"; README, "Latency"). A real-time policy is how robot control processes
 run (libfranka asks for SCHED_FIFO on a PREEMPT_RT kernel): `policy = "fifo"` with
 `rt_priority` puts this process ahead of every normal one. `policy = "nice"` only raises its
 share (no privilege needed to lower a priority, CAP_SYS_NICE to raise it).

@@ -208,9 +208,9 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     lost_since_s: since when a servo/force stage that had chosen a demo has had too few of
         its points in view to servo (None: it has them); found_since_s: since when it has had
         them again (the search ends once that lasts `SearchParams.after_s`).
-    best_error_px, best_since_s: the lowest point error on the current demo frame (or in the
-        final phase) and since when it has stood (`ReacquireParams`); reacquisitions: how many
-        times the tracker was asked to find its points again in this run.
+    best_error_px, best_since_s: the lowest point error on the current demo frame (follow
+        phase) and since when it has stood (`ReacquireParams`); reacquisitions: how many times
+        the tracker was asked to find its points again in this run.
     """
 
     stage_index: int = 0
