@@ -8,6 +8,7 @@ import msgspec
 
 from robotap.sim.config import OracleConfig
 from robotap.tracking.config_classical import ClassicalTrackerConfig
+from robotap.tracking.config_tapir import TapirTrackerConfig
 
 
 class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -15,7 +16,8 @@ class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     `oracle` (simulation only: ground truth through the sim, with optional noise).
     checkpoint: path to an official TAPIR `.npy` checkpoint (relative: under
     $ROBOTAP_CHECKPOINT_DIR or ~/.cache/robotap/checkpoints). variant: override the variant
-    inferred from the file name.
+    inferred from the file name. tapir: the TAPIR tracker's settings (`[tracker.tapir]`:
+    point buckets, precision, the resolution it runs at).
     """
 
     backend: Literal["classical", "tapir", "oracle"] = "classical"
@@ -24,4 +26,5 @@ class TrackerSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     checkpoint_sha256: Annotated[str, msgspec.Meta(pattern=r"^([0-9a-fA-F]{64})?$")] = ""
     variant: str = ""
     classical: ClassicalTrackerConfig = ClassicalTrackerConfig()
+    tapir: TapirTrackerConfig = TapirTrackerConfig()
     oracle: OracleConfig = OracleConfig()

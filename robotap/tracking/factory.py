@@ -37,4 +37,5 @@ def make_tracker(section: TrackerSection, world: Any = None) -> Tracker:
     from robotap.tracking import tapir_backend
 
     return tapir_backend.TapirTracker.from_checkpoint(
-        path, variant=section.variant or None, pinned_sha256=section.checkpoint_sha256)
+        path, variant=section.variant or None, config=section.tapir,
+        pinned_sha256=section.checkpoint_sha256)

@@ -9,20 +9,20 @@ offline model instead (dense demo tracking, `planning.dense.mode = "offline"`).
 Point sets are padded to a fixed bucket (32/64/128/256 by default), so switching the active
 set between stages reuses the compiled step of that bucket instead of recompiling; padded
 slots compute but are never returned. `replace_queries` swaps some points' features and resets
-only their causal state. Frames of any size are resized to 256x256 for the model (OpenCV,
-area filter when shrinking) and the tracks are mapped back to the frame's pixels (x, y).
+only their causal state. Frames of any size are resized to the model's resolution (OpenCV,
+area filter when shrinking; 256x256, or `TapirTrackerConfig.resolution`, above which each
+step refines at more resolutions, `model.online_step_at`) and the tracks are mapped back
+to the frame's pixels (x, y).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Literal
 
 import cv2
 import jax
 import jax.numpy as jnp
-import msgspec
 import numpy as np
 
 from robotap.algorithms.tapir import model
@@ -34,6 +34,7 @@ from robotap.algorithms.tapir.sampling import sample_query_features
 from robotap.algorithms.tapir.visibility import visibility_score
 from robotap.arrays import pack, unpack
 from robotap.tracking.checkpoint_isolation import check_pinned_sha256, read_tree_isolated
+from robotap.tracking.config_tapir import TapirTrackerConfig
 from robotap.tracking.protocol import QueryFeatures
 from robotap.tracking.tapir_checkpoint import Checkpoint, load_checkpoint
 
@@ -44,29 +45,20 @@ MODEL_SIZE = INITIAL_RESOLUTION  # (height, width) the model sees
 OFFLINE_POINT_FRAMES = 16384
 
 
-class TapirTrackerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """buckets: padded point-set sizes, ascending (the largest is the most points tracked).
-    precision: `float32` (matches the reference) or `bfloat16` (matmul operands only; faster
-    on CPUs with AMX/AVX512-BF16, deviation reported by `robotap-bench tracker`).
-    """
-
-    buckets: tuple[Annotated[int, msgspec.Meta(ge=1, le=4096)], ...] = (32, 64, 128, 256)
-    precision: Literal["float32", "bfloat16"] = "float32"
-
-
 DEFAULT_CONFIG = TapirTrackerConfig()
 
 
-def resize_to_model(frame: np.ndarray) -> np.ndarray:
-    """[H, W, 3] uint8 -> [256, 256, 3] uint8 (area filter when shrinking, bilinear otherwise)."""
+def resize_to_model(frame: np.ndarray, size: tuple[int, int] = MODEL_SIZE) -> np.ndarray:
+    """[H, W, 3] uint8 -> [size[0], size[1], 3] uint8 (area filter when shrinking, bilinear
+    otherwise); 256x256 unless the tracker runs at another `resolution`."""
     frame = np.asarray(frame)
     if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
         raise ValueError(f"frame must be [H, W, 3] uint8, got {frame.shape} {frame.dtype}")
     h, w = frame.shape[:2]
-    if (h, w) == MODEL_SIZE:
+    if (h, w) == tuple(size):
         return frame
-    shrink = h > MODEL_SIZE[0] or w > MODEL_SIZE[1]
-    return cv2.resize(frame, MODEL_SIZE[::-1], interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    shrink = h > size[0] or w > size[1]
+    return cv2.resize(frame, (size[1], size[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
 def _step(params: dict, config: TapirConfig, frame: jax.Array, query: QueryFeatureLevel, state: CausalState):
@@ -75,6 +67,15 @@ def _step(params: dict, config: TapirConfig, frame: jax.Array, query: QueryFeatu
 
 
 _jit_step = jax.jit(_step, static_argnames=("config",), donate_argnames=("state",))
+
+
+def _step_at(params: dict, config: TapirConfig, frame: jax.Array, queries: list[QueryFeatureLevel],
+             states: list[CausalState]):
+    out = model.online_step_at(params, config, frame, queries, states)
+    return out.tracks, visibility_score(out.occlusion, out.expected_dist), out.occlusion, out.expected_dist, out.states
+
+
+_jit_step_at = jax.jit(_step_at, static_argnames=("config",), donate_argnames=("states",))
 _jit_reset = jax.jit(reset_points, donate_argnames=("state",))
 _jit_grid = jax.jit(lambda params, frame: feature_grid(params, preprocess_frames(frame[None])))
 
@@ -129,12 +130,17 @@ class TapirTracker:
         dtype = jnp.bfloat16 if config.precision == "bfloat16" else jnp.float32
         self._params = checkpoint.model_params(dtype)
         self._model_config = checkpoint.config
+        # Above 256x256 the step refines at more resolutions, each with its own query
+        # features and causal state (`model.online_step_at`); at 256 one level serves both.
+        self._size = (int(config.resolution[0]), int(config.resolution[1]))
+        self._multires = self._size != MODEL_SIZE
+        self._levels = len(model.online_sizes(*self._size)) if self._multires else 1
         self._count = 0
         self._bucket = 0
-        self._query: QueryFeatureLevel | None = None
-        self._lowres = np.zeros((0, 256), np.float32)
-        self._hires = np.zeros((0, 128), np.float32)
-        self._state: CausalState | None = None
+        self._query: QueryFeatureLevel | list[QueryFeatureLevel] | None = None
+        self._lowres = [np.zeros((0, 256), np.float32) for _ in range(self._levels)]
+        self._hires = [np.zeros((0, 128), np.float32) for _ in range(self._levels)]
+        self._state: CausalState | list[CausalState] | None = None
 
     @classmethod
     def from_checkpoint(
@@ -157,7 +163,10 @@ class TapirTracker:
     # -- protocol ------------------------------------------------------------------------------
 
     def fingerprint(self) -> str:
-        """`tapir:<variant>:<sha256 of the checkpoint file>`."""
+        """`tapir:<variant>:<sha256 of the checkpoint file>`, with `@<H>x<W>` when the model
+        runs above 256x256 (its query features have more levels)."""
+        if self._multires:
+            return f"{self.checkpoint.fingerprint}@{self._size[0]}x{self._size[1]}"
         return self.checkpoint.fingerprint
 
     @property
@@ -174,23 +183,28 @@ class TapirTracker:
         frames, queries, t_idx = _check_clip(frames, queries)
         height, width = frames.shape[1:3]
         n = len(queries)
-        lowres = np.zeros((n, 256), np.float32)
-        hires = np.zeros((n, 128), np.float32)
-        scale = np.array([MODEL_SIZE[0] / height, MODEL_SIZE[1] / width], np.float32)
+        lowres = [np.zeros((n, 256), np.float32) for _ in range(self._levels)]
+        hires = [np.zeros((n, 128), np.float32) for _ in range(self._levels)]
+        scale = np.array([self._size[0] / height, self._size[1] / width], np.float32)
         for t in np.unique(t_idx):
             rows = np.flatnonzero(t_idx == t)
-            grid = _jit_grid(self._params, jnp.asarray(resize_to_model(frames[t])))
+            frame = jnp.asarray(resize_to_model(frames[t], self._size))
             pts = np.zeros((self._bucket_for(len(rows)), 3), np.float32)
             pts[: len(rows), 1:] = queries[rows, 1:] * scale
-            feats = _jit_sample(grid, jnp.asarray(pts))
-            lowres[rows] = np.asarray(feats.lowres)[: len(rows)]
-            hires[rows] = np.asarray(feats.hires)[: len(rows)]
-        return QueryFeatures(
-            backend=BACKEND_NAME,
-            fingerprint=self.fingerprint(),
-            count=n,
-            arrays={"lowres": pack(lowres), "hires": pack(hires)},
-        )
+            if self._multires:
+                levels = model.jit_online_query_features_at(self._params, frame[None], jnp.asarray(pts))
+            else:
+                levels = [_jit_sample(_jit_grid(self._params, frame), jnp.asarray(pts))]
+            for k, feats in enumerate(levels):
+                lowres[k][rows] = np.asarray(feats.lowres)[: len(rows)]
+                hires[k][rows] = np.asarray(feats.hires)[: len(rows)]
+        # Level 0 keeps the 256x256 names (plans made at 256 read as before); above 256 the
+        # refinement resolutions' features follow as lowres_<k> / hires_<k>.
+        arrays = {"lowres": pack(lowres[0]), "hires": pack(hires[0])}
+        for k in range(1, self._levels):
+            arrays[f"lowres_{k}"], arrays[f"hires_{k}"] = pack(lowres[k]), pack(hires[k])
+        return QueryFeatures(backend=BACKEND_NAME, fingerprint=self.fingerprint(), count=n,
+                             arrays=arrays)
 
     def set_queries(self, features: QueryFeatures) -> None:
         """Track exactly `features` from the next frame on, every point from a zero state."""
@@ -199,31 +213,41 @@ class TapirTracker:
                 f"{self.checkpoint.path}: the offline model {self.checkpoint.variant!r} tracks "
                 "whole clips only (track_offline, robotap-track --mode offline); frame by frame "
                 "needs a causal checkpoint (causal_*), or load it with variant='causal_...'")
-        lowres, hires = self._unpack(features)
-        n = len(lowres)
+        levels = self._unpack_levels(features)
+        n = features.count
         self._bucket = self._bucket_for(n)
         self._count = n
-        self._lowres = np.zeros((self._bucket, 256), np.float32)
-        self._hires = np.zeros((self._bucket, 128), np.float32)
-        self._lowres[:n], self._hires[:n] = lowres, hires
-        self._query = QueryFeatureLevel(jnp.asarray(self._lowres), jnp.asarray(self._hires))
-        self._state = model.init_online_state(self._model_config, self._bucket)
+        self._lowres = [np.zeros((self._bucket, 256), np.float32) for _ in range(self._levels)]
+        self._hires = [np.zeros((self._bucket, 128), np.float32) for _ in range(self._levels)]
+        for k, (lowres, hires) in enumerate(levels):
+            self._lowres[k][:n], self._hires[k][:n] = lowres, hires
+        self._query = self._device_query()
+        self._state = (model.init_online_states(self._model_config, self._bucket, *self._size)
+                       if self._multires else model.init_online_state(self._model_config, self._bucket))
+
+    def _device_query(self) -> QueryFeatureLevel | list[QueryFeatureLevel]:
+        levels = [QueryFeatureLevel(jnp.asarray(lo), jnp.asarray(hi))
+                  for lo, hi in zip(self._lowres, self._hires, strict=True)]
+        return levels if self._multires else levels[0]
 
     def replace_queries(self, indices: Sequence[int], features: QueryFeatures) -> None:
         """Give points `indices` new query features (in order) and reset only their state."""
         if self._state is None:
             raise RuntimeError("replace_queries before set_queries")
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        lowres, hires = self._unpack(features)
-        if len(idx) != len(lowres):
-            raise ValueError(f"{len(idx)} indices for {len(lowres)} query features")
+        levels = self._unpack_levels(features)
+        if len(idx) != features.count:
+            raise ValueError(f"{len(idx)} indices for {features.count} query features")
         if np.any((idx < 0) | (idx >= self._count)) or len(set(idx.tolist())) != len(idx):
             raise ValueError(f"indices must be distinct and in [0, {self._count}), got {idx.tolist()}")
-        self._lowres[idx], self._hires[idx] = lowres, hires
-        self._query = QueryFeatureLevel(jnp.asarray(self._lowres), jnp.asarray(self._hires))
-        reset = np.zeros(self._bucket, bool)
-        reset[idx] = True
-        self._state = _jit_reset(self._state, jnp.asarray(reset))
+        for k, (lowres, hires) in enumerate(levels):
+            self._lowres[k][idx], self._hires[k][idx] = lowres, hires
+        self._query = self._device_query()
+        reset = jnp.asarray(np.isin(np.arange(self._bucket), idx))
+        if isinstance(self._state, list):
+            self._state = [_jit_reset(s, reset) for s in self._state]
+        else:
+            self._state = _jit_reset(self._state, reset)
 
     def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Returns points [N, 2] float32 (x, y) pixels of `frame`, visibility [N] in [0, 1]."""
@@ -239,15 +263,16 @@ class TapirTracker:
         """Points, visibility, occlusion and expected_dist logits of one step."""
         # The frame is checked first: a bad frame is the caller's input error whatever the state.
         frame = np.asarray(frame)
-        small = resize_to_model(frame)
+        small = resize_to_model(frame, self._size)
         if self._state is None or self._query is None:
             raise RuntimeError("step before set_queries")
-        tracks, vis, occ, expd, self._state = _jit_step(
+        step = _jit_step_at if self._multires else _jit_step
+        tracks, vis, occ, expd, self._state = step(
             self._params, self._model_config, jnp.asarray(small), self._query, self._state
         )
         n = self._count
         h, w = frame.shape[:2]
-        scale = np.array([w / MODEL_SIZE[1], h / MODEL_SIZE[0]], np.float32)
+        scale = np.array([w / self._size[1], h / self._size[0]], np.float32)
         return (
             np.asarray(tracks)[:n] * scale,
             np.asarray(vis, dtype=np.float32)[:n],
@@ -317,11 +342,16 @@ class TapirTracker:
 
     def warmup(self, buckets: Sequence[int] | None = None) -> None:
         """Compile the step of each bucket (all by default) now rather than on first use."""
-        frame = np.zeros((*MODEL_SIZE, 3), np.uint8)
+        frame = jnp.zeros((*self._size, 3), jnp.uint8)
         for b in buckets or self.config.buckets:
             query = QueryFeatureLevel(jnp.zeros((b, 256)), jnp.zeros((b, 128)))
-            state = model.init_online_state(self._model_config, b)
-            jax.block_until_ready(_jit_step(self._params, self._model_config, jnp.asarray(frame), query, state)[0])
+            if self._multires:
+                states = model.init_online_states(self._model_config, b, *self._size)
+                jax.block_until_ready(_jit_step_at(self._params, self._model_config, frame,
+                                                   [query] * self._levels, states)[0])
+            else:
+                state = model.init_online_state(self._model_config, b)
+                jax.block_until_ready(_jit_step(self._params, self._model_config, frame, query, state)[0])
 
     # -- helpers -------------------------------------------------------------------------------
 
@@ -330,6 +360,24 @@ class TapirTracker:
             if n <= b:
                 return b
         raise ValueError(f"{n} query points exceed the largest bucket {self.config.buckets[-1]}")
+
+    def _unpack_levels(self, features: QueryFeatures) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(lowres, hires) of every level this tracker's step reads: level 0, then above
+        256x256 each refinement resolution's (`lowres_<k>`, `hires_<k>`)."""
+        levels = [self._unpack(features)]
+        n = features.count
+        for k in range(1, self._levels):
+            try:
+                lowres = unpack(features.arrays[f"lowres_{k}"], what=f"query_features.arrays.lowres_{k}")
+                hires = unpack(features.arrays[f"hires_{k}"], what=f"query_features.arrays.hires_{k}")
+            except KeyError as e:
+                raise ValueError(f"query features lack array {e.args[0]!r} (made at another "
+                                 f"resolution than this tracker's {self._size})") from e
+            if lowres.shape != (n, 256) or hires.shape != (n, 128):
+                raise ValueError(f"query features level {k}: lowres {lowres.shape}, hires "
+                                 f"{hires.shape}; expected ({n}, 256), ({n}, 128)")
+            levels.append((np.asarray(lowres, np.float32), np.asarray(hires, np.float32)))
+        return levels
 
     def _unpack(self, features: QueryFeatures) -> tuple[np.ndarray, np.ndarray]:
         if features.backend != BACKEND_NAME:

@@ -379,6 +379,87 @@ def online_step(
     return OnlineStep(last.positions[:, 0], last.occlusion[:, 0], last.expected_dist[:, 0], result.iterates, result.state)
 
 
+# ---- online above 256x256: refinement at more resolutions (SPEC §11, online) -----------------
+
+
+def online_sizes(height: int, width: int) -> list[tuple[int, int]]:
+    """The grids' sizes of an online step on (height, width) frames: the initial 256x256,
+    then each refinement resolution (`refinement_resolutions`)."""
+    check_size(height, width)
+    return [INITIAL_RESOLUTION, *refinement_resolutions(height, width)]
+
+
+def online_query_features_at(
+    params: dict, frames: jax.Array, query_points: jax.Array
+) -> list[QueryFeatureLevel]:
+    """Query features of every grid an online step at the frames' size uses.
+
+    frames: [F, H, W, 3] uint8 (H, W multiples of 8, at least 256); query_points: [N, 3]
+    float32 (t, y, x) pixels of those frames. Returns one level per entry of
+    `online_sizes(H, W)` (at 256x256 two equal levels, `online_query_features` twice).
+    """
+    height, width = frames.shape[1:3]
+    grids = video_feature_grids(params, preprocess_frames(frames), online_sizes(height, width))
+    return query_features_from_grids(grids, query_points, (height, width))
+
+
+def init_online_states(config: TapirConfig, num_points: int, height: int, width: int
+                       ) -> list[CausalState]:
+    """Zero causal state for N points, one per refinement resolution of (height, width)."""
+    return [zero_causal_state(config.num_pips_iter, num_points)
+            for _ in refinement_resolutions(height, width)]
+
+
+class OnlineStepAt(NamedTuple):
+    """tracks: [N, 2] (x, y) pixels of the frame; occlusion, expected_dist: [N] logits (the last
+    iterate of the last resolution, as the official live demo reads the prediction);
+    states: one causal state per refinement resolution, for the next step."""
+
+    tracks: jax.Array
+    occlusion: jax.Array
+    expected_dist: jax.Array
+    states: list[CausalState]
+
+
+def online_step_at(
+    params: dict,
+    config: TapirConfig,
+    frame: jax.Array,
+    queries: list[QueryFeatureLevel],
+    states: list[CausalState],
+) -> OnlineStepAt:
+    """Track N points into one more frame of any size (causal models): the initial estimate
+    at 256x256, then `num_pips_iter` refinement iterations at each refinement resolution in
+    turn, each with its own query features and causal state; positions carry from one
+    resolution to the next, the logits restart from the initial estimate's (SPEC §11).
+
+    frame: [H, W, 3] uint8; queries: `online_query_features_at` of frames of this size;
+    states: `init_online_states`, or the previous step's. At 256x256 this is `online_step`.
+    """
+    if not config.use_causal_conv:
+        raise ValueError("online_step_at needs a causal model (config.use_causal_conv=True)")
+    height, width = frame.shape[:2]
+    sizes = online_sizes(height, width)
+    if len(queries) != len(sizes) or len(states) != len(sizes) - 1:
+        raise ValueError(f"online_step_at: a {height}x{width} frame needs {len(sizes)} query "
+                         f"levels and {len(sizes) - 1} states, got {len(queries)} and {len(states)}")
+    grids = video_feature_grids(params, preprocess_frames(frame[None]), sizes)
+    init = initial_estimate(params["heads"], queries[0].lowres, grids[0].lowres,
+                            config.softmax_temperature)
+    positions, last, new_states = init.positions, None, []
+    for r, size in enumerate(sizes[1:]):
+        start = Iterate(positions, init.occlusion, init.expected_dist)
+        result = refine_step(params, config, grids[r + 1], queries[r + 1], start, states[r], size)
+        last = result.iterates[-1]
+        positions = last.positions
+        new_states.append(result.state)
+    assert last is not None
+    return OnlineStepAt(_to_pixels(last.positions[:, 0], height, width), last.occlusion[:, 0],
+                        last.expected_dist[:, 0], new_states)
+
+
 jit_track_offline = jax.jit(track_offline, static_argnames=("config",))
 jit_online_query_features = jax.jit(online_query_features)
 jit_online_step = jax.jit(online_step, static_argnames=("config",), donate_argnames=("state",))
+jit_online_query_features_at = jax.jit(online_query_features_at)
+jit_online_step_at = jax.jit(online_step_at, static_argnames=("config",), donate_argnames=("states",))

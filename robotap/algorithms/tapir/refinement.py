@@ -276,13 +276,17 @@ def refine_step(
     query: QueryFeatureLevel,
     initial: Iterate,
     state: CausalState,
+    size: tuple[int, int] = (256, 256),
 ) -> RefinementResult:
-    """The online refinement of one new frame at 256x256 (one resolution), causal models.
+    """The online refinement of one new frame at one resolution, causal models.
 
-    grid: the frame's grids [1, ...]; initial: its initial estimate [N, 1, ...];
-    state: the context left by the previous frame.
+    grid: the frame's grids [1, ...] at `size` (H, W) (256x256, or a refinement resolution
+    above it, SPEC §11); query: features sampled from the query frame's grid of that size;
+    initial: the estimate to refine [N, 1, ...] (positions in 256 raster, as at every
+    resolution); state: this resolution's context left by the previous frame.
     """
-    step_scale = jnp.ones((2,), jnp.float32)
+    # The mixer's position update is in the level's own pixels (SPEC §10.5); 1 at 256.
+    step_scale = jnp.array([256.0 / size[1], 256.0 / size[0]], jnp.float32)
 
     def body(tracks, past):
         positions, occ, expd, feat = tracks
