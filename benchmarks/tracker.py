@@ -28,8 +28,9 @@ accelerator (the process's peak RSS on a CPU).
 `--profile`: the online step's stages, each jitted alone, against XLA's FLOP count and this
 device's float32 matmul rate (what the stages could reach).
 
-Reference (official haiku code, SPEC §20, same 2-core CPU): causal TAPIR 0.42 s at 8 queries,
-2.86 s at 128; query init 0.16 / 0.21 s; causal BootsTAPIR 1.43 / 4.28 s.
+The official code's figures come only from `--reference-tapnet` (the same run, the same load):
+a figure from another day or another machine is no comparison. docs/tapir_speed.md has the
+measured ones and the profile.
 """
 
 from __future__ import annotations
@@ -85,14 +86,14 @@ def parse_ints(text: str) -> tuple[int, ...]:
 
 
 def select_device(device: str | None) -> None:
-    """Point JAX at `device` ("cpu" or "gpu") before it picks a backend; None: its default."""
-    if device is None:
+    """Keep JAX on the CPU for `device` "cpu" (before it picks a backend). "gpu" is JAX's own
+    default wherever its CUDA wheels find a GPU, checked after import (`main`)."""
+    if device != "cpu":
         return
-    platform = {"cpu": "cpu", "gpu": "cuda"}[device]
     if "jax" in sys.modules:
-        sys.modules["jax"].config.update("jax_platforms", platform)
+        sys.modules["jax"].config.update("jax_platforms", "cpu")
     else:
-        os.environ["JAX_PLATFORMS"] = platform
+        os.environ["JAX_PLATFORMS"] = "cpu"
 
 
 def device_memory_mb(jax) -> float | None:
