@@ -127,6 +127,9 @@ def main(argv: list[str] | None = None) -> int:
                          "dependencies (jax, dm-haiku, chex, einshape, einops, optax, jaxtyping)")
     ap.add_argument("--profile", action="store_true",
                     help="time the online step's stages one by one against XLA's FLOP count")
+    ap.add_argument("--reference-size", type=int, default=256, metavar="S",
+                    help="side by side on SxS frames (default 256; above it both models refine "
+                         "at more resolutions, ours with [tracker.tapir] resolution = [S, S])")
     ap.add_argument("--rounds", type=int, default=2,
                     help="side-by-side rounds: ours then the reference, --steps steps each (default 2)")
     args = ap.parse_args(argv)
@@ -137,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--reference-tapnet {args.reference_tapnet}: no tapnet/models/tapir_model.py in it")
         if not args.reference_python.is_file():
             ap.error(f"--reference-python {args.reference_python}: no such interpreter")
+    if args.reference_size < 256 or args.reference_size % 8:
+        ap.error(f"--reference-size {args.reference_size}: a multiple of 8, at least 256")
     if args.steps < 1 or args.rounds < 1:
         ap.error("--steps and --rounds must be >= 1")
 
@@ -234,7 +239,11 @@ def main(argv: list[str] | None = None) -> int:
             profile_stages(tracker, n, video, queries, args.steps, rows, result)
 
     if args.reference_tapnet is not None:
-        side_by_side(args, path, video, queries, tracker, run128, stepper, start, rows, result)
+        size = args.reference_size
+        ours = tracker if size == 256 else TapirTracker(tracker.checkpoint, TapirTrackerConfig(
+            buckets=(8, 128), resolution=(size, size)))
+        clip = video if size == 256 else np.stack([cv2_resize(f, size) for f in video])
+        side_by_side(args, path, clip, lambda n: queries(n, size), ours, stepper, start, rows, result)
 
     if not args.no_bf16:
         bf = TapirTracker(tracker.checkpoint, TapirTrackerConfig(buckets=(8, 128), precision="bfloat16"))
@@ -443,10 +452,13 @@ class ReferenceProcess:
         self.proc.wait(timeout=30)
 
 
-def side_by_side(args, checkpoint_path: Path, video: np.ndarray, queries, tracker, run128,
-                 stepper, start, rows: list, result: dict) -> None:
+def side_by_side(args, checkpoint_path: Path, video: np.ndarray, queries, tracker, stepper,
+                 start, rows: list, result: dict) -> None:
     """Ours and the official online step on the same weights, frames and queries, timed in
-    alternating blocks (ours, reference, ours, reference, ...) so both see the same load."""
+    alternating blocks (ours, reference, ours, reference, ...) so both see the same load.
+    video: [T, S, S, 3]; queries(n): n (t, y, x) points of those frames."""
+    size = video.shape[1]
+    result["reference_size"] = size
     video_npz = Path(tempfile.mkdtemp()) / "video.npz"
     np.savez(video_npz, video=video)
     ref = ReferenceProcess(args.reference_python, args.reference_tapnet)
@@ -467,15 +479,18 @@ def side_by_side(args, checkpoint_path: Path, video: np.ndarray, queries, tracke
             result[f"reference_online_s_{n}"] = round(float(np.median(ref_t)), 4)
             result[f"side_by_side_online_s_{n}"] = round(float(np.median(ours_t)), 4)
             result[f"speedup_{n}"] = round(float(np.median(ratios)), 2)
-            rows.append((f"side by side, {n} queries: official / ours",
+            rows.append((f"side by side, {size}x{size}, {n} queries: official / ours",
                          " | ".join(f"{r:.3f} / {o:.3f} s" for r, o in zip(ref_t, ours_t, strict=True))
                          + f" -> {np.median(ratios):.2f}x (median of {args.rounds} rounds; "
                          f"official first call {ref_first:.1f} s)"))
         # The same 128 queries through the 6 frames from a fresh state, both models.
         ref.ask(cmd="queries", points=queries(128).tolist())
         theirs = np.asarray(ref.ask(cmd="tracks")["tracks"], np.float32)
-        dev = float(np.abs(run128(tracker) - theirs).max())
-        rows.append(("max |ours - official| tracks, 128 q x 6 frames", f"{dev:.2e} px"))
+        tracker.set_queries(tracker.query_features(video[:1], queries(128)))
+        mine = np.stack([tracker.step(f)[0] for f in video], axis=1)
+        dev = float(np.abs(mine - theirs).max())
+        rows.append((f"max |ours - official| tracks, {size}x{size}, 128 q x {len(video)} frames",
+                     f"{dev:.2e} px"))
         result["reference_max_dev_px"] = dev
     finally:
         ref.close()
