@@ -58,6 +58,12 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
         `drivers/sim/franka_backend.SimPandaBackend`: its twist expansion, speed caps,
         camera-to-tool conversion, dead-man hold and fault mapping run as on the robot;
         `robot = "panda"` only). The scripted demonstrator moves the arm itself either way.
+    collision_force_n: the simulated Panda's Cartesian collision reflex, N: in a runtime
+        episode, an external force at the flange (the F/T sensor's, tared with the empty
+        gripper) above this on any axis stops the arm with a protective stop naming
+        `cartesian_reflex`, as the real arm does above its collision threshold (the Franka
+        driver sets 30 N: `[devices.franka] collision_force_n`). 0 = off (the default, for
+        now: the Panda rows of the README were measured without it); `robot = "panda"` only.
     """
 
     task: TaskName = "pick_place"
@@ -79,11 +85,15 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
     perception_latency_s: PerceptionLatency = 0.0
     arm_driver: Literal["sim", "franka"] = "sim"
+    collision_force_n: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 0.0
 
     def __post_init__(self) -> None:
         if self.arm_driver == "franka" and self.robot != "panda":
             raise ValueError(f"sim.arm_driver = 'franka' drives the simulated Panda: it needs "
                              f"sim.robot = 'panda', not {self.robot!r}")
+        if self.collision_force_n > 0 and self.robot != "panda":
+            raise ValueError(f"sim.collision_force_n is the simulated Panda's collision reflex: "
+                             f"it needs sim.robot = 'panda', not {self.robot!r}")
 
 
 class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

@@ -368,6 +368,7 @@ def generator_signature(physics: Physics, task: str) -> str:
     # a demo shows (the signature of demos recorded before the setting existed still holds).
     config.pop("perception_latency_s")
     config.pop("arm_driver")  # nor is the runtime's arm driver: the script moves the arm itself
+    config.pop("collision_force_n")  # nor its collision reflex (runtime commands only)
     # Demos of the gantry, the only robot before `sim.robot` existed, keep their signature;
     # it has no guiding mode, so how a demonstrator teaches does not change its demos.
     if config["robot"] == "gantry":

@@ -218,6 +218,19 @@ class Physics:
         """Why the arm's joint-limit reflex would stop it now (the Panda), or None."""
         return self.controller.limit_violation(self.data)
 
+    def collision_violation(self) -> str | None:
+        """Why the Panda's Cartesian collision reflex would stop it now, or None: the F/T
+        force (tared, without its noise) above `collision_force_n` on any axis (0: off)."""
+        limit = self.config.collision_force_n
+        if limit <= 0:
+            return None
+        force = (self._raw_wrench() - self._ft_bias)[:3]
+        axis = int(np.argmax(np.abs(force)))
+        if abs(force[axis]) <= limit:
+            return None
+        return (f"external force {force[axis]:+.1f} N along {'xyz'[axis]} at the flange exceeds "
+                f"the collision threshold {limit:g} N")
+
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera (EE) frame in world: position [3] m, rotation matrix [3, 3] (R_world_ee)."""
         pos = self.data.cam_xpos[self._cam].copy()

@@ -169,6 +169,26 @@ async def test_the_joint_limit_reflex_reaches_the_runtime_as_a_limit_fault():
             await arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0]))
 
 
+async def test_the_collision_reflex_reaches_the_runtime_as_cartesian_reflex():
+    from robotap.drivers.errors import ArmFault
+    from robotap.drivers.sim.devices import SimWorld
+    from robotap.drivers.sim.franka_backend import franka_arm_on
+
+    world = SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                      camera_height=120, arm_driver="franka",
+                                      collision_force_n=15.0))
+    ph = world.physics
+    ph.settle_and_tare()
+    arm = franka_arm_on(world)
+    async with arm:
+        with pytest.raises(ArmFault, match="cartesian_reflex") as fault:
+            for _ in range(120):  # down onto the table at 2 cm/s, 10 Hz, until the reflex
+                await arm.command_velocity(np.array([0.0, 0.0, 0.02, 0.0]))
+                ph.step(50)
+        assert fault.value.kind == "reflex" and fault.value.recoverable
+        assert np.all(ph.controller.command == 0.0)
+
+
 def test_arm_driver_franka_needs_the_panda_and_leaves_demo_signatures_alone():
     from robotap.sim.demonstrator import generator_signature
 
@@ -179,3 +199,6 @@ def test_arm_driver_franka_needs_the_panda_and_leaves_demo_signatures_alone():
     a = build_world(SimConfig(**cfg), task.add_objects)
     b = build_world(SimConfig(**cfg, arm_driver="franka"), task.add_objects)
     assert generator_signature(a, "pick_place") == generator_signature(b, "pick_place")
+    # Nor does the collision reflex (runtime commands only) change what a demo is.
+    c = build_world(SimConfig(**cfg, collision_force_n=30.0), task.add_objects)
+    assert generator_signature(a, "pick_place") == generator_signature(c, "pick_place")

@@ -5,6 +5,7 @@ are out of view."""
 import math
 import zipfile
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -255,3 +256,38 @@ def test_a_joint_at_the_end_of_its_range_trips_the_limit_reflex():
         asyncio.run(arm.command_velocity(np.array([0.01, 0.0, 0.0, 0.0])))
     assert fault.value.kind == "limit" and fault.value.recoverable
     assert np.all(c.command == 0.0)  # stopped, as the real arm's reflex stops it
+
+
+@needs_panda
+def test_pressing_on_the_table_trips_the_collision_reflex_when_it_is_on():
+    import asyncio
+
+    from robotap.drivers.errors import ArmFault
+    from robotap.drivers.sim.devices import SimWorld
+
+    world = SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                      camera_height=120, collision_force_n=15.0))
+    ph, arm = world.physics, world.arm
+    ph.settle_and_tare()
+    assert ph.collision_violation() is None  # hanging free: only the tare's residue
+    # Down along the optical axis (+z) into the table, commanded as the servo would.
+    pressed = False
+    for _ in range(120):  # 12 s at 10 Hz, 2 cm/s: the fingers reach the table and press
+        try:
+            asyncio.run(arm.command_velocity(np.array([0.0, 0.0, 0.02, 0.0])))
+        except ArmFault as fault:
+            assert fault.kind == "reflex" and fault.recoverable
+            assert "cartesian_reflex" in str(fault) and "exceeds the collision threshold 15 N" in str(fault)
+            pressed = True
+            break
+        ph.step(50)
+    assert pressed, "the arm never pressed 15 N on the table"
+    assert np.all(ph.controller.command == 0.0)  # stopped, as the real arm's reflex stops it
+    # The force at the trip was above the threshold, and the same press with the reflex off
+    # goes on silently (the behaviour the README's Panda rows were measured with).
+    assert abs(ph.wrench()[:3]).max() > 15.0
+
+
+def test_the_collision_reflex_is_the_pandas():
+    with pytest.raises(msgspec.ValidationError, match="collision reflex"):
+        msgspec.convert({"robot": "gantry", "collision_force_n": 30.0}, SimConfig)

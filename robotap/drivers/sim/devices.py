@@ -130,6 +130,11 @@ class SimArm:
             self.world.physics.set_ee_velocity(np.zeros(4))
             raise ArmFault("sim arm", f"{limit}: the commanded pose is out of the arm's reach",
                            "limit", True)
+        collision = self.world.physics.collision_violation()
+        if collision is not None:
+            # Franka's cartesian_reflex: pressing on something harder than the threshold.
+            self.world.physics.set_ee_velocity(np.zeros(4))
+            raise ArmFault("sim arm", f"cartesian_reflex: {collision}", "reflex", True)
         self.world.physics.set_ee_velocity(v)
 
     async def read(self) -> ArmState:

@@ -130,6 +130,10 @@ class SimPandaBackend:
             self.physics.set_ee_velocity(np.zeros(4))
             raise ControlException(f"Motion aborted by reflex! [joint_position_limits_violation] "
                                    f"({limit})")
+        collision = self.physics.collision_violation()
+        if collision is not None:
+            self.physics.set_ee_velocity(np.zeros(4))
+            raise ControlException(f"Motion aborted by reflex! [cartesian_reflex] ({collision})")
 
     def recover(self) -> None:
         return None
