@@ -42,6 +42,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_CONTROLLER}: Gram-Schmidt of the last columns against x, y"),
     PaperConstant("control.servo.approach_gate_px", 0.0,
                   f"{_CONTROLLER}: every axis from the law alone"),
+    PaperConstant("control.servo.contact_guard_n", 0.0,
+                  f"{_CONTROLLER}: the servo takes no force input (the Franka's reflex guards contact)"),
     PaperConstant("control.targets.error_percentile", 30.0,
                   f"{_CONTROLLER}, Target selection: the 30th percentile"),
     PaperConstant("control.targets.final_error_percentile", 30.0,

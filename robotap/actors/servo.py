@@ -5,6 +5,8 @@ newest target of the same stage, and publishes the camera twist (the servo law's
 is the negated camera twist). During the plan's open-loop stages (the sequencer's motion
 commands are newer than its targets) it relays those. Every command carries the capture time
 of the frame it derives from, so the arm can refuse commands built on stale tracks.
+With `contact_guard_n` set, a servo command that would push harder into a contact than that
+(the newest F/T wrench) is cut back (`algorithms.contact_guard`).
 """
 
 from __future__ import annotations
@@ -14,13 +16,14 @@ import numpy as np
 from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
+from robotap.algorithms.contact_guard import guard_contact
 from robotap.algorithms.jacobian import camera_twist_from_action
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
 
 class ServoActor(Actor):
-    inputs = (topics.TRACKS, topics.SERVO_TARGET, topics.MOTION_COMMAND)
+    inputs = (topics.TRACKS, topics.SERVO_TARGET, topics.MOTION_COMMAND, topics.WRENCH)
     outputs = (topics.SERVO_COMMAND,)
 
     def __init__(self, name: str, ctx: ActorContext, params: ServoParams,
@@ -30,11 +33,15 @@ class ServoActor(Actor):
         self.image_size = image_size
         self.last_reason = ""
         self.commands = 0
+        self.guarded = 0  # servo commands the contact guard cut back
+        self._wrench = None  # the F/T subscription, when the guard is on
         # (wall_ns of the frame, tracker compute ns) of the command being built.
         self._latency_origin = (-1, 0)
 
     async def run(self) -> None:
         targets = self.subscribe(topics.SERVO_TARGET)
+        if self.params.contact_guard_n > 0:
+            self._wrench = self.subscribe(topics.WRENCH)
         sel = Select(self.clock, tracks=self.subscribe(topics.TRACKS),
                      motion=self.subscribe(topics.MOTION_COMMAND))
         try:
@@ -69,8 +76,17 @@ class ServoActor(Actor):
                        f"{points.shape[0]} tracked points, {goal.shape[0]} goal points")
             return
         result = servo_velocity(points, vis, goal, weight, self.image_size, self.params)
-        twist = camera_twist_from_action(result.velocity).tolist()
-        self._send(twist, tracks.capture_ns, tracks.frame_seq, result.reason or "servo")
+        twist = camera_twist_from_action(result.velocity)
+        reason = result.reason or "servo"
+        wrench = self._wrench.latest() if self._wrench is not None else None
+        if wrench is not None:
+            twist, guarded = guard_contact(twist, np.asarray(wrench.force),
+                                           self.params.contact_guard_n,
+                                           self.params.contact_backoff_mps_per_n)
+            if guarded:
+                self.guarded += 1
+                reason += f"; contact guard ({np.linalg.norm(wrench.force):.1f} N)"
+        self._send(twist.tolist(), tracks.capture_ns, tracks.frame_seq, reason)
 
     def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:
         self.last_reason = reason

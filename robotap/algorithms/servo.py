@@ -97,6 +97,9 @@ class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         lateral correction the law commands (its x, y output) in image pixels, so the camera
         closes in only as fast as the points come onto their goals. A retreat (+z) is never
         gated. See `gate_approach`.
+    contact_guard_n: an extension (0, off, in the paper): above this force at the F/T sensor
+        the servo's command loses its push into the contact and backs off from it at
+        `contact_backoff_mps_per_n` per newton over (`algorithms.contact_guard`).
     """
 
     law: ServoLaw = ServoLaw()
@@ -104,6 +107,8 @@ class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     selection: PointSelectionParams = PointSelectionParams()
     camera: CameraModel = CameraModel()
     approach_gate_px: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    contact_guard_n: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
+    contact_backoff_mps_per_n: Annotated[float, msgspec.Meta(ge=0.0, le=0.1)] = 0.002
 
 
 _DEFAULT_SERVO = ServoParams()  # frozen: safe to share as a default

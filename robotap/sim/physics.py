@@ -120,6 +120,9 @@ class Physics:
         self._ft_force = model.sensor_adr[model.sensor("ft_force").id]
         self._ft_torque = model.sensor_adr[model.sensor("ft_torque").id]
         self._ft_bias = np.zeros(6)
+        # The largest force on any axis the F/T sensor has read since the last tare (N, tared,
+        # without noise): what a real Panda's collision reflex watches (`peak_force_n`).
+        self.peak_force_n = 0.0
         self._grip_target = robot.MAX_WIDTH / 2
         # The Panda's link meshes (126k triangles) are drawn only when in view.
         arm_geoms = [g for g in range(model.ngeom)
@@ -160,6 +163,14 @@ class Physics:
             dq = self._grip_target - ctrl[g]
             ctrl[g] += max(-max_dq, min(max_dq, dq))
             mujoco.mj_step(self.model, self.data)
+            self._track_peak_force()
+
+    def _track_peak_force(self) -> None:
+        s, b, i = self.data.sensordata, self._ft_bias, self._ft_force
+        # Plain floats: this runs every physics step.
+        peak = max(abs(s[i] - b[0]), abs(s[i + 1] - b[1]), abs(s[i + 2] - b[2]))
+        if peak > self.peak_force_n:
+            self.peak_force_n = float(peak)
 
     def step_until(self, t_ns: int) -> None:
         """Step until `time_ns >= t_ns` (to the nearest physics step)."""
@@ -192,6 +203,7 @@ class Physics:
             self.step(1)
             samples.append(self._raw_wrench())
         self._ft_bias = np.mean(samples, axis=0)
+        self.peak_force_n = 0.0
 
     def set_teaching(self, enabled: bool) -> None:
         """Kinesthetic teaching: on the Panda, guiding mode (the arm moved by a hand on the

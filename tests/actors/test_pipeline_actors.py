@@ -165,6 +165,28 @@ async def test_servo_gives_zero_when_tracks_and_target_disagree_and_relays_plan_
     assert second.twist == [0, 0, -0.05, 0] and second.reason == "plan: constant_motion lift"
 
 
+async def test_servo_contact_guard_cuts_the_push_into_a_contact():
+    # Goal points spread wider than the tracks: the law zooms in (+z, towards the table).
+    bus, clock = FakeBus(), FakeClock()
+    actor = ServoActor("servo", ActorContext(bus, clock), ServoParams(contact_guard_n=10.0),
+                       (120, 160))
+    task = await start(actor)
+    p = grid()
+    goal = (p - p.mean(0)) * 1.5 + p.mean(0)
+    bus.publish(topics.SERVO_TARGET, target(goal))
+    bus.publish(topics.TRACKS, tracks(p, t=1))
+    await clock.advance(0)
+    bus.publish(topics.WRENCH, m.Wrench(stamp_ns=2, force=[0, 0, 25.0], torque=[0, 0, 0]))
+    await clock.advance(0)
+    bus.publish(topics.TRACKS, tracks(p, t=3))
+    await clock.advance(0)
+    await stop(task)
+    free, pressed = bus.sent(topics.SERVO_COMMAND)
+    assert free.twist[2] > 1e-3 and free.reason == "servo"
+    assert pressed.twist[2] == pytest.approx(-0.002 * 15.0)  # backing off, not descending
+    assert "contact guard (25.0 N)" in pressed.reason and actor.guarded == 1
+
+
 async def test_force_actor_presses_when_below_target_and_only_in_force_phases():
     bus, clock = FakeBus(), FakeClock()
     actor = ForceActor("force", ActorContext(bus, clock), ForceParams())

@@ -270,6 +270,7 @@ def test_pressing_on_the_table_trips_the_collision_reflex_when_it_is_on():
     ph, arm = world.physics, world.arm
     ph.settle_and_tare()
     assert ph.collision_violation() is None  # hanging free: only the tare's residue
+    assert ph.peak_force_n == 0.0  # the tare starts the episode's peak afresh
     # Down along the optical axis (+z) into the table, commanded as the servo would.
     pressed = False
     for _ in range(120):  # 12 s at 10 Hz, 2 cm/s: the fingers reach the table and press
@@ -283,9 +284,9 @@ def test_pressing_on_the_table_trips_the_collision_reflex_when_it_is_on():
         ph.step(50)
     assert pressed, "the arm never pressed 15 N on the table"
     assert np.all(ph.controller.command == 0.0)  # stopped, as the real arm's reflex stops it
-    # The force at the trip was above the threshold, and the same press with the reflex off
-    # goes on silently (the behaviour the README's Panda rows were measured with).
+    # The force at the trip was above the threshold.
     assert abs(ph.wrench()[:3]).max() > 15.0
+    assert ph.peak_force_n >= abs(ph.wrench()[:3]).max()  # the episode's record of it
 
 
 def test_the_collision_reflex_is_the_pandas():

@@ -53,6 +53,9 @@ class EpisodeOutcome(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     plan_digest: `motion_plan.plan_digest` of the plan the episode ran.
     state_digest: sha256 of the final physics state (time, qpos, qvel, act), bytes exact:
         two episodes that agree on it ended in the same world.
+    peak_force_n: the largest force on any axis the F/T sensor read during the episode (N,
+        tared at its start): above a real Panda's collision threshold (30 N) its reflex would
+        have stopped the arm (`sim.collision_force_n` emulates it).
     recording: the episode's .rrd (a path, not part of the behaviour).
     """
 
@@ -64,6 +67,7 @@ class EpisodeOutcome(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     score: dict[str, float]
     plan_digest: str = ""
     state_digest: str = ""
+    peak_force_n: float = 0.0
     recording: str = ""
 
     def behaviour(self) -> dict:
@@ -227,7 +231,8 @@ async def run_episodes(cfg: RuntimeConfig, actor_names: list[str]) -> int:
         score = ", ".join(f"{k2} {v:.1f}" for k2, v in outcome.score.items())
         print(f"episode {k + 1}/{cfg.episodes.count} seed {seed}: "
               f"{'SUCCESS' if outcome.success else 'FAILURE'} | plan {outcome.plan_outcome} "
-              f"({outcome.reason}) | {outcome.sim_seconds:.1f} s sim | {score}", flush=True)
+              f"({outcome.reason}) | {outcome.sim_seconds:.1f} s sim | {score} | peak force "
+              f"{outcome.peak_force_n:.1f} N", flush=True)
     world.physics.close()
     return summarize(cfg, outcomes, latencies, run_root, digest)
 
@@ -284,6 +289,7 @@ async def run_one_episode(cfg: RuntimeConfig, actor_names: list[str], world, tra
         score={k2: float(v) for k2, v in world.task.score(world.physics).items()},
         plan_digest=plan_digest(plan) if digest is None else digest,
         state_digest=physics_state_digest(world.physics),
+        peak_force_n=round(world.physics.peak_force_n, 3),
         recording=str(getattr(monitor_actor, "recording_path", "") or ""))
 
 
