@@ -243,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         ours = tracker if size == 256 else TapirTracker(tracker.checkpoint, TapirTrackerConfig(
             buckets=(8, 128), resolution=(size, size)))
         clip = video if size == 256 else np.stack([cv2_resize(f, size) for f in video])
-        side_by_side(args, path, clip, lambda n: queries(n, size), ours, stepper, start, rows, result)
+        side_by_side(args, path, Path(tmp.name), clip, lambda n: queries(n, size), ours, stepper,
+                     start, rows, result)
 
     if not args.no_bf16:
         bf = TapirTracker(tracker.checkpoint, TapirTrackerConfig(buckets=(8, 128), precision="bfloat16"))
@@ -326,7 +327,7 @@ def profile_stages(tracker, n: int, video: np.ndarray, queries, steps: int, rows
         pips_mixer_step,
         refine_step,
     )
-    from robotap.tracking.tapir_backend import _jit_step
+    from robotap.tracking.tapir_backend import _step
 
     tracker.set_queries(tracker.query_features(video[:1], queries(n)))
     params, config = tracker._params, tracker._model_config
@@ -345,30 +346,28 @@ def profile_stages(tracker, n: int, video: np.ndarray, queries, steps: int, rows
     x = corr_fn(grid, first, feat)
     past = tuple(tuple(a[0] for a in part) for part in state)  # iteration 0's context
     mixer_fn = jax.jit(lambda m, x, past: pips_mixer_step(m, x, past)[0])
-    step_fn = jax.jit(lambda p, f, q, s: _jit_step.__wrapped__(p, config, f, q, s)[0]) \
-        if hasattr(_jit_step, "__wrapped__") else None
+    step_fn = jax.jit(lambda p, f, q, s: _step(p, config, f, q, s)[0])
 
+    # XLA counts a loop's body once, so the refinement's FLOPs are its iterations' sum and the
+    # whole step's the sum of its stages'; the others are XLA's own count of their program.
     iters = config.num_pips_iter
     stages = [
-        ("backbone (ResNet, feature grids)", grid_fn, (params, frame), 1),
-        ("initial estimate (cost volume)", init_fn, (params["heads"], query.lowres, grid.lowres), 1),
-        ("one iteration: correlations", corr_fn, (grid, first, feat), 1),
-        ("one iteration: mixer (12 blocks)", mixer_fn, (params["mixer"], x, past), 1),
-        # XLA counts a loop's body once: the refinement's FLOPs are its iterations' sum.
-        (f"refinement, {iters} iterations", refine_fn, (params, grid, query, first, state), None),
+        ("backbone (ResNet, feature grids)", grid_fn, (params, frame)),
+        ("initial estimate (cost volume)", init_fn, (params["heads"], query.lowres, grid.lowres)),
+        ("one iteration: correlations", corr_fn, (grid, first, feat)),
+        ("one iteration: mixer (12 blocks)", mixer_fn, (params["mixer"], x, past)),
+        (f"refinement, {iters} iterations", refine_fn, (params, grid, query, first, state)),
+        ("whole step (one program)", step_fn, (params, frame, query, state)),
     ]
-    if step_fn is not None:
-        stages.append(("whole step (one program)", step_fn, (params, frame, query, state), None))
-    counted: dict[str, float] = {}
-    for label, fn, args, _ in stages:
-        flops = compiled_flops(fn, *args)
+    flops_of: list[float] = []
+    for label, fn, args in stages:
         if label.startswith("refinement"):
-            flops = iters * (counted["one iteration: correlations"]
-                             + counted["one iteration: mixer (12 blocks)"])
+            flops = iters * (flops_of[2] + flops_of[3])
         elif label.startswith("whole step"):
-            flops = sum(counted[k] for k in ("backbone (ResNet, feature grids)",
-                                             "initial estimate (cost volume)")) + counted["refinement"]
-        counted[label.split(",")[0]] = counted[label] = flops
+            flops = flops_of[0] + flops_of[1] + flops_of[4]
+        else:
+            flops = compiled_flops(fn, *args)
+        flops_of.append(flops)
         jax.block_until_ready(fn(*args))  # compiled; now time it
         med, _, _ = timed(lambda fn=fn, args=args: jax.block_until_ready(fn(*args)), steps)
         rate = flops / med / 1e9 if med > 0 else float("nan")
@@ -452,14 +451,14 @@ class ReferenceProcess:
         self.proc.wait(timeout=30)
 
 
-def side_by_side(args, checkpoint_path: Path, video: np.ndarray, queries, tracker, stepper,
-                 start, rows: list, result: dict) -> None:
+def side_by_side(args, checkpoint_path: Path, scratch: Path, video: np.ndarray, queries, tracker,
+                 stepper, start, rows: list, result: dict) -> None:
     """Ours and the official online step on the same weights, frames and queries, timed in
     alternating blocks (ours, reference, ours, reference, ...) so both see the same load.
     video: [T, S, S, 3]; queries(n): n (t, y, x) points of those frames."""
     size = video.shape[1]
     result["reference_size"] = size
-    video_npz = Path(tempfile.mkdtemp()) / "video.npz"
+    video_npz = scratch / "reference_video.npz"
     np.savez(video_npz, video=video)
     ref = ReferenceProcess(args.reference_python, args.reference_tapnet)
     try:
@@ -494,8 +493,6 @@ def side_by_side(args, checkpoint_path: Path, video: np.ndarray, queries, tracke
         result["reference_max_dev_px"] = dev
     finally:
         ref.close()
-        video_npz.unlink(missing_ok=True)
-        video_npz.parent.rmdir()
 
 
 if __name__ == "__main__":

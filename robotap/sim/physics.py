@@ -230,6 +230,17 @@ class Physics:
         """Why the arm's joint-limit reflex would stop it now (the Panda), or None."""
         return self.controller.limit_violation(self.data)
 
+    def reflex(self) -> tuple[str, str] | None:
+        """(the Franka error name, why) of the reflex that would stop the simulated arm now,
+        or None: the joint-position limits first, then the Cartesian collision threshold."""
+        limit = self.limit_violation()
+        if limit is not None:
+            return "joint_position_limits_violation", limit
+        collision = self.collision_violation()
+        if collision is not None:
+            return "cartesian_reflex", collision
+        return None
+
     def collision_violation(self) -> str | None:
         """Why the Panda's Cartesian collision reflex would stop it now, or None: the F/T
         force (tared, without its noise) above `collision_force_n` on any axis (0: off)."""

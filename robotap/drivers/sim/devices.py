@@ -122,19 +122,17 @@ class SimArm:
             v = v[[0, 1, 2, 5]]
         if v.shape != (4,):
             raise ValueError(f"velocity command must have 4 or 6 entries, got shape {v.shape}")
-        limit = self.world.physics.limit_violation()
-        if limit is not None:
-            # As the real Panda's reflex: it stops, and the runtime latches a protective stop
-            # naming the joint (a pose out of reach from the base otherwise stalls silently
-            # against the limit until the stage's timeout).
+        reflex = self.world.physics.reflex()
+        if reflex is not None:
+            # As the real Panda's reflexes: it stops, and the runtime latches a protective stop
+            # naming why (a pose out of reach from the base otherwise stalls silently against
+            # the limit until the stage's timeout; a blocked approach presses on).
             self.world.physics.set_ee_velocity(np.zeros(4))
-            raise ArmFault("sim arm", f"{limit}: the commanded pose is out of the arm's reach",
+            name, why = reflex
+            if name == "cartesian_reflex":
+                raise ArmFault("sim arm", f"cartesian_reflex: {why}", "reflex", True)
+            raise ArmFault("sim arm", f"{why}: the commanded pose is out of the arm's reach",
                            "limit", True)
-        collision = self.world.physics.collision_violation()
-        if collision is not None:
-            # Franka's cartesian_reflex: pressing on something harder than the threshold.
-            self.world.physics.set_ee_velocity(np.zeros(4))
-            raise ArmFault("sim arm", f"cartesian_reflex: {collision}", "reflex", True)
         self.world.physics.set_ee_velocity(v)
 
     async def read(self) -> ArmState:

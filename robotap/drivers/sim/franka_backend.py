@@ -124,16 +124,12 @@ class SimPandaBackend:
         self.sent.append((twist.copy(), float(hold_s)))
 
     def poll(self) -> None:
-        limit = self.physics.limit_violation()
-        if limit is not None:
+        reflex = self.physics.reflex()
+        if reflex is not None:
             # The reflex: the robot stops itself, then the binding reports why.
             self.physics.set_ee_velocity(np.zeros(4))
-            raise ControlException(f"Motion aborted by reflex! [joint_position_limits_violation] "
-                                   f"({limit})")
-        collision = self.physics.collision_violation()
-        if collision is not None:
-            self.physics.set_ee_velocity(np.zeros(4))
-            raise ControlException(f"Motion aborted by reflex! [cartesian_reflex] ({collision})")
+            name, why = reflex
+            raise ControlException(f"Motion aborted by reflex! [{name}] ({why})")
 
     def recover(self) -> None:
         return None
