@@ -20,6 +20,10 @@ import msgspec
 TaskName = Literal["pick_place", "stack", "insert", "press_slide"]
 # Seconds (a fixed, reproducible latency) or "measured" (the tracker's own compute time).
 PerceptionLatency = Annotated[float, msgspec.Meta(ge=0.0, le=5.0)] | Literal["measured"]
+# The simulated Panda's collision reflex unless `sim.collision_force_n` says otherwise: the
+# force threshold the Franka driver gives the real arm (drivers/franka/config.py; a test holds
+# the two equal).
+PANDA_COLLISION_FORCE_N = 30.0
 
 
 class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -61,9 +65,10 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     collision_force_n: the simulated Panda's Cartesian collision reflex, N: in a runtime
         episode, an external force at the flange (the F/T sensor's, tared with the empty
         gripper) above this on any axis stops the arm with a protective stop naming
-        `cartesian_reflex`, as the real arm does above its collision threshold (the Franka
-        driver sets 30 N: `[devices.franka] collision_force_n`). 0 = off (the default, for
-        now: the Panda rows of the README were measured without it); `robot = "panda"` only.
+        `cartesian_reflex`, as the real arm does above its collision threshold. Unset (the
+        default): the robot's own, `PANDA_COLLISION_FORCE_N` (30 N, what the Franka driver
+        sets: `[devices.franka] collision_force_n`) on the Panda, none on the gantry (it has
+        no reflex). 0 = off; a value other than 0 needs `robot = "panda"`.
     """
 
     task: TaskName = "pick_place"
@@ -85,15 +90,23 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ft_noise_n: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
     perception_latency_s: PerceptionLatency = 0.0
     arm_driver: Literal["sim", "franka"] = "sim"
-    collision_force_n: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] = 0.0
+    collision_force_n: Annotated[float, msgspec.Meta(ge=0.0, le=1000.0)] | None = None
 
     def __post_init__(self) -> None:
         if self.arm_driver == "franka" and self.robot != "panda":
             raise ValueError(f"sim.arm_driver = 'franka' drives the simulated Panda: it needs "
                              f"sim.robot = 'panda', not {self.robot!r}")
-        if self.collision_force_n > 0 and self.robot != "panda":
+        if self.collision_force_n and self.robot != "panda":
             raise ValueError(f"sim.collision_force_n is the simulated Panda's collision reflex: "
                              f"it needs sim.robot = 'panda', not {self.robot!r}")
+
+    @property
+    def reflex_force_n(self) -> float:
+        """The collision reflex's threshold in force, N (0: no reflex): `collision_force_n`
+        where set, else the robot's own."""
+        if self.collision_force_n is not None:
+            return self.collision_force_n
+        return PANDA_COLLISION_FORCE_N if self.robot == "panda" else 0.0
 
 
 class OracleConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

@@ -243,8 +243,9 @@ class Physics:
 
     def collision_violation(self) -> str | None:
         """Why the Panda's Cartesian collision reflex would stop it now, or None: the F/T
-        force (tared, without its noise) above `collision_force_n` on any axis (0: off)."""
-        limit = self.config.collision_force_n
+        force (tared, without its noise) above `SimConfig.reflex_force_n` on any axis (0:
+        no reflex)."""
+        limit = self.config.reflex_force_n
         if limit <= 0:
             return None
         force = (self._raw_wrench() - self._ft_bias)[:3]

@@ -292,3 +292,17 @@ def test_pressing_on_the_table_trips_the_collision_reflex_when_it_is_on():
 def test_the_collision_reflex_is_the_pandas():
     with pytest.raises(msgspec.ValidationError, match="collision reflex"):
         msgspec.convert({"robot": "gantry", "collision_force_n": 30.0}, SimConfig)
+
+
+def test_the_panda_has_the_franka_drivers_reflex_unless_told_otherwise():
+    from robotap.drivers.franka.config import FrankaConfig
+    from robotap.sim.config import PANDA_COLLISION_FORCE_N
+
+    # Unset: the robot's own, the threshold the Franka driver gives the real arm.
+    assert PANDA_COLLISION_FORCE_N == FrankaConfig().collision_force_n == 30.0
+    assert SimConfig(robot="panda").reflex_force_n == PANDA_COLLISION_FORCE_N
+    assert SimConfig(robot="gantry").reflex_force_n == 0.0  # the gantry has no reflex
+    assert SimConfig(robot="panda", collision_force_n=0.0).reflex_force_n == 0.0  # off
+    assert SimConfig(robot="panda", collision_force_n=15.0).reflex_force_n == 15.0
+    # Off on the gantry is not an error (nothing to turn off), any threshold there is.
+    assert msgspec.convert({"robot": "gantry", "collision_force_n": 0.0}, SimConfig)
