@@ -123,6 +123,12 @@ class Physics:
         # The largest force on any axis the F/T sensor has read since the last tare (N, tared,
         # without noise): what a real Panda's collision reflex watches (`peak_force_n`).
         self.peak_force_n = 0.0
+        # The collision reflex watches every physics step once runtime commands move the arm
+        # (`watch_collisions`; the real arm's runs at 1 kHz, a sample at each 10 Hz command
+        # missed transients), and its trip holds until the next reset: why it stopped the arm.
+        self._reflex_limit = config.reflex_force_n
+        self._watching = False
+        self._collision_trip: str | None = None
         self._grip_target = robot.MAX_WIDTH / 2
         # The Panda's link meshes (126k triangles) are drawn only when in view.
         arm_geoms = [g for g in range(model.ngeom)
@@ -171,6 +177,23 @@ class Physics:
         peak = max(abs(s[i] - b[0]), abs(s[i + 1] - b[1]), abs(s[i + 2] - b[2]))
         if peak > self.peak_force_n:
             self.peak_force_n = float(peak)
+        if (self._watching and self._collision_trip is None and self._reflex_limit > 0
+                and peak > self._reflex_limit):
+            force = np.array([s[i] - b[0], s[i + 1] - b[1], s[i + 2] - b[2]])
+            axis = int(np.argmax(np.abs(force)))
+            self._collision_trip = (
+                f"external force {force[axis]:+.1f} N along {'xyz'[axis]} at the flange exceeds "
+                f"the collision threshold {self._reflex_limit:g} N")
+            # The arm stops itself at once, as the real one does; the driver hears why at its
+            # next command or poll.
+            self.controller.command = np.zeros(4)
+            self._hold_until_ns = None
+
+    def watch_collisions(self) -> None:
+        """From now on (until the next `reset_robot`) the collision reflex checks the F/T
+        force every physics step: called by the runtime's arm drivers on each command, so
+        the scripted demonstrator's teaching is never stopped by it."""
+        self._watching = True
 
     def step_until(self, t_ns: int) -> None:
         """Step until `time_ns >= t_ns` (to the nearest physics step)."""
@@ -185,6 +208,8 @@ class Physics:
         """Teleport the wrist to an EE (camera) pose with zero velocity and open the gripper."""
         self.controller.teleport(self.data, ee_pos, yaw)
         self._hold_until_ns = None
+        self._watching = False
+        self._collision_trip = None
         half = float(np.clip(width, 0, robot.MAX_WIDTH)) / 2
         self.data.qpos[self._finger_qadr] = half
         self.data.ctrl[self._gripper_act] = half
@@ -217,6 +242,8 @@ class Physics:
         c = np.asarray(command, dtype=float)
         if c.shape != (4,) or not np.all(np.isfinite(c)):
             raise ValueError(f"EE velocity command must be 4 finite numbers, got {command!r}")
+        if self._collision_trip is not None:
+            c = np.zeros(4)  # stopped by its reflex: the arm moves again only after a reset
         self.controller.command = c
         self._hold_until_ns = None
 
@@ -242,10 +269,13 @@ class Physics:
         return None
 
     def collision_violation(self) -> str | None:
-        """Why the Panda's Cartesian collision reflex would stop it now, or None: the F/T
-        force (tared, without its noise) above `SimConfig.reflex_force_n` on any axis (0:
-        no reflex)."""
-        limit = self.config.reflex_force_n
+        """Why the Panda's Cartesian collision reflex stopped it or would stop it now, or
+        None: a trip since `watch_collisions` (held until the next reset), else the F/T force
+        now (tared, without its noise) above `SimConfig.reflex_force_n` on any axis (0: no
+        reflex)."""
+        if self._collision_trip is not None:
+            return self._collision_trip
+        limit = self._reflex_limit
         if limit <= 0:
             return None
         force = (self._raw_wrench() - self._ft_bias)[:3]

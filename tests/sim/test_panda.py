@@ -306,3 +306,56 @@ def test_the_panda_has_the_franka_drivers_reflex_unless_told_otherwise():
     assert SimConfig(robot="panda", collision_force_n=15.0).reflex_force_n == 15.0
     # Off on the gantry is not an error (nothing to turn off), any threshold there is.
     assert msgspec.convert({"robot": "gantry", "collision_force_n": 0.0}, SimConfig)
+
+
+@needs_panda
+def test_the_collision_reflex_watches_every_physics_step_once_commanded():
+    """Between two 10 Hz commands the force is checked every physics step: the step that
+    crosses the threshold stops the arm at once, and the trip holds (the arm stays stopped,
+    the next command hears why) until the next reset."""
+    import asyncio
+
+    from robotap.drivers.errors import ArmFault
+    from robotap.drivers.sim.devices import SimWorld
+
+    world = SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                      camera_height=120, collision_force_n=15.0))
+    ph, arm = world.physics, world.arm
+    ph.settle_and_tare()
+    asyncio.run(arm.command_velocity(np.array([0.0, 0.0, 0.02, 0.0])))  # down, held
+    tripped_at = None
+    for k in range(6000):  # up to 12 s of physics, never a new command
+        ph.step(1)
+        if ph.collision_violation() is not None:
+            tripped_at = k
+            break
+    assert tripped_at is not None, "the arm never pressed 15 N on the table"
+    assert np.all(ph.controller.command == 0.0)  # stopped in the step that crossed it
+    why = ph.collision_violation()
+    assert "exceeds the collision threshold 15 N" in why
+    ph.step(500)  # 1 s later the arm has backed off the table's push; the trip holds
+    assert ph.collision_violation() == why
+    ph.set_ee_velocity(np.array([0.0, 0.0, -0.02, 0.0]))
+    assert np.all(ph.controller.command == 0.0)  # no motion until a reset
+    with pytest.raises(ArmFault, match="cartesian_reflex") as fault:
+        asyncio.run(arm.command_velocity(np.array([0.0, 0.0, -0.02, 0.0])))
+    assert fault.value.kind == "reflex"
+    world.reset(seed=1)
+    assert ph.collision_violation() is None
+
+
+@needs_panda
+def test_the_collision_reflex_does_not_watch_the_demonstrators_teaching():
+    from robotap.drivers.sim.devices import SimWorld
+
+    world = SimWorld.create(SimConfig(task="pick_place", robot="panda", camera_width=160,
+                                      camera_height=120, collision_force_n=15.0))
+    ph = world.physics
+    ph.settle_and_tare()
+    ph.set_ee_velocity(np.array([0.0, 0.0, 0.02, 0.0]))  # the script's own motion
+    pressed = 0.0
+    for _ in range(120):
+        ph.step(50)
+        pressed = max(pressed, float(np.abs(ph.wrench()[:3]).max()))
+    assert pressed > 15.0  # it did press past the threshold
+    assert ph.controller.command[2] == 0.02  # and nothing stopped it

@@ -122,6 +122,7 @@ class SimArm:
             v = v[[0, 1, 2, 5]]
         if v.shape != (4,):
             raise ValueError(f"velocity command must have 4 or 6 entries, got shape {v.shape}")
+        self.world.physics.watch_collisions()
         reflex = self.world.physics.reflex()
         if reflex is not None:
             # As the real Panda's reflexes: it stops, and the runtime latches a protective stop

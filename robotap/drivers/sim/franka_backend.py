@@ -119,6 +119,7 @@ class SimPandaBackend:
                            f"or pitch rate ({w_c[:2]!r} rad/s)", "command", True)
         if self.physics.controller.teaching:
             self.physics.set_teaching(False)
+        self.physics.watch_collisions()
         self.physics.set_ee_velocity(np.array([*v_c, w_c[2]]))
         self.physics.hold_velocity_until(self.physics.time_ns + round(hold_s * 1e9))
         self.sent.append((twist.copy(), float(hold_s)))
