@@ -125,7 +125,8 @@ class Physics:
         self.peak_force_n = 0.0
         # The collision reflex watches every physics step once runtime commands move the arm
         # (`watch_collisions`; the real arm's runs at 1 kHz, a sample at each 10 Hz command
-        # missed transients), and its trip holds until the next reset: why it stopped the arm.
+        # missed transients); its trip (why it stopped the arm) holds until a reset or an
+        # error recovery.
         self._reflex_limit = config.reflex_force_n
         self._watching = False
         self._collision_trip: str | None = None
@@ -188,6 +189,11 @@ class Physics:
             # next command or poll.
             self.controller.command = np.zeros(4)
             self._hold_until_ns = None
+
+    def recover_from_reflex(self) -> None:
+        """libfranka's automatic error recovery: the collision trip is cleared and the arm
+        obeys commands again (a force still above the threshold trips it at the next step)."""
+        self._collision_trip = None
 
     def watch_collisions(self) -> None:
         """From now on (until the next `reset_robot`) the collision reflex checks the F/T
@@ -270,9 +276,9 @@ class Physics:
 
     def collision_violation(self) -> str | None:
         """Why the Panda's Cartesian collision reflex stopped it or would stop it now, or
-        None: a trip since `watch_collisions` (held until the next reset), else the F/T force
-        now (tared, without its noise) above `SimConfig.reflex_force_n` on any axis (0: no
-        reflex)."""
+        None: a trip since `watch_collisions` (held until a reset or `recover_from_reflex`),
+        else the F/T force now (tared, without its noise) above `SimConfig.reflex_force_n` on
+        any axis (0: no reflex)."""
         if self._collision_trip is not None:
             return self._collision_trip
         limit = self._reflex_limit

@@ -187,6 +187,17 @@ async def test_the_collision_reflex_reaches_the_runtime_as_cartesian_reflex():
                 ph.step(50)
         assert fault.value.kind == "reflex" and fault.value.recoverable
         assert np.all(ph.controller.command == 0.0)
+        # Latched, as on the robot: the arm takes no motion until the error recovery.
+        with pytest.raises(ArmFault):
+            await arm.command_velocity(np.array([0.0, 0.0, -0.02, 0.0]))
+        up = np.array([0.0, 0.0, -0.02, 0.0])
+        ph.set_ee_velocity(up)
+        assert np.all(ph.controller.command == 0.0)
+        # The binding's recovery (the driver's `recover` polls first, and the fingers still
+        # press 15 N on the table: on the robot too it would trip again at once).
+        arm.backend.recover()
+        ph.set_ee_velocity(up)  # away from the table: obeyed again
+        np.testing.assert_array_equal(ph.controller.command, up)
 
 
 def test_arm_driver_franka_needs_the_panda_and_leaves_demo_signatures_alone():

@@ -133,7 +133,8 @@ class SimPandaBackend:
             raise ControlException(f"Motion aborted by reflex! [{name}] ({why})")
 
     def recover(self) -> None:
-        return None
+        # As `recover_from_errors` on the real arm: a collision reflex no longer holds it.
+        self.physics.recover_from_reflex()
 
     def set_guiding(self, axes: list[bool], elbow: bool) -> None:
         self.physics.controller.set_guiding_axes(tuple(bool(a) for a in axes))
