@@ -249,7 +249,7 @@ class Physics:
         if c.shape != (4,) or not np.all(np.isfinite(c)):
             raise ValueError(f"EE velocity command must be 4 finite numbers, got {command!r}")
         if self._collision_trip is not None:
-            c = np.zeros(4)  # stopped by its reflex: the arm moves again only after a reset
+            c = np.zeros(4)  # stopped by its reflex: it moves again after a reset or a recovery
         self.controller.command = c
         self._hold_until_ns = None
 
