@@ -180,11 +180,7 @@ class Physics:
             self.peak_force_n = float(peak)
         if (self._watching and self._collision_trip is None and self._reflex_limit > 0
                 and peak > self._reflex_limit):
-            force = np.array([s[i] - b[0], s[i + 1] - b[1], s[i + 2] - b[2]])
-            axis = int(np.argmax(np.abs(force)))
-            self._collision_trip = (
-                f"external force {force[axis]:+.1f} N along {'xyz'[axis]} at the flange exceeds "
-                f"the collision threshold {self._reflex_limit:g} N")
+            self._collision_trip = self._collision_now()
             # The arm stops itself at once, as the real one does; the driver hears why at its
             # next command or poll.
             self.controller.command = np.zeros(4)
@@ -281,6 +277,10 @@ class Physics:
         any axis (0: no reflex)."""
         if self._collision_trip is not None:
             return self._collision_trip
+        return self._collision_now()
+
+    def _collision_now(self) -> str | None:
+        """Why the tared F/T force now exceeds the reflex's threshold on some axis, or None."""
         limit = self._reflex_limit
         if limit <= 0:
             return None
