@@ -34,6 +34,14 @@ class SimClock:
         self.offset_ns = time.monotonic_ns() - self.physics.time_ns
         self.realtime = True
 
+    def catch_up_with_wall(self) -> None:
+        """Under real-time pacing, move `now_ns()` forward to the wall clock if it fell behind
+        while nobody drove time (between two runs: a plan being built, a demo being written).
+        Without this the next run would step physics flat out until it caught up, and actors
+        on the wall clock (the tracker's latency) would see the world in fast-forward. Never
+        moves time backwards."""
+        self.offset_ns = max(self.offset_ns, time.monotonic_ns() - self.physics.time_ns)
+
     def now_ns(self) -> int:
         return self.physics.time_ns + self.offset_ns
 
@@ -63,6 +71,8 @@ class SimClock:
     async def run(self, until_ns: int | None = None) -> None:
         """Drive time: wake sleepers in deadline order, stepping physics in between. Returns at
         `until_ns` (or runs until cancelled). Physics with no sleeper waiting stops moving."""
+        if self.realtime:
+            self.catch_up_with_wall()
         while True:
             await self._drain()
             self._sleepers = [s for s in self._sleepers if not s[2].done()]

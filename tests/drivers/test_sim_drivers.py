@@ -186,3 +186,32 @@ async def test_force_noise_option():
     r = np.array(readings)
     assert np.std(r[:, 2]) == pytest.approx(0.2, rel=0.2)
     assert abs(np.mean(r[:, 2])) < 0.05  # tared: noise around zero, not a bias
+
+
+async def test_a_realtime_clock_left_idle_starts_its_next_run_on_the_wall_clock():
+    """A real-time sim clock that nobody drove for a while (a plan was being built between
+    teaching and the run) resumes at the wall clock's time, not behind it: otherwise the run
+    would step physics flat out to catch up while the tracker works on the wall clock."""
+    import time
+
+    world = SimWorld.create(SimConfig(camera_width=64, camera_height=48))
+    clock = world.clock
+    clock.pace_realtime()
+    before = clock.now_ns()
+    time.sleep(0.4)  # idle: no run() steps the physics
+    assert clock.now_ns() == before
+    wall0 = time.monotonic_ns()
+    woke = []
+
+    async def sleeper():
+        t = clock.now_ns()
+        await clock.sleep_until(t + 200_000_000)
+        woke.append((t, time.monotonic_ns()))
+
+    task = asyncio.create_task(sleeper())
+    await clock.run(until_ns=max(before, wall0) + 1_000_000_000)
+    await task
+    [(started, woke_wall)] = woke
+    assert started >= wall0 - 5_000_000, (started - wall0) / 1e9  # re-anchored forward
+    assert woke_wall - wall0 >= 190_000_000  # the 0.2 s sleep took 0.2 s of wall time
+    assert clock.now_ns() >= before  # and time never went backwards
