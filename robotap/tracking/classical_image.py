@@ -46,14 +46,28 @@ def warped_patches(gray: np.ndarray, xy: np.ndarray, warps: np.ndarray, radius: 
     [n, 2, 2] (patch offset -> image offset), so they line up with the reference patches."""
     size = 2 * radius + 1
     out = np.empty((len(xy), size, size), np.float32)
-    centre = np.array([radius, radius], np.float64)
-    m = np.zeros((2, 3))
-    for k, (p, a) in enumerate(zip(xy, warps, strict=True)):
-        m[:, :2] = a
-        m[:, 2] = p - a @ centre
-        out[k] = cv2.warpAffine(gray, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+    # Every point's affine map at once ([n, 2, 3] float64: the warp, and the offset that puts
+    # the patch centre on the point); only the warps themselves are one OpenCV call each.
+    warps = np.asarray(warps)
+    m = np.empty((len(xy), 2, 3))
+    m[:, :, :2] = warps
+    m[:, :, 2] = np.asarray(xy) - (warps[:, :, 0] * np.float64(radius) + warps[:, :, 1] * np.float64(radius))
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for k in range(len(xy)):
+        out[k] = cv2.warpAffine(gray, m[k], (size, size), flags=flags,
+                                borderMode=cv2.BORDER_REPLICATE)
     return out
+
+
+def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distances [n, m] between points a [n, 2] and b [m, 2], in their dtype.
+
+    The same values as `np.linalg.norm(a[:, None] - b[None], axis=-1)` (which sums the two
+    squares and takes the root), without building and reducing the [n, m, 2] array: the
+    planner's tracking calls this for hundreds of points against hundreds every frame."""
+    dx = a[:, None, 0] - b[None, :, 0]
+    dy = a[:, None, 1] - b[None, :, 1]
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def similarity_steps(before: np.ndarray, after: np.ndarray, radius: float) -> np.ndarray:
@@ -65,7 +79,7 @@ def similarity_steps(before: np.ndarray, after: np.ndarray, radius: float) -> np
     eye = np.tile(np.eye(2, dtype=np.float32), (n, 1, 1))
     if n < 4:
         return eye
-    near = np.linalg.norm(before[:, None] - before[None], axis=-1) < radius  # [n, n]
+    near = pairwise_distances(before, before) < radius  # [n, n]
     count = near.sum(axis=1)
     w = near.astype(np.float64)
     mb = (w @ before) / count[:, None]
@@ -85,9 +99,15 @@ def similarity_steps(before: np.ndarray, after: np.ndarray, radius: float) -> np
 
 def normalised_tiles(tiles: np.ndarray) -> np.ndarray:
     """[n, B, B] float -> uint8 tiles with mean 128 and standard deviation 40 each."""
-    mean = tiles.mean(axis=(1, 2), keepdims=True)
-    std = tiles.std(axis=(1, 2), keepdims=True)
-    out = (tiles - mean) * (40.0 / np.maximum(std, 1.0)) + 128.0
+    # `tiles.mean` and `tiles.std` over axes (1, 2), spelt as the ufunc reductions they
+    # make (the same sums in the same order, so the same bits) without their Python layers:
+    # this runs once per LK alignment, mostly of a single tile.
+    n, count = tiles.shape[0], tiles.shape[1] * tiles.shape[2]
+    flat = tiles.reshape(n, count)
+    mean = np.add.reduce(flat, axis=1, keepdims=True) / count
+    centred = flat - mean
+    std = np.sqrt(np.add.reduce(centred * centred, axis=1, keepdims=True) / count)
+    out = (centred * (40.0 / np.maximum(std, 1.0)) + 128.0).reshape(tiles.shape)
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
@@ -151,7 +171,8 @@ def warp_patch(big: np.ndarray, scale: float, angle: float, radius: int, big_rad
 
 def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
                     search_radius: int, margin: float = 0.1, exclusion: int = 3,
-                    accept: float = -np.inf) -> tuple[np.ndarray | None, float] | None:
+                    accept: float = -np.inf, score_if_rejected: bool = True
+                    ) -> tuple[np.ndarray | None, float] | None:
     """Best normalised-correlation position of `template` within `search_radius` of `centre`.
 
     gray: the frame, uint8 or (cheaper when one frame is searched many times) float32.
@@ -160,7 +181,12 @@ def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
     `accept` (the caller would reject it: the sub-pixel fit is skipped).
     The score is lowered to the best correlation farther than `exclusion` px from the peak
     when that one is within `margin` of the peak (an ambiguous match scores as ambiguous).
+    score_if_rejected False: a caller that ignores the score of a rejected match gets
+    (None, the peak's raw score) as soon as the peak is below `accept`, without the ambiguity
+    check (the position and the score of an accepted match are the same either way).
     """
+    # This runs ~10^5 times per demo tracked (every lost or not yet found point, every
+    # frame): scalar Python arithmetic on purpose, numpy only for the window.
     h, w = gray.shape
     r = template.shape[0] // 2
     cx, cy = int(round(float(centre[0]))), int(round(float(centre[1])))
@@ -168,25 +194,33 @@ def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
     y0, y1 = max(cy - search_radius - r, 0), min(cy + search_radius + r + 1, h)
     if x1 - x0 < 2 * r + 1 or y1 - y0 < 2 * r + 1:
         return None
-    window = np.asarray(gray[y0:y1, x0:x1], np.float32)
-    score = cv2.matchTemplate(window, np.asarray(template, np.float32), cv2.TM_CCOEFF_NORMED)
-    iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-    best_raw = best = float(score[iy, ix])
+    window = gray[y0:y1, x0:x1]
+    if window.dtype != np.float32:
+        window = window.astype(np.float32)
+    if template.dtype != np.float32:
+        template = template.astype(np.float32)
+    score = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
+    rows, cols = score.shape
+    iy, ix = divmod(int(score.argmax()), cols)
+    peak = score[iy, ix]
+    best_raw = best = float(peak)
     # A smooth patch correlates almost as well a few pixels off as on target: such a peak is
     # no evidence of where the point is. Ask for a margin over everything outside the peak.
-    if not (0 < iy < score.shape[0] - 1 and 0 < ix < score.shape[1] - 1):
+    if not (0 < iy < rows - 1 and 0 < ix < cols - 1):
         # The best value on the window's border is the slope of a peak outside the window
         # (or of the image's border), not a location.
         return None
-    score_peak = score[iy - 1:iy + 2, ix - 1:ix + 2].copy()
+    if not score_if_rejected and best < accept:
+        return None, best
+    left, right, up, down = score[iy, ix - 1], score[iy, ix + 1], score[iy - 1, ix], score[iy + 1, ix]
     score[max(iy - exclusion, 0):iy + exclusion + 1, max(ix - exclusion, 0):ix + exclusion + 1] = -1.0
     rest = float(score.max())
     if best - rest < margin:
         best = min(best, rest)
     if best < accept:
         return None, best
-    dx = parabola_peak(score_peak[1, 0], best_raw, score_peak[1, 2])
-    dy = parabola_peak(score_peak[0, 1], best_raw, score_peak[2, 1])
+    dx = parabola_peak(left, best_raw, right)
+    dy = parabola_peak(up, best_raw, down)
     return np.array([x0 + ix + r + dx, y0 + iy + r + dy], np.float32), best
 
 

@@ -224,7 +224,7 @@ class PointSet:
         src = np.flatnonzero(moved & self.visible)
         if src.size == 0:
             return
-        d = np.linalg.norm(self.xy[lost, None, :] - self.xy[None, src, :], axis=-1)
+        d = im.pairwise_distances(self.xy[lost], self.xy[src])
         near = d < self.cfg.neighbour_radius_px  # [L, S]
         has = near.any(axis=1)
         if not has.any():
@@ -272,7 +272,8 @@ class PointSet:
         gray32 = self._frame32(gray)
         for i in idx:
             found = im.match_template(gray32, self.reference[i], self.xy[i],
-                                      cfg.local_search_radius_px, accept=cfg.prior_min_ncc)
+                                      cfg.local_search_radius_px, accept=cfg.prior_min_ncc,
+                                      score_if_rejected=False)
             if found is None or found[0] is None:
                 continue
             xy = found[0]
@@ -322,7 +323,7 @@ class PointSet:
             if mine.size < cfg.min_votes:
                 continue
             v = votes[mine]
-            close = np.linalg.norm(v[:, None] - v[None], axis=-1) < cfg.vote_tolerance_px
+            close = im.pairwise_distances(v, v) < cfg.vote_tolerance_px
             support = close.sum(axis=1)
             best = int(np.argmax(support))
             if support[best] < cfg.min_votes:
