@@ -216,12 +216,24 @@ def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
         return
     # Spawned, not forked: the parent may already run JAX's threads, which a fork would copy
     # in whatever state they are.
-    with ProcessPoolExecutor(min(workers, len(jobs)),
+    with ProcessPoolExecutor(min(workers, len(jobs)), initializer=_prepare_worker,
+                             initargs=(tracker,),
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        # The bound method travels with its tracker (which pickles as its config).
-        futures = {pool.submit(tracker.track_video, *args): d for d, args in jobs.items()}
+        # The bound method travels with its tracker (which pickles as its config). Longest
+        # video first: the last one to finish is then a short one.
+        order = sorted(jobs, key=lambda d: -len(jobs[d][0]))
+        futures = {pool.submit(tracker.track_video, *jobs[d]): d for d in order}
         for future in as_completed(futures):
             yield futures[future], future.result()
+
+
+def _prepare_worker(tracker: VideoTracker) -> None:
+    """A tracking worker's set-up: the tracker's own `prepare_worker_process()` if it has
+    one (the classical tracker's sets OpenCV's thread pool to one thread: the workers
+    already take one CPU each)."""
+    prepare = getattr(tracker, "prepare_worker_process", None)
+    if callable(prepare):
+        prepare()
 
 
 def _track_online(tracker: Tracker, features: QueryFeatures, demo: Demo, d: int,

@@ -94,6 +94,13 @@ class ClassicalTracker:
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["config"])
 
+    def prepare_worker_process(self) -> None:
+        """Called once in each worker process of a multi-process dense tracking: the workers
+        take one CPU each already, so OpenCV's own thread pool goes down to one thread (a
+        pool on every CPU in every worker has more threads than CPUs). The tracks do not
+        depend on OpenCV's thread count."""
+        cv2.setNumThreads(1)
+
     # -- Tracker protocol ----------------------------------------------------------------------
 
     def fingerprint(self) -> str:

@@ -43,3 +43,18 @@ def test_demos_tracked_in_worker_processes_give_the_same_tracks():
     for a, b in zip(one.tracks + one.visible, two.tracks + two.visible, strict=True):
         assert np.array_equal(a, b)
     assert any((v > 0.5).mean() > 0.5 for v in one.visible)  # it tracked something
+
+
+def test_each_tracking_worker_runs_opencv_on_one_thread():
+    import cv2
+
+    from robotap.planning.dense_tracking import _prepare_worker
+
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        _prepare_worker(ClassicalTracker())  # what each worker process runs first
+        assert cv2.getNumThreads() == 1
+        _prepare_worker(object())  # a tracker without the hook is left alone
+    finally:
+        cv2.setNumThreads(before)
