@@ -379,10 +379,23 @@ PAPER_SELECTION = SelectionMethod()
 
 def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: Tracker,
                           selection: SelectionMethod = PAPER_SELECTION,
-                          progress: bool = True) -> MotionPlan:
+                          progress: bool = True,
+                          timings: dict[str, float] | None = None) -> MotionPlan:
     """Read demos, track them with `tracker`, select and assemble, with the runtime config's
-    planning settings (`[planning]`)."""
+    planning settings (`[planning]`). `timings`, if given, receives the wall seconds of each
+    phase: "tracking", "clustering and selection", "extra tracking", "stages" (the second
+    selection and the stages' assembly)."""
+    import time
+
     from robotap.progress import Progress
+
+    clock = [time.perf_counter()]
+
+    def lap(phase: str) -> None:
+        now = time.perf_counter()
+        if timings is not None:
+            timings[phase] = timings.get(phase, 0.0) + now - clock[0]
+        clock[0] = now
 
     demos = [read_demo(p) for p in demo_paths]
     names = [Path(p).stem for p in demo_paths]
@@ -404,6 +417,7 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     workers = cfg.planning.workers
     dense = track_demos(demos, tracker, cfg.planning.dense, cache, report, anchors=anchors,
                         workers=workers)
+    lap("tracking")
 
     def selector(tracks: DenseTracks) -> Selector:
         if selection.make is not None:
@@ -418,6 +432,7 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     bar.close()
     select = selector(dense)
     extra = densify_queries(demos, segments, dense, select, cfg.planning)
+    lap("clustering and selection")
     if len(extra):
         bar = Progress(sum(len(d) for d in demos), f"tracking {len(extra)} extra points",
                        "frames", enabled=progress)
@@ -425,11 +440,13 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
                                                report, queries=extra, anchors=anchors,
                                                workers=workers))
         bar.close()
+        lap("extra tracking")
         select = selector(dense)
     plan = build_plan(demos, names, dense, tracker, cfg.planning, select, cfg.sim.task,
                       {"gripper_open": cfg.planning.gripper_open,
                        "planning": planning_settings(cfg.planning, selection)}, segments,
                       selection.name)
+    lap("stages")
     if left_out:
         plan = msgspec.structs.replace(plan, notes={
             **plan.notes, "left out": ", ".join(left_out) + " (events differ from the others')"})

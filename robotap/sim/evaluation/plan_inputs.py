@@ -41,9 +41,11 @@ def selection_method(cfg: RuntimeConfig, world=None) -> SelectionMethod:
 
 
 def build_plan_for(demo_paths: list[Path], cfg: RuntimeConfig,
-                   progress: bool = True) -> MotionPlan:
+                   progress: bool = True, timings: dict[str, float] | None = None
+                   ) -> MotionPlan:
     """`planning.build.build_plan_from_files` with the config's tracker and selection, plus
-    a SimWorld when the tracker is the oracle or the selection is the ground truth."""
+    a SimWorld when the tracker is the oracle or the selection is the ground truth
+    (`timings`: the phases' wall seconds, as there)."""
     from robotap.planning.build import build_plan_from_files
     from robotap.tracking.factory import make_tracker
 
@@ -53,4 +55,5 @@ def build_plan_for(demo_paths: list[Path], cfg: RuntimeConfig,
 
         world = SimWorld.create(cfg.sim)
     return build_plan_from_files(demo_paths, cfg, make_tracker(cfg.tracker, world),
-                                 selection_method(cfg, world), progress=progress)
+                                 selection_method(cfg, world), progress=progress,
+                                 timings=timings)
