@@ -80,7 +80,14 @@ def main(argv: list[str] | None = None) -> int:
     print("plan digest:", ", ".join(sorted(set(d[:12] for d in digests))))
     median = {phase.replace(" ", "_") + "_s": round(statistics.median(
         run.get(phase, 0.0) for run in runs), 2) for phase in (*PHASES, "total")}
+    # Warm: the first build fills the cache, the later ones are rebuilds; their median is
+    # what a rebuild costs, the first one's total what a first build does.
+    extra = ({"first_total_s": round(runs[0]["total"], 2),
+              "rebuild_total_s": round(statistics.median(r["total"] for r in runs[1:]), 2)}
+             if args.cache == "warm" and len(runs) > 1 else {})
     print(json.dumps({"bench": "plan_build", **what, "cache": args.cache, "builds": len(runs),
-                      **median, "plan_digest": digests[-1],
+                      **median, **extra,
+                      "total_s_each": [round(r["total"], 2) for r in runs],
+                      "plan_digest": digests[-1],
                       "same_plan_every_build": len(set(digests)) == 1}))
     return 0

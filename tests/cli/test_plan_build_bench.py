@@ -26,6 +26,13 @@ def test_plan_build_times_every_phase_and_names_the_plan(tmp_path, capsys):
     assert 0.8 * row["total_s"] <= sum(row[p] for p in phases) <= 1.2 * row["total_s"]
     assert row["tracking_s"] > 0.1 and row["stages"] >= 3
     assert any(line.startswith("plan digest: " + row["plan_digest"][:12]) for line in out)
+    assert len(row["total_s_each"]) == 2 and "rebuild_total_s" not in row  # cold: no rebuilds
+
+    # Warm: the second build finds the first one's tracks in the cache.
+    assert bench_main(["plan_build", *small, "--cache", "warm", "--repeat", "2"]) == 0
+    warm = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert warm["plan_digest"] == row["plan_digest"] and warm["same_plan_every_build"]
+    assert warm["rebuild_total_s"] < warm["first_total_s"]
 
 
 def test_plan_build_refuses_a_repeat_below_one(capsys):
