@@ -112,12 +112,14 @@ def cmd_build(args: argparse.Namespace) -> int:
     if not demos:
         raise InputError(f"--demos {args.demos}: no demo files (*.npz)")
     t0 = time.monotonic()
+    timings: dict[str, float] = {}
     try:
-        plan = build_plan_for(demos, cfg)
+        plan = build_plan_for(demos, cfg, timings=timings)
     except (PlanBuildError, DemoFormatError, ValueError) as exc:
         raise InputError(str(exc)) from None
     path = save_plan(args.out, plan)
-    print(f"wrote {path} ({len(plan.stages)} stages, {time.monotonic() - t0:.1f} s); "
+    phases = ", ".join(f"{name} {seconds:.1f} s" for name, seconds in timings.items())
+    print(f"wrote {path} ({len(plan.stages)} stages, {time.monotonic() - t0:.1f} s: {phases}); "
           f"summary in {summary_path(path)}")
     return 0
 

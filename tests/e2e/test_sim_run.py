@@ -189,6 +189,9 @@ def test_plan_build_and_show_commands(world, tmp_path):
                        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     assert out.exists() and out.with_name("again.plan.summary.txt").exists()
+    # It says where the time went, phase by phase.
+    assert re.search(r"stages, [\d.]+ s: tracking [\d.]+ s, clustering and selection [\d.]+ s, "
+                     r"(extra tracking [\d.]+ s, )?stages [\d.]+ s\)", p.stdout), p.stdout[-2000:]
     p = subprocess.run([sys.executable, "-m", "robotap.cli.plan", "show", str(out), "--demos",
                         str(root / "demos"), "--png", str(tmp_path / "png")],
                        cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
