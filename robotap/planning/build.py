@@ -389,13 +389,14 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
 
     from robotap.progress import Progress
 
-    clock = [time.perf_counter()]
+    last = time.perf_counter()
 
     def lap(phase: str) -> None:
+        nonlocal last
         now = time.perf_counter()
         if timings is not None:
-            timings[phase] = timings.get(phase, 0.0) + now - clock[0]
-        clock[0] = now
+            timings[phase] = now - last
+        last = now
 
     demos = [read_demo(p) for p in demo_paths]
     names = [Path(p).stem for p in demo_paths]

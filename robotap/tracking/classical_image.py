@@ -202,8 +202,7 @@ def match_template(gray: np.ndarray, template: np.ndarray, centre: np.ndarray,
     score = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
     rows, cols = score.shape
     iy, ix = divmod(int(score.argmax()), cols)
-    peak = score[iy, ix]
-    best_raw = best = float(peak)
+    best_raw = best = float(score[iy, ix])
     # A smooth patch correlates almost as well a few pixels off as on target: such a peak is
     # no evidence of where the point is. Ask for a margin over everything outside the peak.
     if not (0 < iy < rows - 1 and 0 < ix < cols - 1):
