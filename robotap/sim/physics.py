@@ -28,11 +28,17 @@ CAMERA = "wrist_cam"
 def add_textured_material(spec: mujoco.MjSpec, name: str, image: np.ndarray,
                           texrepeat: tuple[float, float] = (1.0, 1.0),
                           specular: float = 0.1, cube: bool = False) -> str:
-    """Register `image` ([H, W, 3] uint8) as a texture + material called `name`."""
+    """Register `image` as a texture + material called `name`.
+
+    image: [H, W, 3] uint8; with `cube`, one square face [S, S, 3] shown on all six faces, or
+        six faces stacked, [6 S, S, 3], each face its own (MuJoCo's order: +x -x +y -y +z -z).
+    """
     image = np.ascontiguousarray(image, dtype=np.uint8)
     h, w = image.shape[:2]
-    if cube:
-        # One image on all six faces: MuJoCo reads a cube texture as 6 stacked square faces.
+    if cube and h not in (w, 6 * w):
+        raise ValueError(f"a cube texture is one square face or six stacked, not {h}x{w}")
+    if cube and h == w:
+        # MuJoCo reads a cube texture as 6 stacked square faces.
         image = np.ascontiguousarray(np.concatenate([image] * 6, axis=0))
     tex = spec.add_texture(
         name=name,

@@ -43,6 +43,14 @@ def object_texture(seed: int, base_rgb: tuple[float, float, float], size: int = 
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
+def cube_faces(seed: int, base_rgb: tuple[float, float, float], size: int = 64) -> np.ndarray:
+    """Six `object_texture` faces of one colour, each its own marks, stacked: [6 size, size, 3].
+
+    A box with one image on all six faces shows the same patch on every side, which a point
+    tracker cannot tell apart (parts made of such boxes look alike from many views)."""
+    return np.concatenate([object_texture(seed * 10 + f, base_rgb, size) for f in range(6)])
+
+
 def target_texture(seed: int, size: int = 512) -> np.ndarray:
     """A target pad: rings and a cross under multi-scale colour noise and marks of many sizes.
 
@@ -87,13 +95,29 @@ def table_texture(seed: int, size: int = 512) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-def path_board_texture(seed: int, size: int = 256, stripe_halfwidth: float = 0.04) -> np.ndarray:
-    """A grey board with a dark stripe along its x axis (the press_slide path), and noise.
+def path_board_texture(seed: int, size: int = 512, stripe_halfwidth: float = 0.04) -> np.ndarray:
+    """A grey board with a dark stripe along its x axis (the press_slide path), under colour
+    noise of several octaves and marks of many sizes off the stripe.
 
-    `stripe_halfwidth` is a fraction of the board's extent in y (texture rows)."""
+    `stripe_halfwidth` is a fraction of the board's extent in y (texture rows). Smooth noise
+    alone (the board before) gave a point tracker nothing to hold: from the wrist camera the
+    board was a featureless grey field and a line, which its points slid along."""
     rng = np.random.default_rng(seed)
-    noise = value_noise(rng, size, 10)
-    img = (0.55 + 0.3 * noise)[..., None] * np.array([0.8, 0.9, 1.0])[None, None, :]
-    rows = np.abs(np.arange(size) - size / 2 + 0.5) / size < stripe_halfwidth
-    img[rows, size // 8 : size - size // 8] = (0.15, 0.1, 0.35)
+    yy, xx = np.mgrid[0:size, 0:size]
+    noise = (0.5 * value_noise(rng, size, 10) + 0.3 * value_noise(rng, size, 40)
+             + 0.2 * rng.random((size, size)))
+    img = (0.5 + 0.4 * noise)[..., None] * np.array([0.8, 0.9, 1.0])[None, None, :]
+    stripe = (np.abs(yy - size / 2 + 0.5) / size < stripe_halfwidth) & (
+        (xx >= size // 8) & (xx < size - size // 8))
+    for _ in range(500):
+        cx, cy = rng.integers(0, size, 2)
+        rad = int(rng.integers(2, 11))
+        y0, y1, x0, x1 = max(0, cy - rad), min(size, cy + rad), max(0, cx - rad), min(size, cx + rad)
+        wy, wx = yy[y0:y1, x0:x1] - cy, xx[y0:y1, x0:x1] - cx
+        if rng.random() < 0.5:
+            mask = wx**2 + wy**2 < rad * rad
+        else:
+            mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
+        img[y0:y1, x0:x1][mask] = rng.choice([0.08, 0.95]) * (0.6 + 0.4 * rng.random(3))
+    img[stripe] = (0.15, 0.1, 0.35)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)

@@ -36,10 +36,11 @@ def add_box(spec: mujoco.MjSpec, name: str, half: tuple[float, float, float], ma
 
 
 def add_cylinder(spec: mujoco.MjSpec, name: str, radius: float, half_height: float, mass: float,
-                 texture_seed: int, color_index: int) -> None:
-    """A free-floating textured upright cylinder."""
+                 texture_seed: int, color_index: int,
+                 texrepeat: tuple[float, float] = (2.0, 1.0)) -> None:
+    """A free-floating textured upright cylinder (its 2D texture `texrepeat` times over)."""
     img = textures.object_texture(texture_seed, _PALETTE[color_index % len(_PALETTE)])
-    mat = add_textured_material(spec, name, img, texrepeat=(2, 1))
+    mat = add_textured_material(spec, name, img, texrepeat=texrepeat)
     body = spec.worldbody.add_body(name=name, pos=[0, 0, half_height])
     body.add_freejoint(name=name)
     body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, half_height, 0],

@@ -27,10 +27,16 @@ class Insert(Task):
     release_target = "fixture"
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
+        # The peg's texture once over, and each of the fixture's walls and faces its own: with
+        # one image repeated (the peg's twice across its top, every wall's faces the same) the
+        # parts had exact copies of themselves 10-40 mm apart, and the classical tracker's
+        # live matches jumped between them (insert, classical: 0/20 held out at 045b358).
         add_cylinder(spec, "peg", PEG_RADIUS, PEG_HALF_HEIGHT, 0.03, texture_seed=31,
-                     color_index=0)
-        add_textured_material(spec, "fixture",
-                              textures.object_texture(32, (0.2, 0.5, 0.9), size=64), cube=True)
+                     color_index=0, texrepeat=(1.0, 1.0))
+        for i in range(4):
+            add_textured_material(spec, f"fixture_wall{i}",
+                                  textures.cube_faces(32 + i, (0.2, 0.5, 0.9), size=64),
+                                  cube=True)
         body = spec.worldbody.add_body(name="fixture", pos=[0, 0, 0])
         body.add_freejoint(name="fixture")
         off = HOLE_HALF + WALL_T / 2
@@ -41,7 +47,7 @@ class Insert(Task):
                                             (0, -off, HOLE_HALF, WALL_T / 2)]):
             body.add_geom(name=f"fixture_wall{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
                           size=[hx, hy, WALL_HALF_H], pos=[x, y, WALL_HALF_H], mass=0.5,
-                          material="fixture", friction=[0.6, 0.005, 0.0001])
+                          material=f"fixture_wall{i}", friction=[0.6, 0.005, 0.0001])
         add_distractors(spec, 2, seed=130)
 
     def place_objects(self, physics: Physics, rng: np.random.Generator) -> None:
