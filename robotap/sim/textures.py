@@ -51,6 +51,25 @@ def cube_faces(seed: int, base_rgb: tuple[float, float, float], size: int = 64) 
     return np.concatenate([object_texture(seed * 10 + f, base_rgb, size) for f in range(6)])
 
 
+def scatter_marks(img: np.ndarray, rng: np.random.Generator, count: int, max_radius: int,
+                  shades: tuple[float, float], tint: tuple[float, float]) -> None:
+    """Paint `count` marks into `img` ([S, S, 3] float, in place): discs or 2:1 bars of radius
+    2..`max_radius` texels at random places, each dark or light (`shades`) times a random
+    colour `tint[0] + tint[1] * U(0, 1)` per channel: corners and blobs at many scales."""
+    size = img.shape[0]
+    yy, xx = np.mgrid[0:size, 0:size]
+    for _ in range(count):
+        cx, cy = rng.integers(0, size, 2)
+        rad = int(rng.integers(2, max_radius + 1))
+        y0, y1, x0, x1 = max(0, cy - rad), min(size, cy + rad), max(0, cx - rad), min(size, cx + rad)
+        wy, wx = yy[y0:y1, x0:x1] - cy, xx[y0:y1, x0:x1] - cx
+        if rng.random() < 0.5:
+            mask = wx**2 + wy**2 < rad * rad
+        else:
+            mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
+        img[y0:y1, x0:x1][mask] = rng.choice(list(shades)) * (tint[0] + tint[1] * rng.random(3))
+
+
 def target_texture(seed: int, size: int = 512) -> np.ndarray:
     """A target pad: rings and a cross under multi-scale colour noise and marks of many sizes.
 
@@ -70,16 +89,7 @@ def target_texture(seed: int, size: int = 512) -> np.ndarray:
                    axis=-1) * (0.7 + 0.5 * noise[..., None])
     cross = (np.abs(xx - size / 2) < size / 40) | (np.abs(yy - size / 2) < size / 40)
     img[cross] = np.array([0.1, 0.1, 0.6]) * (0.6 + 0.8 * noise[cross][:, None])
-    for _ in range(600):
-        cx, cy = rng.integers(0, size, 2)
-        rad = int(rng.integers(2, 13))
-        y0, y1, x0, x1 = max(0, cy - rad), min(size, cy + rad), max(0, cx - rad), min(size, cx + rad)
-        wy, wx = yy[y0:y1, x0:x1] - cy, xx[y0:y1, x0:x1] - cx
-        if rng.random() < 0.5:
-            mask = wx**2 + wy**2 < rad * rad
-        else:
-            mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
-        img[y0:y1, x0:x1][mask] = rng.choice([0.05, 1.0]) * (0.5 + 0.5 * rng.random(3))
+    scatter_marks(img, rng, 600, max_radius=12, shades=(0.05, 1.0), tint=(0.5, 0.5))
     img[r > 0.97] = (0.05, 0.05, 0.05)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
@@ -109,15 +119,6 @@ def path_board_texture(seed: int, size: int = 512, stripe_halfwidth: float = 0.0
     img = (0.5 + 0.4 * noise)[..., None] * np.array([0.8, 0.9, 1.0])[None, None, :]
     stripe = (np.abs(yy - size / 2 + 0.5) / size < stripe_halfwidth) & (
         (xx >= size // 8) & (xx < size - size // 8))
-    for _ in range(500):
-        cx, cy = rng.integers(0, size, 2)
-        rad = int(rng.integers(2, 11))
-        y0, y1, x0, x1 = max(0, cy - rad), min(size, cy + rad), max(0, cx - rad), min(size, cx + rad)
-        wy, wx = yy[y0:y1, x0:x1] - cy, xx[y0:y1, x0:x1] - cx
-        if rng.random() < 0.5:
-            mask = wx**2 + wy**2 < rad * rad
-        else:
-            mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
-        img[y0:y1, x0:x1][mask] = rng.choice([0.08, 0.95]) * (0.6 + 0.4 * rng.random(3))
+    scatter_marks(img, rng, 500, max_radius=10, shades=(0.08, 0.95), tint=(0.6, 0.4))
     img[stripe] = (0.15, 0.1, 0.35)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
