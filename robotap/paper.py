@@ -58,6 +58,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_CONTROLLER}: x1.01 per step in phase 2"),
     PaperConstant("control.targets.final_target", "mean",
                   f"{_CONTROLLER}: the visibility-weighted average across demos"),
+    PaperConstant("control.targets.final_settle_s", 0.0,
+                  f"{_CONTROLLER}: phase 2 ends when the growing threshold is met"),
     PaperConstant("control.search.yaw_rate", 0.0, "Sec. Robot controller: no search when points are lost"),
     PaperConstant("control.retry.max_retries", 0, "Sec. Conclusion: executed without re-planning"),
     PaperConstant("control.reacquire.after_s", 0.0,

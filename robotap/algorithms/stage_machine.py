@@ -208,8 +208,9 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     lost_since_s: since when a servo/force stage that had chosen a demo has had too few of
         its points in view to servo (None: it has them); found_since_s: since when it has had
         them again (the search ends once that lasts `SearchParams.after_s`).
-    best_error_px, best_since_s: the lowest point error on the current demo frame (follow
-        phase) and since when it has stood (`ReacquireParams`); reacquisitions: how many times
+    best_error_px, best_since_s: the lowest point error on the current goal (a follow frame,
+        or the final phase's) and since when it has stood (`ReacquireParams`,
+        `TargetParams.final_settle_s`); reacquisitions: how many times
         the tracker was asked to find its points again in this run.
     """
 
@@ -587,7 +588,8 @@ class StageMachine:
         status = self._status(state, now, error_px=error, threshold_px=threshold,
                               points_used=result.selection.count)
         state = self._watch_stall(state, now, error)
-        progress, done = advance_progress(progress, error < threshold and force_ok,
+        state, settled = self._watch_settle(state, now, error)
+        progress, done = advance_progress(progress, (error < threshold or settled) and force_ok,
                                           seg.num_frames)
         if (progress.phase, progress.frame_index) != (state.phase, state.frame_index):
             # A new goal: its error is not comparable with the last one's.
@@ -619,6 +621,19 @@ class StageMachine:
             return state
         return msgspec.structs.replace(state, best_error_px=math.inf, best_since_s=None,
                                        reacquisitions=state.reacquisitions + 1)
+
+    def _watch_settle(self, state: MachineState, now: float, error: float
+                      ) -> tuple[MachineState, bool]:
+        """`TargetParams.final_settle_s`: note progress of the final phase's point error;
+        True once none has come for that long (the phase ends as if its threshold were met).
+        Shares the best-error fields with `_watch_stall`, which watches the follow phase only."""
+        t = self.params.targets
+        if t.final_settle_s <= 0.0 or state.phase != "final" or not math.isfinite(error):
+            return state, False
+        if state.best_since_s is None or error < state.best_error_px * (
+                1.0 - t.final_settle_improvement):
+            return msgspec.structs.replace(state, best_error_px=error, best_since_s=now), False
+        return state, now - state.best_since_s >= t.final_settle_s
 
     def _advance_after(self, state: MachineState, outputs: StepOutputs
                        ) -> tuple[MachineState, StepOutputs]:

@@ -55,6 +55,12 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         different camera yaws (a grasped object held at another angle) break it, and their
         plain mean is a shrunken, smeared pattern: the servo then stops high (a smaller
         pattern is a farther camera) and releases above the target.
+    final_settle_s: an extension (paper: 0, off): the final phase also ends once its error
+        has not fallen below (1 - `final_settle_improvement`) of its best for this long. A
+        tracker whose live points and goals disagree by a few pixels leaves the servo at
+        rest above a floor the paper's threshold (2 px, x1.01 a step) takes 15-30 s to
+        grow past; this ends the wait once the arm has stopped getting closer.
+    final_settle_improvement: what counts as getting closer, a fraction of the best error.
     """
 
     follow_threshold_px: Annotated[float, msgspec.Meta(gt=0.0)] = 12.0
@@ -66,6 +72,8 @@ class TargetParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_common_points: Annotated[int, msgspec.Meta(ge=1)] = 8
     follow_threshold_growth: Annotated[float, msgspec.Meta(ge=1.0)] = 1.0
     final_target: Literal["mean", "registered"] = "mean"
+    final_settle_s: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 0.0
+    final_settle_improvement: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.1
 
 
 _DEFAULT_TARGETS = TargetParams()  # frozen: safe to share as a default

@@ -611,3 +611,48 @@ def test_the_final_phase_never_asks_for_re_acquisition():
     for k in range(15):  # 2.4 px off, under the growing threshold only after a while
         s, out = sm.step(s, _obs(0.3 + 0.1 * k, goal + [1.9 + 0.5, 0.0]))
         assert out.query_generation == 0
+
+
+# --- the final phase's settle (an extension) -------------------------------------------------
+
+def _in_final(sm):
+    tracks, _ = _follow_plan()
+    s = sm.initial_state()
+    for k in range(3):  # frames 0, 1, 2 met: the final phase
+        s, _ = sm.step(s, _obs(0.1 * k, tracks[0, k]))
+    assert s.phase == "final"
+    return s, tracks[0, -1] + [4.0 / 3.0, 0.0]  # the visibility-weighted final goal
+
+
+def test_a_final_phase_at_rest_above_its_threshold_ends_after_final_settle_s():
+    from robotap.algorithms.targets import TargetParams
+
+    _, plan = _follow_plan()
+    sm = StageMachine(plan, StageMachineParams(targets=TargetParams(final_settle_s=1.0)))
+    s, goal = _in_final(sm)
+    # Closing in by 15 % a step is getting closer: no settle, though the error stays far above
+    # the paper's threshold (2 px x 1.01 a step) all along.
+    err, t = 60.0, 0.3
+    for _ in range(15):
+        s, out = sm.step(s, _obs(t, goal + [err, 0.0]))
+        assert s.phase == "final" and out.outcome == "running"
+        err, t = err * 0.85, t + 0.1
+    # Then at rest 5.2 px off: the first step at rest is the best, 1 s later the stage ends.
+    rest = t
+    while s.phase == "final":
+        s, out = sm.step(s, _obs(t, goal + [err, 0.0]))
+        t += 0.1
+        assert t - rest < 1.25
+    assert out.outcome == "succeeded" and math.isclose(t - 0.1 - rest, 1.0, abs_tol=1e-9)
+
+
+def test_without_final_settle_the_same_rest_waits_for_the_threshold():
+    _, plan = _follow_plan()
+    sm = StageMachine(plan)  # the paper: the threshold alone ends the final phase
+    s, goal = _in_final(sm)
+    steps = 0
+    while s.phase == "final":
+        s, out = sm.step(s, _obs(0.3 + 0.1 * steps, goal + [5.2, 0.0]))
+        steps += 1
+    # 2 * 1.01**n > 5.2 first at n = 97: 9.7 s of rest instead of 1 s.
+    assert out.outcome == "succeeded" and steps == 1 + math.ceil(math.log(5.2 / 2) / math.log(1.01))
