@@ -14,6 +14,7 @@ measure the paper's against; this package never imports the simulator).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -385,8 +386,6 @@ def build_plan_from_files(demo_paths: list[Path], cfg: RuntimeConfig, tracker: T
     planning settings (`[planning]`). `timings`, if given, receives the wall seconds of each
     phase: "tracking", "clustering and selection", "extra tracking", "stages" (the second
     selection and the stages' assembly)."""
-    import time
-
     from robotap.progress import Progress
 
     last = time.perf_counter()

@@ -67,7 +67,7 @@ def scatter_marks(img: np.ndarray, rng: np.random.Generator, count: int, max_rad
             mask = wx**2 + wy**2 < rad * rad
         else:
             mask = (np.abs(wx) < rad) & (np.abs(wy) < max(1, rad // 2))
-        img[y0:y1, x0:x1][mask] = rng.choice(list(shades)) * (tint[0] + tint[1] * rng.random(3))
+        img[y0:y1, x0:x1][mask] = rng.choice(shades) * (tint[0] + tint[1] * rng.random(3))
 
 
 def target_texture(seed: int, size: int = 512) -> np.ndarray:
@@ -113,12 +113,10 @@ def path_board_texture(seed: int, size: int = 512, stripe_halfwidth: float = 0.0
     alone (the board before) gave a point tracker nothing to hold: from the wrist camera the
     board was a featureless grey field and a line, which its points slid along."""
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size]
     noise = (0.5 * value_noise(rng, size, 10) + 0.3 * value_noise(rng, size, 40)
              + 0.2 * rng.random((size, size)))
     img = (0.5 + 0.4 * noise)[..., None] * np.array([0.8, 0.9, 1.0])[None, None, :]
-    stripe = (np.abs(yy - size / 2 + 0.5) / size < stripe_halfwidth) & (
-        (xx >= size // 8) & (xx < size - size // 8))
     scatter_marks(img, rng, 500, max_radius=10, shades=(0.08, 0.95), tint=(0.6, 0.4))
-    img[stripe] = (0.15, 0.1, 0.35)
+    rows = np.abs(np.arange(size) - size / 2 + 0.5) / size < stripe_halfwidth
+    img[rows, size // 8 : size - size // 8] = (0.15, 0.1, 0.35)
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
