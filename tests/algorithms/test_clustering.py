@@ -257,3 +257,25 @@ def test_restarts_in_threads_give_the_same_clustering():
     assert a.final_loss == b.final_loss
     for name in ("cos", "sin", "trans"):
         np.testing.assert_array_equal(getattr(a.motions, name), getattr(b.motions, name))
+
+
+def test_refit_in_scans_of_the_phase_length_is_the_same_fit(monkeypatch):
+    """The refit runs as scans of `steps_per_phase` steps (the program the phases compiled)
+    plus a remainder: the same steps as one scan of `refine_steps`, bit for bit."""
+    assert fit._chunks(300, 100) == [100, 100, 100]
+    assert fit._chunks(250, 100) == [100, 100, 50]
+    assert fit._chunks(30, 100) == [30]
+    scene = make_rigid_scene(2, 64, 32, seed=4)
+    params = ClusterParams(steps_per_phase=10, loss_frames=16, train_centroids=False,
+                           refine_steps=25)
+    calls = []
+    chunked = fit._chunks
+    monkeypatch.setattr(fit, "_chunks", lambda steps, size: calls.append((steps, size))
+                        or chunked(steps, size))
+    a = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 2, params, seed=1)
+    assert calls == [(25, 10)]
+    monkeypatch.setattr(fit, "_chunks", lambda steps, size: [steps])  # one 25-step scan
+    b = cluster_tracks(scene.tracks, scene.visible, scene.image_size, 2, params, seed=1)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.sum_errors, b.sum_errors)
+    assert a.final_loss == b.final_loss

@@ -539,10 +539,15 @@ def _fit_once(
         # Plain fit of the final clusters (not in the reference, whose last deletion lands on
         # its last step): lets the survivors absorb the deleted clusters' points.
         state = state._replace(opt_state=opt.init(state.net), since_event=jnp.float32(0.0))
-        state, _, _ = _run_phase(
-            state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
-            jnp.float32(max(total, 1)), **(static | {"steps": params.refine_steps or params.steps_per_phase}),
-        )
+        # In scans of the phases' own length where it divides the refit (the planner's 300
+        # = 3 x 100): the same steps one after another, without compiling a second program
+        # (~7 s on this CPU); a remainder runs as one scan of its own length.
+        for steps in _chunks(params.refine_steps or params.steps_per_phase,
+                             params.steps_per_phase):
+            state, _, _ = _run_phase(
+                state, data, jnp.asarray(active), jnp.int32(_FIT), jnp.float32(1.0),
+                jnp.float32(max(total, 1)), **(static | {"steps": steps}),
+            )
         done += 1
         on_phase(done, "refit of the final clusters")
 
@@ -555,6 +560,11 @@ def _fit_once(
     cos, sin, trans = _motions(state.net, state.bn, data[3], data[5])
     keep = jnp.asarray(np.flatnonzero(active))
     return errors_all, (cos[:, keep], sin[:, keep], trans[:, keep])
+
+
+def _chunks(steps: int, size: int) -> list[int]:
+    """`steps` as whole runs of `size` and one shorter remainder (if any), in that order."""
+    return [size] * (steps // size) + ([steps % size] if steps % size else [])
 
 
 _encode = jax.jit(model.encode_points)
