@@ -102,3 +102,27 @@ def test_press_slide_tool_slides_on_the_boards_own_friction():
                      int(m.geom_bodyid[d.contact[i].geom2])} == {tool, plate}]
     assert frictions, "the tool does not rest on the board"
     assert frictions == pytest.approx([0.3] * len(frictions))
+
+
+def test_press_slide_reports_where_the_gripped_tool_sat(monkeypatch):
+    # The demonstrator grips the tool centred between the jaws, its centre 15 mm below the
+    # TCP plus the ~2 mm the tool sags in the grip. The figures read the ground truth: a
+    # script that grips 6 mm higher up the tool moves the depth by as much.
+    from robotap.sim.tasks import press_slide
+
+    task, ph = _world("press_slide")
+    result = run_episode(ph, task, 0, record=False)
+    assert result.success, result.score
+    offset, depth = task.grip()
+    assert abs(offset) < 0.5 and 15.0 < depth < 19.0, (offset, depth)
+    assert result.score["grip_offset_mm"] == offset and result.score["grip_depth_mm"] == depth
+
+    task.after_reset(ph)
+    assert np.isnan(task.grip()).all()  # nothing measured before the tool touches the board
+    # The script's grasp height is 15 mm below the tool's top (TOOL_HALF[2] read at run time).
+    half = press_slide.TOOL_HALF
+    monkeypatch.setattr(press_slide, "TOOL_HALF", (half[0], half[1], half[2] + 0.003))
+    run_episode(ph, task, 0, record=False)
+    higher_offset, higher_depth = task.grip()
+    assert abs(higher_offset) < 0.5
+    assert higher_depth - depth == pytest.approx(6.0, abs=1.0), (depth, higher_depth)

@@ -2,7 +2,10 @@
 the board (the paper's gluing analogue); score = path error (mm) and force error (N).
 
 The force is the true contact force between tool and board (privileged), sampled at each
-control step while in contact."""
+control step while in contact. Where the tool sits in the gripper while it presses (also
+privileged) is reported beside the score: the servo moves the camera, to which the tool is
+fixed, so a tool gripped off where the demos gripped it is carried off the path by as much.
+The scripted demonstrator grips it centred between the jaws, its centre 17 mm below the TCP."""
 
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import numpy as np
 
 from robotap.sim import textures
 from robotap.sim.physics import Physics, add_textured_material
+from robotap.sim.robot import TCP_IN_EE
 from robotap.sim.tasks.base import Task, add_box, add_distractors, sample_layout
 
 TOOL_HALF = (0.014, 0.014, 0.03)
@@ -31,6 +35,7 @@ class PressSlide(Task):
 
     def __init__(self) -> None:
         self._samples: list[tuple[float, float, float]] = []  # (path s, lateral err, force)
+        self._grip: list[np.ndarray] = []  # the tool centre in the TCP frame (EE axes), m
 
     def add_objects(self, spec: mujoco.MjSpec) -> None:
         add_box(spec, "tool", TOOL_HALF, 0.05, texture_seed=41, color_index=5, friction=0.8)
@@ -59,6 +64,7 @@ class PressSlide(Task):
 
     def after_reset(self, physics: Physics) -> None:
         self._samples = []
+        self._grip = []
 
     def path_world(self, physics: Physics, points: int = 8) -> np.ndarray:
         """The path on the board's top face, [points, 3] world coordinates."""
@@ -77,6 +83,17 @@ class PressSlide(Task):
         r = physics.body_rotation("board")
         tool_local = r.T @ (physics.body_position("tool") - c)
         self._samples.append((float(tool_local[0]), float(tool_local[1]), force))
+        ee_pos, ee_rot = physics.ee_pose()
+        self._grip.append(ee_rot.T @ (physics.body_position("tool") - ee_pos) - TCP_IN_EE)
+
+    def grip(self) -> tuple[float, float]:
+        """Where the tool sat in the gripper while pressing, medians over the contact samples
+        (mm; NaN without contact): along the jaws (the EE y axis; 0 = centred, + towards the
+        image bottom) and the tool centre's depth below the TCP (along the optical axis)."""
+        if not self._grip:
+            return math.nan, math.nan
+        offset, depth = np.median(np.asarray(self._grip)[:, 1:], axis=0) * 1000.0
+        return float(offset), float(depth)
 
     def figures(self) -> tuple[float, float, float]:
         """(coverage of the path in [0, 1], mean lateral error m, mean |force - 1.5| N)."""
@@ -98,5 +115,7 @@ class PressSlide(Task):
 
     def score(self, physics: Physics) -> dict[str, float]:
         coverage, path_err, force_err = self.figures()
+        along_jaws, depth = self.grip()
         return {"path_error_mm": path_err * 1000, "force_error_n": force_err,
-                "path_coverage": coverage}
+                "path_coverage": coverage, "grip_offset_mm": along_jaws,
+                "grip_depth_mm": depth}
