@@ -167,10 +167,12 @@ class PointTracks(Message, frozen=True, kw_only=True):
 class QuerySelection(Message, frozen=True, kw_only=True):
     """Which plan stage's query set the tracker should run (-1: none). generation: a new value
     for the same stage makes the tracker find its points again from the query features (the
-    stage machine's re-acquisition after a stall)."""
+    stage machine's re-acquisition after a stall). queries: "stage", the stage's features, or
+    "final", its segment's `final_features` (queried where the demos end; the final phase)."""
 
     stage: StageIndex
     generation: Annotated[int, msgspec.Meta(ge=0)] = 0
+    queries: Literal["stage", "final"] = "stage"
 
 
 ServoPhase = Literal["select", "follow", "final"]

@@ -78,12 +78,18 @@ class SegmentArrays(NamedTuple):
     visibility: np.ndarray  # [D, T, N] float32
 
 
-class ServoSegment(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True):
+class ServoSegment(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True,
+                   omit_defaults=True):
     """What a servo or force stage servoes on: its active points and the demos' tracks of them.
 
     point_ids: NDArray [N] int32, ids of the active points in the plan builder's query set
         (`PointTracks.point_ids` carry them, so a consumer can tell which stage tracks are for).
     features: the points' query features (backend + fingerprint + per-point arrays, count N).
+    final_features: None, or the same N points' query features taken where the segment ends
+        (`planning.final_queries`): the tracker finds the points again from these when the
+        stage enters its final phase, whose goal is that end view (a live track that has
+        followed the points from far away has drifted by then). Fields at their defaults are
+        left out of the file (`omit_defaults`), so plans without them keep their digests.
     target_tracks: NDArray [D, T, N, 2] float32, (x, y) pixels, demo d at resampled frame t.
     target_visibility: NDArray [D, T, N] float32 in [0, 1].
     image_size: (H, W) of the images the tracks are in (and the live camera must have).
@@ -99,6 +105,7 @@ class ServoSegment(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fie
     # Per demo, the frame index (in the demo file) of the segment's last resampled frame:
     # where its goal comes from (for displays; may be empty).
     end_frames: list[int] = []
+    final_features: QueryFeatures | None = None
 
     def arrays(self) -> SegmentArrays:
         return SegmentArrays(
@@ -215,6 +222,7 @@ def make_servo_segment(
     point_ids: np.ndarray | None = None,
     demo_names: list[str] | None = None,
     end_frames: list[int] | None = None,
+    final_features: QueryFeatures | None = None,
 ) -> ServoSegment:
     """Pack numpy arrays into a `ServoSegment` (casting to the file's dtypes; ids default to
     0..N-1)."""
@@ -230,7 +238,33 @@ def make_servo_segment(
         image_size=(int(image_size[0]), int(image_size[1])),
         demo_names=list(demo_names or []),
         end_frames=[int(f) for f in (end_frames or [])],
+        final_features=final_features,
     )
+
+
+def _feature_problems(features: QueryFeatures, where: str, n: int, plan: MotionPlan
+                      ) -> list[str]:
+    """What is wrong with a segment's query features for its N points and the plan's tracker."""
+    problems: list[str] = []
+    if features.count != n:
+        problems.append(f"{where}.count is {features.count}, the tracks have N = {n}")
+    for key, arr in features.arrays.items():
+        if not arr.shape or arr.shape[0] != features.count:
+            problems.append(
+                f"{where}.arrays[{key!r}]: leading dimension {arr.shape} is not count "
+                f"{features.count}"
+            )
+    if features.backend != plan.tracker_backend:
+        problems.append(
+            f"{where}.backend is {features.backend!r}, the plan's tracker is "
+            f"{plan.tracker_backend!r}"
+        )
+    if features.fingerprint != plan.tracker_fingerprint:
+        problems.append(
+            f"{where}.fingerprint {features.fingerprint!r} differs from the plan's "
+            f"tracker fingerprint {plan.tracker_fingerprint!r}"
+        )
+    return problems
 
 
 def _segment_problems(seg: ServoSegment, where: str, plan: MotionPlan) -> list[str]:
@@ -262,24 +296,10 @@ def _segment_problems(seg: ServoSegment, where: str, plan: MotionPlan) -> list[s
         problems.append(f"{where}.point_ids: expected ({n},) int32, got {ids.shape} {ids.dtype}")
     elif np.unique(ids).size != n:
         problems.append(f"{where}.point_ids: ids are not unique")
-    if seg.features.count != n:
-        problems.append(f"{where}.features.count is {seg.features.count}, the tracks have N = {n}")
-    for key, arr in seg.features.arrays.items():
-        if not arr.shape or arr.shape[0] != seg.features.count:
-            problems.append(
-                f"{where}.features.arrays[{key!r}]: leading dimension {arr.shape} is not count "
-                f"{seg.features.count}"
-            )
-    if seg.features.backend != plan.tracker_backend:
-        problems.append(
-            f"{where}.features.backend is {seg.features.backend!r}, the plan's tracker is "
-            f"{plan.tracker_backend!r}"
-        )
-    if seg.features.fingerprint != plan.tracker_fingerprint:
-        problems.append(
-            f"{where}.features.fingerprint {seg.features.fingerprint!r} differs from the plan's "
-            f"tracker fingerprint {plan.tracker_fingerprint!r}"
-        )
+    for name in ("features", "final_features"):
+        features = getattr(seg, name)
+        if features is not None:
+            problems += _feature_problems(features, f"{where}.{name}", n, plan)
     h, w = seg.image_size
     if h <= 0 or w <= 0:
         problems.append(f"{where}.image_size must be positive (H, W), got {seg.image_size}")

@@ -82,6 +82,8 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_SELECTION}: the voted clusters' points"),
     PaperConstant("planning.clean_tracks", False, f"{_SELECTION}: no track cleaning"),
     PaperConstant("planning.stage_queries", "dense", "Sec. Temporal and Spatial Decomposition: one query per point"),
+    PaperConstant("planning.final_queries", "none",
+                  "Sec. Temporal and Spatial Decomposition: one query set per stage"),
     PaperConstant("planning.densify_points", 0, "Sec. Temporal and Spatial Decomposition: randomly selected points"),
     PaperConstant("planning.max_clusters", 12, _CLUSTER),
     PaperConstant("planning.final_clusters", 7, _CLUSTER),

@@ -172,7 +172,7 @@ class SequencerActor(Actor):
         seq = tracks.frame_seq if tracks is not None else -1
         self.publish(topics.TRACKER_QUERY, m.QuerySelection(
             stamp_ns=now, source=self.name, stage=self._query(out.query_stage),
-            generation=out.query_generation))
+            generation=out.query_generation, queries=out.query_set))
         st = out.status
         if st.index in self._tare_at and st.index not in self._tared:
             self._tared.add(st.index)

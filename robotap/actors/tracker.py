@@ -2,8 +2,9 @@
 camera frame (latest-wins: never a queue of stale frames) and publishes the tracks with the
 frame's capture time and sequence number.
 
-The sequencer says which stage's query set to run (`TRACKER_QUERY`); switching sets calls
-`Tracker.set_queries`, which resets the online state of the points. In simulation the step
+The sequencer says which stage's query set to run (`TRACKER_QUERY`): the stage's features,
+or in its final phase its segment's final features where the plan has them; switching sets
+calls `Tracker.set_queries`, which resets the online state of the points. In simulation the step
 runs on the loop (the simulated clock cannot move while it computes, so runs are
 deterministic); on a robot it runs in a worker thread so the loop keeps serving the arm.
 
@@ -48,18 +49,21 @@ class TrackerActor(Actor):
         self.latency_s = latency_s
         self.active_stage = -1
         self.active_generation = 0
+        self.active_queries = "stage"
         self._ids = None
         self.frames_tracked = 0
         self.compute_ns_total = 0
         self.dropped: dict[str, int] = {}
         self._warn = RateLimitedLog(self.log)
 
-    def _query_problem(self, stage_index: int) -> str:
+    def _query_problem(self, stage_index: int, queries: str = "stage") -> str:
         if stage_index >= len(self.plan.stages):
             return f"stage {stage_index} is not in the plan ({len(self.plan.stages)} stages)"
         stage = self.plan.stages[stage_index]
         if not isinstance(stage, ServoStage | ForceStage):
             return f"stage {stage_index} ({stage.name}) has no query set to track"
+        if queries == "final" and stage.segment.final_features is None:
+            return f"stage {stage_index} ({stage.name}) has no final query set"
         return ""
 
     def _drop(self, kind: str, msg: str, *args: object) -> None:
@@ -68,16 +72,21 @@ class TrackerActor(Actor):
         self.dropped[kind] = self.dropped.get(kind, 0) + 1
         self._warn.warn(kind, msg, *args)
 
-    def _activate(self, stage_index: int, generation: int = 0) -> None:
-        """Run stage `stage_index`'s query set (callers check `_query_problem` first)."""
+    def _activate(self, stage_index: int, generation: int = 0, queries: str = "stage") -> None:
+        """Run stage `stage_index`'s query set `queries` (callers check `_query_problem`
+        first). The final set is the same points (same ids and order), queried elsewhere."""
         stage = self.plan.stages[stage_index]
-        self.tracker.set_queries(stage.segment.features)
+        final = queries == "final"
+        self.tracker.set_queries(stage.segment.final_features if final else stage.segment.features)
         self._ids = stage.segment.arrays().point_ids
         again = stage_index == self.active_stage
         self.active_stage = stage_index
         self.active_generation = generation
-        self.log.info("%s %d points of stage %d (%s)", "finding again" if again else "tracking",
-                      len(self._ids), stage_index, stage.name)
+        self.active_queries = queries
+        what = ("finding from the demos' end views" if final
+                else "finding again" if again else "tracking")
+        self.log.info("%s %d points of stage %d (%s)", what, len(self._ids), stage_index,
+                      stage.name)
 
     async def run(self) -> None:
         frames = self.subscribe(topics.CAMERA_FRAME)
@@ -86,15 +95,15 @@ class TrackerActor(Actor):
             selection = queries.latest()
             if selection is None or selection.stage < 0:
                 continue
-            if (selection.stage, selection.generation) != (self.active_stage,
-                                                           self.active_generation):
-                problem = self._query_problem(selection.stage)
+            wanted = (selection.stage, selection.generation, selection.queries)
+            if wanted != (self.active_stage, self.active_generation, self.active_queries):
+                problem = self._query_problem(selection.stage, selection.queries)
                 if problem:
                     self._drop("query", "ignored a query selection from %r: %s",
                                selection.source, problem)
                     continue
                 # A new generation of the same stage: find its points again from scratch.
-                self._activate(selection.stage, selection.generation)
+                self._activate(*wanted)
             image = frame.image()
             want = self.plan.stages[self.active_stage].segment.image_size
             if image.shape[:2] != tuple(want):

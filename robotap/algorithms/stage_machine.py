@@ -281,13 +281,19 @@ class StageStatusOut(msgspec.Struct, frozen=True, kw_only=True):
     timeout_s: float = math.inf
 
 
+# Which of a stage's query sets the tracker runs (`StepOutputs.query_set`).
+QuerySet = Literal["stage", "final"]
+
+
 class StepOutputs(msgspec.Struct, frozen=True, kw_only=True):
     """velocity: the clamped twist in `velocity_frame`, or None for "no command" (stop), with
     `no_command_reason` saying why. clamp: what the limiter changed. servo_target: for servo and
     force stages. query_stage: the stage whose query features the tracker should be running now
     (the current servo/force stage, or the next one while a gripper/motion stage runs; None
     when no servo stage is left); query_generation: goes up each time the tracker should find
-    that set's points again (`ReacquireParams`). gripper: the gripper command of a gripper
+    that set's points again (`ReacquireParams`); query_set: which of that stage's feature
+    sets, "stage" (its `features`) or, in the final phase of a segment that has them, "final"
+    (its `final_features`, queried where the demos end). gripper: the gripper command of a gripper
     stage. force: set during force stages. status, outcome, reason: where the run stands."""
 
     velocity: tuple[float, ...] | None
@@ -297,6 +303,7 @@ class StepOutputs(msgspec.Struct, frozen=True, kw_only=True):
     servo_target: ServoTargetOut | None = None
     query_stage: int | None = None
     query_generation: int = 0
+    query_set: QuerySet = "stage"
     gripper: GripperCommandOut | None = None
     force: ForceOut | None = None
     status: StageStatusOut
@@ -316,6 +323,7 @@ class _Segment:
                                                           self.visibility[:, -1])
         self.image_size = stage.segment.image_size
         self.num_demos, self.num_frames, self.num_points = self.visibility.shape
+        self.has_final_features = stage.segment.final_features is not None
 
 
 class StageMachine:
@@ -358,6 +366,13 @@ class StageMachine:
             if j in self._segments:
                 return j
         return None
+
+    def query_set(self, state: MachineState) -> QuerySet:
+        """"final" while the current stage is in its final phase and its segment has final
+        features (`ServoSegment.final_features`), else "stage"."""
+        seg = self._segments.get(state.stage_index)
+        return "final" if seg is not None and seg.has_final_features and (
+            state.phase == "final") else "stage"
 
     def _status(self, state: MachineState, now: float, **extra: object) -> StageStatusOut:
         i = state.stage_index
@@ -412,6 +427,7 @@ class StageMachine:
             clamp=clamp,
             query_stage=self.query_stage(min(state.stage_index, len(self.plan.stages))),
             query_generation=state.reacquisitions,
+            query_set=self.query_set(state),
             status=status,
             outcome=state.outcome,
             reason=state.reason,
@@ -447,7 +463,8 @@ class StageMachine:
                 velocity=None, no_command_reason=f"observation time is not finite ({now})",
                 status=self._status(state, state.last_time_s or 0.0),
                 query_stage=self.query_stage(min(state.stage_index, len(self.plan.stages))),
-                query_generation=state.reacquisitions, outcome=state.outcome, reason=state.reason,
+                query_generation=state.reacquisitions, query_set=self.query_set(state),
+                outcome=state.outcome, reason=state.reason,
             )
         if state.outcome != "running" or state.stage_index >= len(self.plan.stages):
             if state.outcome == "running":
@@ -642,7 +659,7 @@ class StageMachine:
         state = self._advance(state)
         return state, msgspec.structs.replace(
             outputs, outcome=state.outcome, reason=state.reason,
-            query_stage=self.query_stage(state.stage_index))
+            query_stage=self.query_stage(state.stage_index), query_set=self.query_set(state))
 
     def _lost(self, state: MachineState, now: float, stage: ServoStage | ForceStage,
               reason: str, target: ServoTargetOut) -> tuple[MachineState, StepOutputs]:

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import msgspec
 import numpy as np
@@ -262,17 +262,24 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
             stage_visible, dropped = clean_target_tracks(tracks[:, :, chosen], stage_visible)
             cleaning[stage_name] = (f"{dropped} of {int((visible[:, :, chosen] >= 0.5).sum())} "
                                     "visible positions dropped as inconsistent")
+        dense_features = subset_features(dense.features, chosen)
+        stage_tracks = [t[chosen] for t in dense.tracks]
         if params.stage_queries == "segment_start":
-            features = segment_start_features(
-                demos, tracker, [t[chosen] for t in dense.tracks], stage_visible,
-                segments.resampled[s], params.stage_query_window,
-                subset_features(dense.features, chosen))
+            features = segment_query_features(
+                demos, tracker, stage_tracks, stage_visible, segments.resampled[s],
+                params.stage_query_window, dense_features)
         else:
-            features = subset_features(dense.features, chosen)
+            features = dense_features
+        final_features = None
+        if params.final_queries == "segment_end":
+            final_features = segment_query_features(
+                demos, tracker, stage_tracks, stage_visible, segments.resampled[s],
+                params.stage_query_window, dense_features, at="end")
         segment = make_servo_segment(
             features, tracks[:, :, chosen], stage_visible,
             (h, w), point_ids=chosen.astype(np.int32), demo_names=names,
-            end_frames=[int(round(at[-1])) for at in segments.resampled[s]])
+            end_frames=[int(round(at[-1])) for at in segments.resampled[s]],
+            final_features=final_features)
         force = segments.force_n[s]
         if force is not None:
             target = params.force_target_n if params.force_target == "paper" else max(force, 0.0)
@@ -288,18 +295,21 @@ def build_plan(demos: list[Demo], names: list[str], dense: DenseTracks, tracker:
                                 for s, note in getattr(select, "report", {}).items()}})
 
 
-def segment_start_features(demos: list[Demo], tracker: Tracker, tracks: list[np.ndarray],
+def segment_query_features(demos: list[Demo], tracker: Tracker, tracks: list[np.ndarray],
                            visible: np.ndarray, resampled: list[np.ndarray], window: float,
-                           fallback) -> object:
-    """Query features of a stage's points taken at the start of its segment.
+                           fallback, at: Literal["start", "end"] = "start") -> object:
+    """Query features of a stage's points taken at the start (or the end) of its segment.
 
     tracks: per demo, [N, T_d, 2] the points' dense tracks; visible [D, L, N]: their (cleaned)
     visibility in the segment's resampled frames; resampled: per demo, [L] fractional frame
     indices. Each point is queried in the earliest resampled frame (within the first `window`
-    of the segment, any demo) where it is visible, at its tracked position in that demo frame;
-    a point visible in none of them keeps its `fallback` (dense query) features. Returns
-    QueryFeatures in the points' order.
+    of the segment, any demo) where it is visible, at its tracked position in that demo frame
+    (at = "end": the latest, within the last `window`); a point visible in none of them keeps
+    its `fallback` (dense query) features. Returns QueryFeatures in the points' order.
     """
+    if at == "end":  # the same choice over the frames in reverse order
+        visible = visible[:, ::-1]
+        resampled = [r[::-1] for r in resampled]
     d_count, length, n = visible.shape
     first = max(1, int(np.ceil(window * length)))
     seen = visible[:, :first] >= 0.5  # [D, L', N]
@@ -481,6 +491,8 @@ def planning_settings(params: PlanningSection,
         settings.pop("rigid_bank_px", None)
     if settings.get("bank_from") == "clusters":
         settings.pop("bank_from", None)
+    if settings.get("final_queries") == "none":
+        settings.pop("final_queries", None)
     if settings["dense"].get("mode") == "online":
         settings["dense"].pop("mode")
     own = {"selection": selection.name, **selection.settings}

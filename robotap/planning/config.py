@@ -102,8 +102,17 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # the view the live tracker must find it in when the stage begins; a point queried on a
     # close-up is hard to find from afar, most of all for the classical tracker).
     stage_queries: Literal["dense", "segment_start"] = "segment_start"
-    # segment_start: look for that frame in the first this fraction of the segment.
+    # segment_start: look for that frame in the first this fraction of the segment
+    # (final_queries: in the last).
     stage_query_window: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)] = 0.25
+    # An extension (the paper has one query set per stage): "segment_end" also queries a
+    # stage's points in the demo frame nearest the segment's end where they are tracked, and
+    # the tracker finds them again from those when the stage enters its final phase (whose
+    # goal is that end view). Online tracks that followed the points through a long approach
+    # (the classical tracker's through a zoom from afar) have drifted by several pixels there:
+    # the servo then rests at the demos' image of the drifted points, not of the object
+    # (press_slide's reach gripped the tool up to 13 mm off the demos' grip). "none": off.
+    final_queries: Literal["none", "segment_end"] = "none"
 
     def __post_init__(self) -> None:
         if self.final_clusters is not None and self.final_clusters > self.max_clusters:

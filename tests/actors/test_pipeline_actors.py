@@ -75,6 +75,47 @@ async def test_a_new_query_generation_makes_the_tracker_find_the_same_stage_agai
     assert tracker.set_calls == 3 and len(bus.sent(topics.TRACKS)) == 5
 
 
+async def test_the_final_query_set_is_run_when_the_sequencer_asks_for_it():
+    from .helpers import features
+
+    bus, clock = FakeBus(), FakeClock()
+    tracker = ScriptedTracker()
+    given = []
+    tracker.n = 16
+    tracker.set_queries = given.append
+    base = plan()
+    seg = base.stages[0].segment
+    final = features(seg.features.count)  # another object than the stage's set
+    with_final = msgspec.structs.replace(base, stages=[
+        ServoStage(name="reach", segment=msgspec.structs.replace(seg, final_features=final)),
+        *base.stages[1:]])
+    actor = TrackerActor("tracker", ActorContext(bus, clock), tracker, with_final,
+                         in_thread=False)
+    task = await start(actor)
+    for seq, queries in enumerate(("stage", "stage", "final", "final")):
+        bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0,
+                                                           queries=queries))
+        bus.publish(topics.CAMERA_FRAME, frame(seq, seq * 100 * MS))
+        await clock.advance(0)
+    await stop(task)
+    # The stage's set, then its final set once: the same points' ids on every track.
+    assert actor.dropped == {}, actor.dropped
+    assert [f is final for f in given] == [False, True] and given[0] is seg.features
+    assert [list(t.arrays()[2]) for t in bus.sent(topics.TRACKS)] == [list(range(100, 116))] * 4
+
+
+async def test_a_final_query_set_the_plan_lacks_is_dropped_and_counted():
+    bus, clock = FakeBus(), FakeClock()
+    tracker = ScriptedTracker()
+    actor = TrackerActor("tracker", ActorContext(bus, clock), tracker, plan(), in_thread=False)
+    task = await start(actor)
+    bus.publish(topics.TRACKER_QUERY, m.QuerySelection(stamp_ns=0, stage=0, queries="final"))
+    bus.publish(topics.CAMERA_FRAME, frame(0, 0))
+    await clock.advance(0)
+    await stop(task)
+    assert actor.dropped == {"query": 1} and tracker.set_calls == 0
+
+
 def test_a_negative_query_generation_does_not_decode():
     raw = msgspec.msgpack.encode({"stamp_ns": 0, "stage": 0, "generation": -1})
     with pytest.raises(msgspec.ValidationError, match="generation"):

@@ -192,6 +192,27 @@ def test_validation_lists_every_problem():
     assert "stages[3] (GripperStage 'c').name is not unique" in msg
 
 
+def test_final_features_are_checked_like_the_stages_own_and_roundtrip():
+    n = 16
+    tracks = np.zeros((2, 4, n, 2), np.float32)
+    vis = np.ones((2, 4, n), np.float32)
+    good = make_servo_segment(_features(n), tracks, vis, (240, 320), final_features=_features(n))
+    plan = _plan(stages=[ServoStage(name="a", segment=good)])
+    back = decode_plan(encode_plan(plan), "mem.plan")
+    assert back.stages[0].segment.final_features == good.final_features
+    # Without them the file has no such field: plans made before keep their digests.
+    plain = _plan(stages=[ServoStage(name="a", segment=make_servo_segment(
+        _features(n), tracks, vis, (240, 320)))])
+    assert b"final_features" not in encode_plan(plain)
+    bad = make_servo_segment(_features(n), tracks, vis, (240, 320),
+                             final_features=_features(n - 2, fingerprint="sha256:other"))
+    with pytest.raises(PlanError) as err:
+        validate_plan(_plan(stages=[ServoStage(name="a", segment=bad)]))
+    msg = str(err.value)
+    assert "segment.final_features.count is 14, the tracks have N = 16" in msg
+    assert "segment.final_features.fingerprint 'sha256:other' differs" in msg
+
+
 def test_tracker_check_refuses_another_fingerprint():
     plan = _plan()
     check_tracker(plan, "tapir", FP)

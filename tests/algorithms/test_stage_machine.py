@@ -656,3 +656,25 @@ def test_without_final_settle_the_same_rest_waits_for_the_threshold():
         steps += 1
     # 2 * 1.01**n > 5.2 first at n = 97: 9.7 s of rest instead of 1 s.
     assert out.outcome == "succeeded" and steps == 1 + math.ceil(math.log(5.2 / 2) / math.log(1.01))
+
+
+# --- final-phase queries (an extension) -------------------------------------------------------
+
+def test_the_final_phase_asks_for_the_segments_final_queries_where_it_has_them():
+    tracks, plain = _follow_plan()
+    seg = plain.stages[0].segment
+    with_final = _plan(ServoStage(name="approach", segment=msgspec.structs.replace(
+        seg, final_features=_features(seg.shape[2]))))
+    for plan, in_final in ((plain, "stage"), (with_final, "final")):
+        sm = StageMachine(plan)
+        s = sm.initial_state()
+        sets = []
+        for k in range(3):  # frames 0, 1, 2 met: the last step enters the final phase
+            s, out = sm.step(s, _obs(0.1 * k, tracks[0, k]))
+            sets.append((s.phase, out.query_set))
+        assert sets == [("follow", "stage"), ("follow", "stage"), ("final", in_final)]
+        goal = tracks[0, -1] + [4.0 / 3.0, 0.0]
+        s, out = sm.step(s, _obs(0.3, goal + [30.0, 0.0]))
+        assert (s.phase, out.query_set, out.query_stage) == ("final", in_final, 0)
+        s, out = sm.step(s, _obs(0.4, goal))  # on the goal: the stage, and the plan, end
+        assert out.outcome == "succeeded" and out.query_set == "stage"

@@ -186,6 +186,44 @@ def test_stage_points_are_queried_where_their_segment_starts():
         np.testing.assert_array_equal(q[:, 2], ids)
 
 
+def test_final_queries_are_taken_where_each_segment_ends():
+    demos = [demo([(40, "close"), (80, "open")], seed=i, size=304) for i in range(3)]
+    segments = plan_segments(demos, ["a", "b", "c"], PlanningSection(resample_frames=20))
+    tracks = dense(300, 120, 3)
+    # Point 5 is hidden in the last frames of every demo but the second's, which sees it
+    # until its segment's second-to-last resampled frame: it is queried there.
+    first = segments.resampled[0]
+    for d in range(3):
+        end = round(float(first[d][-1]))
+        tracks.visible[d][5, end - (3 if d != 1 else 0):end + 1] = 0.0
+    before = round(float(first[1][-2]))
+    tracks.visible[1][5, round(float(first[1][-1]))] = 0.0
+    plans = {}
+    for mode in ("none", "segment_end"):
+        params = PlanningSection(resample_frames=20, min_points=4, final_queries=mode,
+                                 clean_tracks=False)
+        plans[mode] = build_plan(demos, ["a", "b", "c"], tracks, FakeTracker(), params,
+                                 lambda tr, vis, s: np.arange(240), "synthetic",
+                                 segments=segments)
+    assert all(st.segment.final_features is None for st in plans["none"].stages
+               if isinstance(st, ServoStage))
+    servo = [st for st in plans["segment_end"].stages if isinstance(st, ServoStage)]
+    for k, stage in enumerate(servo):
+        ids = unpack(stage.segment.point_ids)
+        q = unpack(stage.segment.final_features.arrays["query"])
+        assert stage.segment.final_features.count == len(ids)
+        # The latest frame of the first demo's segment, the point's tracked position there.
+        end = round(float(segments.resampled[k][0][-1]))
+        others = ids != 5
+        np.testing.assert_array_equal(q[others, 0], end)
+        np.testing.assert_array_equal(q[:, 1], ids)
+        # The stage's own set stays the segment-start one.
+        start = round(float(segments.resampled[k][0][0]))
+        np.testing.assert_array_equal(unpack(stage.segment.features.arrays["query"])[:, 0], start)
+    row = np.flatnonzero(unpack(servo[0].segment.point_ids) == 5)[0]
+    assert unpack(servo[0].segment.final_features.arrays["query"])[row, 0] == before
+
+
 def test_a_point_tracked_just_outside_the_image_is_queried_where_it_is_inside():
     # Tracker noise can put a visible point at the border a fraction of a pixel outside
     # the image; the query must come from a frame where its position is in the image.
