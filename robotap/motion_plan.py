@@ -460,6 +460,8 @@ def _stage_row(i: int, stage: Stage) -> list[str]:
         d, t, n = stage.segment.shape
         h, w = stage.segment.image_size
         detail = f"N={n} points, D={d} demos, T={t} frames, image {w}x{h}"
+        if stage.segment.final_features is not None:
+            detail += ", final-phase queries"
         if isinstance(stage, ForceStage):
             detail += f", hold {stage.target_force_n:g} N"
     elif isinstance(stage, GripperStage):

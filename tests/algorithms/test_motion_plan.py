@@ -29,6 +29,7 @@ from robotap.motion_plan import (
     make_servo_segment,
     plan_digest,
     save_plan,
+    summarize_plan,
     summary_path,
     validate_plan,
 )
@@ -200,6 +201,7 @@ def test_final_features_are_checked_like_the_stages_own_and_roundtrip():
     plan = _plan(stages=[ServoStage(name="a", segment=good)])
     back = decode_plan(encode_plan(plan), "mem.plan")
     assert back.stages[0].segment.final_features == good.final_features
+    assert "final-phase queries" in summarize_plan(plan)
     # Without them the file has no such field: plans made before keep their digests.
     plain = _plan(stages=[ServoStage(name="a", segment=make_servo_segment(
         _features(n), tracks, vis, (240, 320)))])
