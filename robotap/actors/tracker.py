@@ -25,6 +25,7 @@ import msgspec
 from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext
+from robotap.algorithms.stage_machine import QuerySet
 from robotap.log_limits import RateLimitedLog
 from robotap.motion_plan import ForceStage, MotionPlan, ServoStage, check_tracker
 from robotap.tracking.protocol import Tracker
@@ -49,14 +50,14 @@ class TrackerActor(Actor):
         self.latency_s = latency_s
         self.active_stage = -1
         self.active_generation = 0
-        self.active_queries = "stage"
+        self.active_queries: QuerySet = "stage"
         self._ids = None
         self.frames_tracked = 0
         self.compute_ns_total = 0
         self.dropped: dict[str, int] = {}
         self._warn = RateLimitedLog(self.log)
 
-    def _query_problem(self, stage_index: int, queries: str = "stage") -> str:
+    def _query_problem(self, stage_index: int, queries: QuerySet = "stage") -> str:
         if stage_index >= len(self.plan.stages):
             return f"stage {stage_index} is not in the plan ({len(self.plan.stages)} stages)"
         stage = self.plan.stages[stage_index]
@@ -72,7 +73,8 @@ class TrackerActor(Actor):
         self.dropped[kind] = self.dropped.get(kind, 0) + 1
         self._warn.warn(kind, msg, *args)
 
-    def _activate(self, stage_index: int, generation: int = 0, queries: str = "stage") -> None:
+    def _activate(self, stage_index: int, generation: int = 0,
+                  queries: QuerySet = "stage") -> None:
         """Run stage `stage_index`'s query set `queries` (callers check `_query_problem`
         first). The final set is the same points (same ids and order), queried elsewhere."""
         stage = self.plan.stages[stage_index]
@@ -102,7 +104,8 @@ class TrackerActor(Actor):
                     self._drop("query", "ignored a query selection from %r: %s",
                                selection.source, problem)
                     continue
-                # A new generation of the same stage: find its points again from scratch.
+                # Another stage, a new generation of the same stage, or its other query set:
+                # the tracker finds the points again from scratch.
                 self._activate(*wanted)
             image = frame.image()
             want = self.plan.stages[self.active_stage].segment.image_size

@@ -81,10 +81,11 @@ class PressSlide(Task):
             return
         c = physics.body_position("board")
         r = physics.body_rotation("board")
-        tool_local = r.T @ (physics.body_position("tool") - c)
+        tool = physics.body_position("tool")
+        tool_local = r.T @ (tool - c)
         self._samples.append((float(tool_local[0]), float(tool_local[1]), force))
         ee_pos, ee_rot = physics.ee_pose()
-        self._grip.append(ee_rot.T @ (physics.body_position("tool") - ee_pos) - TCP_IN_EE)
+        self._grip.append(ee_rot.T @ (tool - ee_pos) - TCP_IN_EE)
 
     def grip(self) -> tuple[float, float]:
         """Where the tool sat in the gripper while pressing, medians over the contact samples
