@@ -82,10 +82,12 @@ class TrackerActor(Actor):
         self.tracker.set_queries(stage.segment.final_features if final else stage.segment.features)
         self._ids = stage.segment.arrays().point_ids
         again = stage_index == self.active_stage
+        back = again and self.active_queries == "final" and not final
         self.active_stage = stage_index
         self.active_generation = generation
         self.active_queries = queries
         what = ("finding from the demos' end views" if final
+                else "back to the stage's own queries: finding" if back
                 else "finding again" if again else "tracking")
         self.log.info("%s %d points of stage %d (%s)", what, len(self._ids), stage_index,
                       stage.name)

@@ -138,14 +138,23 @@ class ReacquireParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         `query_generation` of the outputs goes up); 0 (default): never.
     min_improvement: what counts as progress, relative to the best error since the last
         progress.
+    final_fallback_s: for segments with final-phase queries (`planning.final_queries`): a
+        final phase that has had too few of its points in view for this long on the end-view
+        set goes back to the stage's own query set for the rest of the stage (the tracker
+        finds the points again from those); 0: never. Plans without final-phase queries (the
+        paper's) are not affected.
 
     Why: a tracker that follows its points frame to frame (the classical tracker's Lucas-
     Kanade) can carry them onto the wrong texture, typically while the held object passes over
     the target; the servo then sees tracks that fit no motion towards their goals and stalls.
+    The end-view set is found only near the demos' end view: a follow phase that passed its
+    last frame with the camera still far off (the classical tracker on insert's peg) switched
+    to a set it cannot find, and the stage failed 25 s later on points it had been tracking.
     """
 
     after_s: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 0.0
     min_improvement: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)] = 0.1
+    final_fallback_s: Annotated[float, msgspec.Meta(ge=0.0, le=600.0)] = 3.0
 
 
 class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -212,6 +221,8 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
         or the final phase's) and since when it has stood (`ReacquireParams`,
         `TargetParams.final_settle_s`); reacquisitions: how many times
         the tracker was asked to find its points again in this run.
+    final_fallback: the current stage's final phase gave up its end-view query set
+        (`ReacquireParams.final_fallback_s`).
     """
 
     stage_index: int = 0
@@ -234,6 +245,7 @@ class MachineState(msgspec.Struct, frozen=True, kw_only=True):
     best_error_px: float = math.inf
     best_since_s: float | None = None
     reacquisitions: int = 0
+    final_fallback: bool = False
 
 
 class ServoTargetOut(msgspec.Struct, frozen=True, kw_only=True):
@@ -369,10 +381,11 @@ class StageMachine:
 
     def query_set(self, state: MachineState) -> QuerySet:
         """"final" while the current stage is in its final phase and its segment has final
-        features (`ServoSegment.final_features`), else "stage"."""
+        features (`ServoSegment.final_features`), unless that phase has given them up
+        (`MachineState.final_fallback`); else "stage"."""
         seg = self._segments.get(state.stage_index)
         return "final" if seg is not None and seg.has_final_features and (
-            state.phase == "final") else "stage"
+            state.phase == "final") and not state.final_fallback else "stage"
 
     def _status(self, state: MachineState, now: float, **extra: object) -> StageStatusOut:
         i = state.stage_index
@@ -449,7 +462,7 @@ class StageMachine:
         return msgspec.structs.replace(
             state, stage_index=index, stage_started_s=None, phase=phase, demo_index=-1,
             frame_index=0, final_steps=0, frame_steps=0, still_since_s=None, lost_since_s=None,
-            found_since_s=None, best_error_px=math.inf, best_since_s=None,
+            found_since_s=None, best_error_px=math.inf, best_since_s=None, final_fallback=False,
         )
 
     # -------------------------------------------------------------------------------- step
@@ -670,6 +683,10 @@ class StageMachine:
         state = msgspec.structs.replace(state, lost_since_s=lost_since, found_since_s=None)
         p = self.params
         waited = now - lost_since
+        fallback_s = p.reacquire.final_fallback_s
+        if fallback_s > 0.0 and waited >= fallback_s and self.query_set(state) == "final":
+            # The end-view set is not found from here: the stage's own set, for good.
+            state = msgspec.structs.replace(state, final_fallback=True)
         if waited > p.timeouts.select_s:
             reason = (f"stage {state.stage_index} ({stage.name!r}): lost its points for "
                       f"{waited:.1f} s ({reason})")

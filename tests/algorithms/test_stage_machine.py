@@ -678,3 +678,35 @@ def test_the_final_phase_asks_for_the_segments_final_queries_where_it_has_them()
         assert (s.phase, out.query_set, out.query_stage) == ("final", in_final, 0)
         s, out = sm.step(s, _obs(0.4, goal))  # on the goal: the stage, and the plan, end
         assert out.outcome == "succeeded" and out.query_set == "stage"
+
+
+def test_a_final_phase_that_cannot_find_its_end_view_set_goes_back_to_the_stage_set():
+    tracks, plain = _follow_plan()
+    seg = plain.stages[0].segment
+    plan = _plan(ServoStage(name="approach", segment=msgspec.structs.replace(
+        seg, final_features=_features(seg.shape[2]))))
+    n = seg.shape[2]
+    for fallback_s, want in ((3.0, "stage"), (0.0, "final")):
+        params = StageMachineParams()
+        params = msgspec.structs.replace(params, reacquire=msgspec.structs.replace(
+            params.reacquire, final_fallback_s=fallback_s))
+        sm = StageMachine(plan, params)
+        s = sm.initial_state()
+        for k in range(3):
+            s, out = sm.step(s, _obs(0.1 * k, tracks[0, k]))
+        assert (s.phase, out.query_set) == ("final", "final")
+        # The end-view set finds nothing: no command at once, and after 3 s the stage's set.
+        t, sets = 0.3, []
+        while t < 4.0:
+            s, out = sm.step(s, _obs(t, tracks[0, -1], visibility=np.zeros(n)))
+            assert out.velocity is None and out.outcome == "running"
+            sets.append((round(t, 1), out.query_set))
+            t += 0.1
+        assert sets[0] == (0.3, "final")
+        assert dict(sets)[3.2] == "final" and dict(sets)[3.3] == want  # 3.0 s after 0.3 s
+        # Found again 30 px off (still the final phase): it stays on that set.
+        s, out = sm.step(s, _obs(t, tracks[0, -1] + [30.0, 0.0]))
+        assert out.velocity is not None and (s.phase, out.query_set) == ("final", want)
+        assert s.final_fallback is (want == "stage")
+    # The next stage starts afresh (the flag is per stage).
+    assert sm._enter_stage(s, 0).final_fallback is False
