@@ -685,7 +685,9 @@ class StageMachine:
         waited = now - lost_since
         fallback_s = p.reacquire.final_fallback_s
         if fallback_s > 0.0 and waited >= fallback_s and self.query_set(state) == "final":
-            # The end-view set is not found from here: the stage's own set, for good.
+            # The end-view set is not found from here: the stage's own set, for good. (The
+            # loss is timed as the stage's, from when its points were lost: a final phase
+            # entered within `search.after_s` of a loss in the follow phase falls back sooner.)
             state = msgspec.structs.replace(state, final_fallback=True)
         if waited > p.timeouts.select_s:
             reason = (f"stage {state.stage_index} ({stage.name!r}): lost its points for "
