@@ -139,10 +139,10 @@ class ReacquireParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     min_improvement: what counts as progress, relative to the best error since the last
         progress.
     final_fallback_s: for segments with final-phase queries (`planning.final_queries`): a
-        final phase that has had too few of its points in view for this long on the end-view
-        set goes back to the stage's own query set for the rest of the stage (the tracker
-        finds the points again from those); 0: never. Plans without final-phase queries (the
-        paper's) are not affected.
+        final phase on the end-view set whose points have been out of view for this long
+        (timed from when the stage lost them) goes back to the stage's own query set for the
+        rest of the stage (the tracker finds the points again from those); 0: never. Plans
+        without final-phase queries (the paper's) are not affected.
 
     Why: a tracker that follows its points frame to frame (the classical tracker's Lucas-
     Kanade) can carry them onto the wrong texture, typically while the held object passes over
