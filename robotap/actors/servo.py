@@ -5,7 +5,8 @@ newest target of the same stage, and publishes the camera twist (the servo law's
 is the negated camera twist). During the plan's open-loop stages (the sequencer's motion
 commands are newer than its targets) it relays those. Every command carries the capture time
 of the frame it derives from, so the arm can refuse commands built on stale tracks.
-With `contact_guard_n` set, a servo command that would push harder into a contact than that
+With `rotation_watch` on, a stage whose points do not turn with the commanded rotation gets no
+more rotation (`algorithms.rotation_watch`). With `contact_guard_n` set, a servo command that would push harder into a contact than that
 (the newest F/T wrench) is cut back (`algorithms.contact_guard`).
 """
 
@@ -18,6 +19,7 @@ from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
 from robotap.algorithms.contact_guard import guard_contact
 from robotap.algorithms.jacobian import camera_twist_from_action
+from robotap.algorithms.rotation_watch import RotationWatch, pattern_rotation, watch_rotation
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
@@ -37,6 +39,12 @@ class ServoActor(Actor):
         self._wrench = None  # the F/T subscription, when the guard is on
         # (wall_ns of the frame, tracker compute ns) of the command being built.
         self._latency_origin = (-1, 0)
+        # The rotation watch: its state, the stage it is for, and the last servoed frame
+        # ((stage, phase), capture_ns, point ids, points of the visible ones, the rz commanded).
+        self.rotation = RotationWatch()
+        self.held_stages = 0  # stages whose rotation was held
+        self._rotation_stage = -1
+        self._last_servo: tuple | None = None
 
     async def run(self) -> None:
         targets = self.subscribe(topics.SERVO_TARGET)
@@ -76,8 +84,13 @@ class ServoActor(Actor):
                        f"{points.shape[0]} tracked points, {goal.shape[0]} goal points")
             return
         result = servo_velocity(points, vis, goal, weight, self.image_size, self.params)
-        twist = camera_twist_from_action(result.velocity)
+        velocity = result.velocity
+        if self.params.rotation_watch.after_rad > 0.0:
+            velocity = self._watch_rotation(tracks, target, points, vis, ids, velocity)
+        twist = camera_twist_from_action(velocity)
         reason = result.reason or "servo"
+        if self.rotation.held:
+            reason += "; rotation held (the points do not turn with the camera)"
         wrench = self._wrench.latest() if self._wrench is not None else None
         if wrench is not None:
             twist, guarded = guard_contact(twist, np.asarray(wrench.force),
@@ -87,6 +100,38 @@ class ServoActor(Actor):
                 self.guarded += 1
                 reason += f"; contact guard ({np.linalg.norm(wrench.force):.1f} N)"
         self._send(twist.tolist(), tracks.capture_ns, tracks.frame_seq, reason)
+
+    def _watch_rotation(self, tracks: m.PointTracks, target: m.ServoTarget, points: np.ndarray,
+                        vis: np.ndarray, ids: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """Judge the last rotation command by how the points turned since, and return
+        `velocity` with rz (the last entry, for 4 and 6 DoF) zeroed once rotation is held."""
+        if tracks.stage != self._rotation_stage:
+            self.rotation, self._rotation_stage, self._last_servo = RotationWatch(), tracks.stage, None
+        key = (tracks.stage, target.phase)
+        seen = vis >= 0.5
+        last = self._last_servo
+        if last is not None and last[0] == key and tracks.capture_ns > last[1]:
+            # The same points, visible in both frames (a phase change may bring another set).
+            common, now_i, then_i = np.intersect1d(ids[seen], last[2], return_indices=True)
+            if common.size >= 3:
+                observed = pattern_rotation(last[3][then_i], points[seen][now_i])
+                # More than a quarter turn in one frame is no rotation the arm made.
+                if np.isfinite(observed) and abs(observed) < 0.5:
+                    commanded = last[4] * (tracks.capture_ns - last[1]) * 1e-9
+                    was_held = self.rotation.held
+                    self.rotation = watch_rotation(self.rotation, commanded, observed,
+                                                   self.params.rotation_watch)
+                    if self.rotation.held and not was_held:
+                        self.held_stages += 1
+                        self.log.info("stage %d: rotation held for the rest of the stage: its "
+                                      "points turned %.2f of the %.2f rad commanded",
+                                      tracks.stage, self.rotation.followed_rad,
+                                      self.rotation.commanded_rad)
+        velocity = np.array(velocity, dtype=np.float64)
+        if self.rotation.held:
+            velocity[-1] = 0.0
+        self._last_servo = (key, tracks.capture_ns, ids[seen], points[seen], float(velocity[-1]))
+        return velocity
 
     def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:
         self.last_reason = reason

@@ -33,6 +33,7 @@ from robotap.algorithms.point_selection import (
     PointSelectionParams,
     select_servo_points,
 )
+from robotap.algorithms.rotation_watch import RotationWatchParams
 
 __all__ = [
     "ServoLaw",
@@ -100,6 +101,8 @@ class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     contact_guard_n: an extension (0, off, in the paper): above this force at the F/T sensor
         the servo's command loses its push into the contact and backs off from it at
         `contact_backoff_mps_per_n` per newton over (`algorithms.contact_guard`).
+    rotation_watch: an extension (off in the paper): rz held at zero for the rest of a stage
+        whose points do not turn when the camera does (`algorithms.rotation_watch`).
     """
 
     law: ServoLaw = ServoLaw()
@@ -109,6 +112,7 @@ class ServoParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     approach_gate_px: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
     contact_guard_n: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
     contact_backoff_mps_per_n: Annotated[float, msgspec.Meta(ge=0.0, le=0.1)] = 0.002
+    rotation_watch: RotationWatchParams = RotationWatchParams()
 
 
 _DEFAULT_SERVO = ServoParams()  # frozen: safe to share as a default

@@ -228,6 +228,44 @@ async def test_servo_contact_guard_cuts_the_push_into_a_contact():
     assert "contact guard (25.0 N)" in pressed.reason and actor.guarded == 1
 
 
+@pytest.mark.parametrize("follow", [False, True])
+async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follow):
+    # The goal is the pattern turned 0.3 rad: the law turns the camera. Points that stay put
+    # (a round object's rim under a point tracker) get the rotation held once 0.05 rad were
+    # commanded; points that turn as commanded (image rotation = the action's rz) never do.
+    from robotap.algorithms.rotation_watch import RotationWatchParams
+    bus, clock = FakeBus(), FakeClock()
+    params = ServoParams(rotation_watch=RotationWatchParams(after_rad=0.05, min_ratio=0.3))
+    actor = ServoActor("servo", ActorContext(bus, clock), params, (120, 160))
+    task = await start(actor)
+    p = grid().astype(np.float64)
+    centre = p.mean(axis=0)
+
+    def turn(points, angle):
+        c, s = np.cos(angle), np.sin(angle)
+        return (points - centre) @ np.array([[c, s], [-s, c]]) + centre
+
+    bus.publish(topics.SERVO_TARGET, target(turn(p, 0.3)))
+    for k in range(12):
+        bus.publish(topics.TRACKS, tracks(p, t=(k + 1) * 100 * MS))
+        await clock.advance(0)
+        action_rz = -bus.sent(topics.SERVO_COMMAND)[-1].twist[3]
+        if follow:
+            p = turn(p, action_rz * 0.1)
+    await stop(task)
+    sent = bus.sent(topics.SERVO_COMMAND)
+    assert abs(sent[0].twist[3]) > 0.05 and sent[0].reason == "servo"
+    if follow:
+        assert not actor.rotation.held and actor.rotation.ratio() == pytest.approx(1.0, abs=0.05)
+        assert all(abs(c.twist[3]) > 0.0 for c in sent)
+    else:
+        first_held = next(i for i, c in enumerate(sent) if "rotation held" in c.reason)
+        assert 3 <= first_held <= 5 and actor.rotation.held
+        assert all(c.twist[3] == 0.0 for c in sent[first_held:])
+        # The other axes are what the law gives (the same points every frame): untouched.
+        assert all(c.twist[:3] == sent[0].twist[:3] for c in sent)
+
+
 async def test_force_actor_presses_when_below_target_and_only_in_force_phases():
     bus, clock = FakeBus(), FakeClock()
     actor = ForceActor("force", ActorContext(bus, clock), ForceParams())
