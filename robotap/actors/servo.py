@@ -24,8 +24,14 @@ from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
 
+# The longest time between two servoed frames that the rotation watch compares (s): two
+# control periods at 10 Hz and a margin.
+_WATCH_MAX_GAP_S = 0.25
+
+
 class ServoActor(Actor):
-    inputs = (topics.TRACKS, topics.SERVO_TARGET, topics.MOTION_COMMAND, topics.WRENCH)
+    inputs = (topics.TRACKS, topics.SERVO_TARGET, topics.MOTION_COMMAND, topics.WRENCH,
+              topics.ARM_COMMAND)
     outputs = (topics.SERVO_COMMAND,)
 
     def __init__(self, name: str, ctx: ActorContext, params: ServoParams,
@@ -37,6 +43,7 @@ class ServoActor(Actor):
         self.commands = 0
         self.guarded = 0  # servo commands the contact guard cut back
         self._wrench = None  # the F/T subscription, when the guard is on
+        self._arm = None  # what the arm was sent, when the rotation watch is on
         # (wall_ns of the frame, tracker compute ns) of the command being built.
         self._latency_origin = (-1, 0)
         # The rotation watch: its state, the stage it is for, and the last servoed frame
@@ -50,6 +57,8 @@ class ServoActor(Actor):
         targets = self.subscribe(topics.SERVO_TARGET)
         if self.params.contact_guard_n > 0:
             self._wrench = self.subscribe(topics.WRENCH)
+        if self.params.rotation_watch.after_rad > 0:
+            self._arm = self.subscribe(topics.ARM_COMMAND)
         sel = Select(self.clock, tracks=self.subscribe(topics.TRACKS),
                      motion=self.subscribe(topics.MOTION_COMMAND))
         try:
@@ -60,6 +69,8 @@ class ServoActor(Actor):
                 if motion is not None and (target is None or motion.stamp_ns > target.stamp_ns):
                     self._send(list(motion.twist), capture_ns=-1, frame_seq=-1,
                                reason=motion.reason or "plan motion")
+                    # The camera moves under a command the rotation watch does not judge.
+                    self._last_servo = None
                     self._latency_origin = (-1, 0)
                 tracks = got.get("tracks")
                 if tracks is not None and target is not None:
@@ -110,14 +121,20 @@ class ServoActor(Actor):
         key = (tracks.stage, target.phase)
         seen = vis >= 0.5
         last = self._last_servo
-        if last is not None and last[0] == key and tracks.capture_ns > last[1]:
+        gap_s = (tracks.capture_ns - last[1]) * 1e-9 if last is not None else 0.0
+        # Successive frames only: over a longer gap the arm did more than one command.
+        if last is not None and last[0] == key and 0.0 < gap_s <= _WATCH_MAX_GAP_S:
             # The same points, visible in both frames (a phase change may bring another set).
             common, now_i, then_i = np.intersect1d(ids[seen], last[2], return_indices=True)
             if common.size >= 3:
                 observed = pattern_rotation(last[3][then_i], points[seen][now_i])
                 # More than a quarter turn in one frame is no rotation the arm made.
                 if np.isfinite(observed) and abs(observed) < 0.5:
-                    commanded = last[4] * (tracks.capture_ns - last[1]) * 1e-9
+                    # What the arm was sent (after its speed and acceleration limits), where
+                    # there is an arm actor; else what this actor asked for.
+                    sent = self._arm.latest() if self._arm is not None else None
+                    rate = -float(sent.twist[-1]) if sent is not None else last[4]
+                    commanded = rate * gap_s
                     was_held = self.rotation.held
                     self.rotation = watch_rotation(self.rotation, commanded, observed,
                                                    self.params.rotation_watch)

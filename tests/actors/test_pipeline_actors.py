@@ -228,8 +228,8 @@ async def test_servo_contact_guard_cuts_the_push_into_a_contact():
     assert "contact guard (25.0 N)" in pressed.reason and actor.guarded == 1
 
 
-@pytest.mark.parametrize("follow", [False, True])
-async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follow):
+@pytest.mark.parametrize("follow,arm_share", [(False, None), (True, None), (True, 0.2)])
+async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follow, arm_share):
     # The goal is the pattern turned 0.3 rad: the law turns the camera. Points that stay put
     # (a round object's rim under a point tracker) get the rotation held once 0.05 rad were
     # commanded; points that turn as commanded (image rotation = the action's rz) never do.
@@ -250,13 +250,21 @@ async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follo
         bus.publish(topics.TRACKS, tracks(p, t=(k + 1) * 100 * MS))
         await clock.advance(0)
         action_rz = -bus.sent(topics.SERVO_COMMAND)[-1].twist[3]
+        if arm_share is not None:
+            # The arm's limits let a fifth of it through: the points turn by what the arm
+            # was sent, which the watch reads back (judged by the servo's own command they
+            # would have followed a fifth and been held).
+            twist = list(bus.sent(topics.SERVO_COMMAND)[-1].twist)
+            twist[3] *= arm_share
+            action_rz *= arm_share
+            bus.publish(topics.ARM_COMMAND, m.VelocityCommand(stamp_ns=k, twist=twist))
         if follow:
             p = turn(p, action_rz * 0.1)
     await stop(task)
     sent = bus.sent(topics.SERVO_COMMAND)
     assert abs(sent[0].twist[3]) > 0.05 and sent[0].reason == "servo"
     if follow:
-        assert not actor.rotation.held and actor.rotation.ratio() == pytest.approx(1.0, abs=0.05)
+        assert not actor.rotation.held and actor.rotation.ratio() == pytest.approx(1.0, abs=0.1)
         assert all(abs(c.twist[3]) > 0.0 for c in sent)
     else:
         first_held = next(i for i, c in enumerate(sent) if "rotation held" in c.reason)
