@@ -23,7 +23,6 @@ from robotap.algorithms.rotation_watch import RotationWatch, pattern_rotation, w
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
-
 # The longest time between two servoed frames that the rotation watch compares (s): two
 # control periods at 10 Hz and a margin.
 _WATCH_MAX_GAP_S = 0.25
