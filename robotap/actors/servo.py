@@ -19,7 +19,12 @@ from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
 from robotap.algorithms.contact_guard import guard_contact
 from robotap.algorithms.jacobian import camera_twist_from_action
-from robotap.algorithms.rotation_watch import RotationWatch, pattern_rotation, watch_rotation
+from robotap.algorithms.rotation_watch import (
+    RotationWatch,
+    moving_with_the_scene,
+    pattern_rotation,
+    watch_rotation,
+)
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
@@ -51,6 +56,7 @@ class ServoActor(Actor):
         self.held_stages = 0  # stages whose rotation was held
         self._rotation_stage = -1
         self._last_servo: tuple | None = None
+        self._path_px: dict[int, float] = {}  # per point id, its image path in the stage
 
     async def run(self) -> None:
         targets = self.subscribe(topics.SERVO_TARGET)
@@ -117,6 +123,7 @@ class ServoActor(Actor):
         `velocity` with rz (the last entry, for 4 and 6 DoF) zeroed once rotation is held."""
         if tracks.stage != self._rotation_stage:
             self.rotation, self._rotation_stage, self._last_servo = RotationWatch(), tracks.stage, None
+            self._path_px = {}
         key = (tracks.stage, target.phase)
         seen = vis >= 0.5
         last = self._last_servo
@@ -125,8 +132,13 @@ class ServoActor(Actor):
         if last is not None and last[0] == key and 0.0 < gap_s <= _WATCH_MAX_GAP_S:
             # The same points, visible in both frames (a phase change may bring another set).
             common, now_i, then_i = np.intersect1d(ids[seen], last[2], return_indices=True)
-            if common.size >= 3:
-                observed = pattern_rotation(last[3][then_i], points[seen][now_i])
+            before, after = last[3][then_i], points[seen][now_i]
+            steps = np.linalg.norm(after - before, axis=1)
+            path = np.array([self._path_px.get(int(i), 0.0) for i in common]) + steps
+            self._path_px.update(zip(common.tolist(), path.tolist(), strict=True))
+            scene = moving_with_the_scene(path, self.params.rotation_watch)
+            if scene.sum() >= 3:
+                observed = pattern_rotation(before[scene], after[scene])
                 # More than a quarter turn in one frame is no rotation the arm made.
                 if np.isfinite(observed) and abs(observed) < 0.5:
                     # What the arm was sent (after its speed and acceleration limits), where

@@ -14,6 +14,13 @@ from +u towards +v, so one radian commanded is one radian of pattern rotation). 
 commands add up to `after_rad` while the points followed less than `min_ratio` of them, the
 rotation is not observable through these points and the servo stops commanding it for the rest
 of the stage. Translation and zoom are unaffected (J-perp decouples them from rz).
+
+Points that ride with the camera (a grasped object, the fingers) keep their image places
+whatever the arm does, so they say nothing about whether the scene turns: after a grasp they
+can be most of a stage's points (the held object is near and large), and counted in they put
+the pattern's response near the fraction of points on the scene (0.1-0.3 in insert's and
+pick_place's place stages, whose fixtures turn as commanded). They are told apart by how far
+they have moved in the stage (`moving_with_the_scene`) and left out of the fit.
 """
 
 from __future__ import annotations
@@ -23,16 +30,22 @@ from typing import Annotated, NamedTuple
 import msgspec
 import numpy as np
 
-__all__ = ["RotationWatchParams", "RotationWatch", "pattern_rotation", "watch_rotation"]
+__all__ = ["RotationWatchParams", "RotationWatch", "pattern_rotation", "watch_rotation",
+           "moving_with_the_scene"]
 
 
 class RotationWatchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """after_rad: commanded rotation (the sum of |rz| dt since the stage began) after which the
     response is judged; 0 turns the watch off (the paper's controller). min_ratio: the points'
-    rotation along the commanded one, as a fraction of it, below which rotation is held."""
+    rotation along the commanded one, as a fraction of it, below which rotation is held.
+    still_fraction, still_after_px: once the stage's points have moved `still_after_px` (the
+    90th percentile of their path lengths in the image), a point whose path is shorter than
+    `still_fraction` of that rides with the camera and is left out (`moving_with_the_scene`)."""
 
     after_rad: Annotated[float, msgspec.Meta(ge=0.0, le=10.0)] = 0.0
     min_ratio: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.3
+    still_fraction: Annotated[float, msgspec.Meta(ge=0.0, le=1.0)] = 0.2
+    still_after_px: Annotated[float, msgspec.Meta(gt=0.0)] = 10.0
 
 
 class RotationWatch(NamedTuple):
@@ -70,6 +83,22 @@ def pattern_rotation(before: np.ndarray, after: np.ndarray) -> float:
     if abs(k) <= 1e-12 * max(1.0, float(np.vdot(a, a).real)):
         return float("nan")
     return float(np.angle(k))
+
+
+def moving_with_the_scene(path_px: np.ndarray, params: RotationWatchParams) -> np.ndarray:
+    """Which points move with the scene rather than with the camera.
+
+    path_px: [N] each point's path length in the image over the stage so far (pixels).
+    Returns [N] bool: all True until the 90th percentile path reaches `still_after_px` (too
+    little motion to tell); then False for paths below `still_fraction` of it.
+    """
+    path_px = np.asarray(path_px, np.float64)
+    if path_px.size == 0:
+        return np.zeros(0, bool)
+    reference = float(np.percentile(path_px, 90))
+    if reference < params.still_after_px:
+        return np.ones(path_px.shape, bool)
+    return path_px >= params.still_fraction * reference
 
 
 def watch_rotation(state: RotationWatch, commanded_rad: float, observed_rad: float,

@@ -274,6 +274,38 @@ async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follo
         assert all(c.twist[:3] == sent[0].twist[:3] for c in sent)
 
 
+@pytest.mark.parametrize("exclude", [True, False])
+async def test_the_rotation_watch_leaves_out_points_that_ride_with_the_camera(exclude):
+    # After a grasp most of a stage's points can be on the held object, which keeps its image
+    # place; the rest (the scene) turn as commanded. Judged on all of them the pattern follows
+    # about a fifth and would be held; leaving the still ones out, it follows fully.
+    from robotap.algorithms.rotation_watch import RotationWatchParams
+    bus, clock = FakeBus(), FakeClock()
+    watch = RotationWatchParams(after_rad=0.05, min_ratio=0.3, still_after_px=1.0,
+                                still_fraction=0.2 if exclude else 0.0)
+    actor = ServoActor("servo", ActorContext(bus, clock), ServoParams(rotation_watch=watch),
+                       (120, 160))
+    task = await start(actor)
+    scene = grid(r=25).astype(np.float64)
+    # A large object near the lens at the image's bottom, 36 points.
+    held = np.array([[x, y] for x in np.linspace(10, 150, 9) for y in (95, 102, 109, 116)])
+    centre = scene.mean(axis=0)
+
+    def turn(points, angle):
+        c, s = np.cos(angle), np.sin(angle)
+        return (points - centre) @ np.array([[c, s], [-s, c]]) + centre
+
+    goal = np.concatenate([turn(scene, 0.6), held])
+    bus.publish(topics.SERVO_TARGET, target(goal))
+    for k in range(25):
+        bus.publish(topics.TRACKS, tracks(np.concatenate([scene, held]), t=(k + 1) * 100 * MS))
+        await clock.advance(0)
+        scene = turn(scene, -bus.sent(topics.SERVO_COMMAND)[-1].twist[3] * 0.1)
+    await stop(task)
+    assert actor.rotation.commanded_rad > 0.05
+    assert actor.rotation.held is not exclude
+
+
 async def test_force_actor_presses_when_below_target_and_only_in_force_phases():
     bus, clock = FakeBus(), FakeClock()
     actor = ForceActor("force", ActorContext(bus, clock), ForceParams())

@@ -68,3 +68,14 @@ def test_the_watch_is_off_at_zero_and_skips_unmeasured_steps():
     assert run([(0.05, 0.0)] * 100, RotationWatchParams(after_rad=0.0))[-1] == RotationWatch()
     states = run([(0.05, float("nan"))] * 100, RotationWatchParams(after_rad=1.0))
     assert states[-1] == RotationWatch()
+
+
+def test_points_that_ride_with_the_camera_are_told_apart_once_the_scene_has_moved():
+    from robotap.algorithms.rotation_watch import moving_with_the_scene
+    params = RotationWatchParams(after_rad=1.0, still_fraction=0.2, still_after_px=10.0)
+    # Too little motion to tell: every point counts.
+    assert moving_with_the_scene(np.array([0.0, 1.0, 9.0]), params).all()
+    # The scene's points moved 40-60 px, the held object's 1-3 px (tracker jitter).
+    path = np.array([1.0, 2.0, 3.0, 40.0, 50.0, 55.0, 60.0, 45.0, 52.0, 58.0])
+    assert moving_with_the_scene(path, params).tolist() == [False] * 3 + [True] * 7
+    assert moving_with_the_scene(np.zeros(0), params).shape == (0,)
