@@ -57,6 +57,8 @@ class ServoActor(Actor):
         self._rotation_stage = -1
         self._last_servo: tuple | None = None
         self._path_px: dict[int, float] = {}  # per point id, its image path in the stage
+        # The open window: ((stage, phase), its snapshot's ids and points, net rz sent since).
+        self._window: tuple | None = None
 
     async def run(self) -> None:
         targets = self.subscribe(topics.SERVO_TARGET)
@@ -119,47 +121,60 @@ class ServoActor(Actor):
 
     def _watch_rotation(self, tracks: m.PointTracks, target: m.ServoTarget, points: np.ndarray,
                         vis: np.ndarray, ids: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """Judge the last rotation command by how the points turned since, and return
-        `velocity` with rz (the last entry, for 4 and 6 DoF) zeroed once rotation is held."""
+        """Judge the rotation sent to the arm by how the points turned, a window at a time
+        (`algorithms.rotation_watch`), and return `velocity` with rz (the last entry, for 4
+        and 6 DoF) zeroed once rotation is held."""
         if tracks.stage != self._rotation_stage:
-            self.rotation, self._rotation_stage, self._last_servo = RotationWatch(), tracks.stage, None
-            self._path_px = {}
+            self.rotation, self._rotation_stage = RotationWatch(), tracks.stage
+            self._last_servo, self._window, self._path_px = None, None, {}
         key = (tracks.stage, target.phase)
         seen = vis >= 0.5
         last = self._last_servo
         gap_s = (tracks.capture_ns - last[1]) * 1e-9 if last is not None else 0.0
         # Successive frames only: over a longer gap the arm did more than one command.
         if last is not None and last[0] == key and 0.0 < gap_s <= _WATCH_MAX_GAP_S:
-            # The same points, visible in both frames (a phase change may bring another set).
             common, now_i, then_i = np.intersect1d(ids[seen], last[2], return_indices=True)
-            before, after = last[3][then_i], points[seen][now_i]
-            steps = np.linalg.norm(after - before, axis=1)
+            steps = np.linalg.norm(points[seen][now_i] - last[3][then_i], axis=1)
             path = np.array([self._path_px.get(int(i), 0.0) for i in common]) + steps
             self._path_px.update(zip(common.tolist(), path.tolist(), strict=True))
-            scene = moving_with_the_scene(path, self.params.rotation_watch)
-            if scene.sum() >= 3:
-                observed = pattern_rotation(before[scene], after[scene])
-                # More than a quarter turn in one frame is no rotation the arm made.
-                if np.isfinite(observed) and abs(observed) < 0.5:
-                    # What the arm was sent (after its speed and acceleration limits), where
-                    # there is an arm actor; else what this actor asked for.
-                    sent = self._arm.latest() if self._arm is not None else None
-                    rate = -float(sent.twist[-1]) if sent is not None else last[4]
-                    commanded = rate * gap_s
-                    was_held = self.rotation.held
-                    self.rotation = watch_rotation(self.rotation, commanded, observed,
-                                                   self.params.rotation_watch)
-                    if self.rotation.held and not was_held:
-                        self.held_stages += 1
-                        self.log.info("stage %d: rotation held for the rest of the stage: its "
-                                      "points turned %.2f of the %.2f rad commanded",
-                                      tracks.stage, self.rotation.followed_rad,
-                                      self.rotation.commanded_rad)
+            # What the arm was sent (after its speed and acceleration limits), where there is
+            # an arm actor; else what this actor asked for.
+            sent = self._arm.latest() if self._arm is not None else None
+            rate = -float(sent.twist[-1]) if sent is not None else last[4]
+            if self._window is None or self._window[0] != key:
+                self._window = (key, ids[seen], points[seen], 0.0)
+            else:
+                self._window = self._window[:3] + (self._window[3] + rate * gap_s,)
+                self._judge_window(tracks.stage, ids[seen], points[seen])
+        else:
+            self._window = None  # the camera moved under another command, or a new phase
         velocity = np.array(velocity, dtype=np.float64)
         if self.rotation.held:
             velocity[-1] = 0.0
         self._last_servo = (key, tracks.capture_ns, ids[seen], points[seen], float(velocity[-1]))
         return velocity
+
+    def _judge_window(self, stage: int, ids: np.ndarray, points: np.ndarray) -> None:
+        key, then_ids, then_points, net = self._window
+        common, now_i, then_i = np.intersect1d(ids, then_ids, return_indices=True)
+        if common.size < 3:
+            self._window = (key, ids, points, 0.0)  # too few left to compare: start again
+            return
+        if abs(net) < self.params.rotation_watch.after_rad:
+            return
+        path = np.array([self._path_px.get(int(i), 0.0) for i in common])
+        scene = moving_with_the_scene(path, self.params.rotation_watch)
+        observed = pattern_rotation(then_points[then_i][scene], points[now_i][scene]) \
+            if scene.sum() >= 3 else float("nan")
+        judged = watch_rotation(self.rotation, net, observed, self.params.rotation_watch)
+        if judged is None:
+            return
+        self.rotation, self._window = judged, (key, ids, points, 0.0)
+        if judged.held:
+            self.held_stages += 1
+            self.log.info("stage %d: rotation held for the rest of the stage: its points "
+                          "turned %.2f of the %.2f rad sent", stage, judged.followed_rad,
+                          judged.commanded_rad)
 
     def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:
         self.last_reason = reason

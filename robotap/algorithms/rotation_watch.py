@@ -7,13 +7,19 @@ turn: its points slide along the outline and keep their places in the image whil
 turns under them. The fitted rotation error then never shrinks, and the servo turns the camera
 at its gain for as long as the stage lasts (insert, classical tracker: 4-5 rad over a 30 s
 follow phase with the lateral error held at 15-25 px). Commanding a rotation the points cannot
-confirm is commanding blind. So the servo compares what it commanded with what the points did:
-the image rotation of the live pattern about its centroid between successive frames, against
-the rotation the same commands give the pattern (by the Jacobian's rz column, +rz turns points
-from +u towards +v, so one radian commanded is one radian of pattern rotation). Once the
-commands add up to `after_rad` while the points followed less than `min_ratio` of them, the
-rotation is not observable through these points and the servo stops commanding it for the rest
-of the stage. Translation and zoom are unaffected (J-perp decouples them from rz).
+confirm is commanding blind. So the servo compares what it commanded with what the points did,
+over a window: from a snapshot of the live points until the rotation sent to the arm since
+then nets `after_rad`, the image rotation of the pattern from the snapshot to now against
+that net rotation (by the Jacobian's rz column, +rz turns points from +u towards +v, so one
+radian commanded is one radian of pattern rotation). A window rather than frame by frame:
+a frame's rotation of a small pattern is mostly tracker noise (an oracle with 1 px noise on
+a 10 px peg: +-0.1-0.4 rad a frame against 0.005 commanded), while the window's stays one
+measurement's noise against a signal of `after_rad`; and a robust angle (the median turn of
+the segments between pairs of points) rather than a least-squares one, which one outlier
+swings. Points that followed less than `min_ratio` of the window's rotation: the
+rotation is not observable through them and the servo stops commanding it for the rest of
+the stage; otherwise the next window starts. Translation and zoom are unaffected (J-perp
+decouples them from rz).
 
 Points that ride with the camera (a grasped object, the fingers) keep their image places
 whatever the arm does, so they say nothing about whether the scene turns: after a grasp they
@@ -35,8 +41,9 @@ __all__ = ["RotationWatchParams", "RotationWatch", "pattern_rotation", "watch_ro
 
 
 class RotationWatchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    """after_rad: commanded rotation (the sum of |rz| dt since the stage began) after which the
-    response is judged; 0 turns the watch off (the paper's controller). min_ratio: the points'
+    """after_rad: the net rotation sent to the arm over a window (from a snapshot of the live
+    points) at which the points' response is judged; 0 turns the watch off (the paper's
+    controller). min_ratio: the points'
     rotation along the commanded one, as a fraction of it, below which rotation is held.
     still_fraction, still_after_px: once the stage's points have moved `still_after_px` (the
     90th percentile of their path lengths in the image), a point whose path is shorter than
@@ -49,40 +56,45 @@ class RotationWatchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=Tru
 
 
 class RotationWatch(NamedTuple):
-    """Per-stage state. commanded_rad: sum of the commanded rotation steps' magnitudes (rad);
-    followed_rad: sum of the live pattern's measured rotation over the same steps, each signed
-    along its step's command (rad; a pattern that turns with the commands adds up to about
-    `commanded_rad`, one that stays put to about 0); held: rotation no longer commanded."""
+    """Per-stage state: the last judged window's net commanded rotation (rad, >= 0) and the
+    pattern's rotation along it (rad); held: rotation no longer commanded; windows: how many
+    were judged."""
 
     commanded_rad: float = 0.0
     followed_rad: float = 0.0
     held: bool = False
+    windows: int = 0
 
     def ratio(self) -> float:
-        """The points' rotation along the commanded one, per radian commanded (nan before any).
-        Signed per step, so a command that changes direction is judged step by step."""
+        """The points' rotation along the commanded one, per radian commanded (nan before any
+        window was judged)."""
         if self.commanded_rad <= 0.0:
             return float("nan")
         return self.followed_rad / self.commanded_rad
 
 
 def pattern_rotation(before: np.ndarray, after: np.ndarray) -> float:
-    """The least-squares rotation (rad) of the point pattern `before` [N, 2] onto `after`
-    [N, 2] about their centroids, positive from +x towards +y. nan for fewer than 3 points or
-    a pattern with no extent (the angle is then undefined)."""
+    """The rotation (rad) of the point pattern `before` [N, 2] onto `after` [N, 2], positive
+    from +x towards +y: the median, over pairs of points, of the turn of the segment that
+    joins them (a translation moves no segment's direction, and a few wrong points spoil
+    only their own pairs), over the pairs at least half the median pair distance apart
+    (a short segment's direction is noise). nan for fewer than 3 points."""
     before = np.asarray(before, np.float64)
     after = np.asarray(after, np.float64)
     if before.shape != after.shape or before.ndim != 2 or before.shape[1] != 2:
         raise ValueError(f"pattern_rotation: want two [N, 2] arrays, got {before.shape} and "
                          f"{after.shape}")
-    if before.shape[0] < 3:
+    n = before.shape[0]
+    if n < 3:
         return float("nan")
-    a = (before - before.mean(axis=0)) @ np.array([1.0, 1.0j])
-    b = (after - after.mean(axis=0)) @ np.array([1.0, 1.0j])
-    k = np.vdot(a, b)  # sum conj(a) b: its angle is the rotation that best maps a onto b
-    if abs(k) <= 1e-12 * max(1.0, float(np.vdot(a, a).real)):
+    i, j = np.triu_indices(n, k=1)
+    a = (before[j] - before[i]) @ np.array([1.0, 1.0j])
+    b = (after[j] - after[i]) @ np.array([1.0, 1.0j])
+    length = np.abs(a)
+    use = (length >= 0.5 * np.median(length)) & (length > 1e-9) & (np.abs(b) > 1e-9)
+    if use.sum() < 3:
         return float("nan")
-    return float(np.angle(k))
+    return float(np.median(np.angle(b[use] / a[use])))
 
 
 def moving_with_the_scene(path_px: np.ndarray, params: RotationWatchParams) -> np.ndarray:
@@ -102,17 +114,17 @@ def moving_with_the_scene(path_px: np.ndarray, params: RotationWatchParams) -> n
 
 
 def watch_rotation(state: RotationWatch, commanded_rad: float, observed_rad: float,
-                   params: RotationWatchParams) -> RotationWatch:
-    """One step: `commanded_rad` the rotation the last command asked for over the step (rz
-    times the time between the two frames), `observed_rad` the pattern's rotation between them
-    (`pattern_rotation` in normalised image coordinates; nan: not measured, the step is
-    skipped). Returns the new state; once held, it stays held."""
-    if params.after_rad <= 0.0 or state.held or not np.isfinite(observed_rad) \
-            or not np.isfinite(commanded_rad):
+                   params: RotationWatchParams) -> RotationWatch | None:
+    """Judge a window: `commanded_rad` the net rotation sent to the arm over it (signed, rad),
+    `observed_rad` the pattern's rotation over the same frames (`pattern_rotation`; nan: not
+    measured). Returns None while the window is still open (|commanded| below `after_rad`, or
+    nothing measured; the caller keeps accumulating), else the new state: held when the
+    points followed less than `min_ratio` of it. Once held, the state stays as it is."""
+    if params.after_rad <= 0.0 or state.held:
         return state
-    state = RotationWatch(state.commanded_rad + abs(commanded_rad),
-                          state.followed_rad + observed_rad * float(np.sign(commanded_rad)),
-                          False)
-    if state.commanded_rad >= params.after_rad and state.ratio() < params.min_ratio:
-        return state._replace(held=True)
-    return state
+    if abs(commanded_rad) < params.after_rad or not np.isfinite(observed_rad) \
+            or not np.isfinite(commanded_rad):
+        return None
+    followed = observed_rad * float(np.sign(commanded_rad))
+    judged = RotationWatch(abs(commanded_rad), followed, False, state.windows + 1)
+    return judged._replace(held=judged.ratio() < params.min_ratio)

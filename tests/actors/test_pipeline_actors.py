@@ -246,7 +246,7 @@ async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follo
         return (points - centre) @ np.array([[c, s], [-s, c]]) + centre
 
     bus.publish(topics.SERVO_TARGET, target(turn(p, 0.3)))
-    for k in range(12):
+    for k in range(40):
         bus.publish(topics.TRACKS, tracks(p, t=(k + 1) * 100 * MS))
         await clock.advance(0)
         action_rz = -bus.sent(topics.SERVO_COMMAND)[-1].twist[3]
@@ -264,7 +264,8 @@ async def test_servo_holds_the_rotation_of_points_that_do_not_turn_with_it(follo
     sent = bus.sent(topics.SERVO_COMMAND)
     assert abs(sent[0].twist[3]) > 0.05 and sent[0].reason == "servo"
     if follow:
-        assert not actor.rotation.held and actor.rotation.ratio() == pytest.approx(1.0, abs=0.1)
+        assert actor.rotation.windows >= 1 and not actor.rotation.held
+        assert actor.rotation.ratio() == pytest.approx(1.0, abs=0.1)
         assert all(abs(c.twist[3]) > 0.0 for c in sent)
     else:
         first_held = next(i for i, c in enumerate(sent) if "rotation held" in c.reason)

@@ -35,39 +35,37 @@ def test_pattern_rotation_is_undefined_without_a_pattern():
         pattern_rotation(np.zeros((4, 2)), np.zeros((3, 2)))
 
 
-def run(steps: list[tuple[float, float]], params: RotationWatchParams) -> list[RotationWatch]:
-    state, out = RotationWatch(), []
-    for commanded, observed in steps:
-        state = watch_rotation(state, commanded, observed, params)
-        out.append(state)
-    return out
+def test_a_window_is_judged_once_its_net_rotation_reaches_after_rad():
+    params = RotationWatchParams(after_rad=0.3, min_ratio=0.3)
+    open_ = RotationWatch()
+    assert watch_rotation(open_, 0.29, 0.0, params) is None  # still open
+    assert watch_rotation(open_, -0.5, float("nan"), params) is None  # nothing measured
+    held = watch_rotation(open_, 0.4, 0.04, params)
+    assert held.held and held.ratio() == pytest.approx(0.1) and held.windows == 1
+    # Once held it stays, whatever comes next.
+    assert watch_rotation(held, 0.4, 0.4, params) is held
 
 
-def test_points_that_do_not_turn_hold_the_rotation_once_enough_was_commanded():
-    params = RotationWatchParams(after_rad=1.0, min_ratio=0.3)
-    # 0.02 rad a step commanded, the pattern turning 10 % of it: held at the 50th step.
-    states = run([(0.02, 0.002)] * 60, params)
-    held = [s.held for s in states]
-    assert held.index(True) == 49 and all(held[49:])
-    assert states[-1].commanded_rad == pytest.approx(1.0)  # nothing added once held
-    assert states[-1].ratio() == pytest.approx(0.1)
+def test_points_that_turn_with_the_camera_pass_in_either_direction():
+    params = RotationWatchParams(after_rad=0.3, min_ratio=0.3)
+    for commanded in (0.35, -0.35):
+        judged = watch_rotation(RotationWatch(), commanded, 0.8 * commanded, params)
+        assert not judged.held and judged.ratio() == pytest.approx(0.8)
+    # Turning the other way is no following either.
+    assert watch_rotation(RotationWatch(), 0.35, -0.35, params).held
 
 
-def test_points_that_turn_with_the_camera_never_hold_it_whatever_the_direction():
-    params = RotationWatchParams(after_rad=1.0, min_ratio=0.3)
-    # Commands that change direction, the pattern following each step at 80 %.
-    steps = [(0.02 * (1 if (k // 10) % 2 else -1),) * 2 for k in range(200)]
-    states = run([(c, 0.8 * o) for c, o in steps], params)
-    assert not any(s.held for s in states)
-    assert states[-1].ratio() == pytest.approx(0.8)
-    # The same commands with a pattern that stays put (the signed sum would cancel): held.
-    assert run([(c, 0.0) for c, _ in steps], params)[-1].held
+def test_the_watch_is_off_at_zero():
+    off = RotationWatchParams(after_rad=0.0)
+    assert watch_rotation(RotationWatch(), 5.0, 0.0, off) == RotationWatch()
 
 
-def test_the_watch_is_off_at_zero_and_skips_unmeasured_steps():
-    assert run([(0.05, 0.0)] * 100, RotationWatchParams(after_rad=0.0))[-1] == RotationWatch()
-    states = run([(0.05, float("nan"))] * 100, RotationWatchParams(after_rad=1.0))
-    assert states[-1] == RotationWatch()
+def test_pattern_rotation_ignores_an_outlier():
+    rng = np.random.default_rng(5)
+    p = rng.uniform(0, 40, (15, 2))
+    q = turned(p, 0.2)
+    q[3] += (30.0, -25.0)  # a tracker's jump
+    assert pattern_rotation(p, q) == pytest.approx(0.2, abs=0.03)
 
 
 def test_points_that_ride_with_the_camera_are_told_apart_once_the_scene_has_moved():
