@@ -5,9 +5,10 @@ newest target of the same stage, and publishes the camera twist (the servo law's
 is the negated camera twist). During the plan's open-loop stages (the sequencer's motion
 commands are newer than its targets) it relays those. Every command carries the capture time
 of the frame it derives from, so the arm can refuse commands built on stale tracks.
-With `rotation_watch` on, a stage whose points do not turn with the commanded rotation gets no
-more rotation (`algorithms.rotation_watch`). With `contact_guard_n` set, a servo command that would push harder into a contact than that
-(the newest F/T wrench) is cut back (`algorithms.contact_guard`).
+With `rotation_watch` on, a stage whose points do not turn with the rotation sent gets no
+more rotation (`algorithms.rotation_watch`). With `contact_guard_n` set, a servo command
+that would push harder into a contact than that (the newest F/T wrench) is cut back
+(`algorithms.contact_guard`).
 """
 
 from __future__ import annotations
@@ -19,12 +20,7 @@ from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
 from robotap.algorithms.contact_guard import guard_contact
 from robotap.algorithms.jacobian import camera_twist_from_action
-from robotap.algorithms.rotation_watch import (
-    RotationWatch,
-    moving_with_the_scene,
-    pattern_rotation,
-    watch_rotation,
-)
+from robotap.algorithms.rotation_watch import RotationWatch, WatchTrack, follow_frame, servoed
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.arrays import unpack
 
@@ -50,15 +46,10 @@ class ServoActor(Actor):
         self._arm = None  # what the arm was sent, when the rotation watch is on
         # (wall_ns of the frame, tracker compute ns) of the command being built.
         self._latency_origin = (-1, 0)
-        # The rotation watch: its state, the stage it is for, and the last servoed frame
-        # ((stage, phase), capture_ns, point ids, points of the visible ones, the rz commanded).
-        self.rotation = RotationWatch()
+        # The rotation watch's track of the current stage, and which stage that is.
+        self._watch = WatchTrack()
+        self._watch_stage = -1
         self.held_stages = 0  # stages whose rotation was held
-        self._rotation_stage = -1
-        self._last_servo: tuple | None = None
-        self._path_px: dict[int, float] = {}  # per point id, its image path in the stage
-        # The open window: ((stage, phase), its snapshot's ids and points, net rz sent since).
-        self._window: tuple | None = None
 
     async def run(self) -> None:
         targets = self.subscribe(topics.SERVO_TARGET)
@@ -77,7 +68,7 @@ class ServoActor(Actor):
                     self._send(list(motion.twist), capture_ns=-1, frame_seq=-1,
                                reason=motion.reason or "plan motion")
                     # The camera moves under a command the rotation watch does not judge.
-                    self._last_servo = None
+                    self._watch = self._watch._replace(last=None)
                     self._latency_origin = (-1, 0)
                 tracks = got.get("tracks")
                 if tracks is not None and target is not None:
@@ -119,62 +110,37 @@ class ServoActor(Actor):
                 reason += f"; contact guard ({np.linalg.norm(wrench.force):.1f} N)"
         self._send(twist.tolist(), tracks.capture_ns, tracks.frame_seq, reason)
 
+    @property
+    def rotation(self) -> RotationWatch:
+        """The rotation watch's verdict on the current stage."""
+        return self._watch.verdict
+
     def _watch_rotation(self, tracks: m.PointTracks, target: m.ServoTarget, points: np.ndarray,
                         vis: np.ndarray, ids: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-        """Judge the rotation sent to the arm by how the points turned, a window at a time
-        (`algorithms.rotation_watch`), and return `velocity` with rz (the last entry, for 4
-        and 6 DoF) zeroed once rotation is held."""
-        if tracks.stage != self._rotation_stage:
-            self.rotation, self._rotation_stage = RotationWatch(), tracks.stage
-            self._last_servo, self._window, self._path_px = None, None, {}
+        """Feed the rotation watch this frame (`algorithms.rotation_watch.follow_frame`) and
+        return `velocity` with rz (the last entry, for 4 and 6 DoF) zeroed once it holds."""
+        if tracks.stage != self._watch_stage:
+            self._watch, self._watch_stage = WatchTrack(), tracks.stage
         key = (tracks.stage, target.phase)
         seen = vis >= 0.5
-        last = self._last_servo
-        gap_s = (tracks.capture_ns - last[1]) * 1e-9 if last is not None else 0.0
-        # Successive frames only: over a longer gap the arm did more than one command.
-        if last is not None and last[0] == key and 0.0 < gap_s <= _WATCH_MAX_GAP_S:
-            common, now_i, then_i = np.intersect1d(ids[seen], last[2], return_indices=True)
-            steps = np.linalg.norm(points[seen][now_i] - last[3][then_i], axis=1)
-            path = np.array([self._path_px.get(int(i), 0.0) for i in common]) + steps
-            self._path_px.update(zip(common.tolist(), path.tolist(), strict=True))
-            # What the arm was sent (after its speed and acceleration limits), where there is
-            # an arm actor; else what this actor asked for.
-            sent = self._arm.latest() if self._arm is not None else None
-            rate = -float(sent.twist[-1]) if sent is not None else last[4]
-            if self._window is None or self._window[0] != key:
-                self._window = (key, ids[seen], points[seen], 0.0)
-            else:
-                self._window = self._window[:3] + (self._window[3] + rate * gap_s,)
-                self._judge_window(tracks.stage, ids[seen], points[seen])
-        else:
-            self._window = None  # the camera moved under another command, or a new phase
+        # What the arm was sent (after its speed and acceleration limits), where there is an
+        # arm actor; else the watch judges by what this actor asked for.
+        sent = self._arm.latest() if self._arm is not None else None
+        sent_rz = -float(sent.twist[-1]) if sent is not None else None
+        self._watch, held_now = follow_frame(self._watch, key, tracks.capture_ns, ids[seen],
+                                             points[seen], sent_rz, _WATCH_MAX_GAP_S,
+                                             self.params.rotation_watch)
+        if held_now:
+            self.held_stages += 1
+            self.log.info("stage %d: rotation held for the rest of the stage: its points "
+                          "turned %.2f of the %.2f rad sent", tracks.stage,
+                          self.rotation.followed_rad, self.rotation.commanded_rad)
         velocity = np.array(velocity, dtype=np.float64)
         if self.rotation.held:
             velocity[-1] = 0.0
-        self._last_servo = (key, tracks.capture_ns, ids[seen], points[seen], float(velocity[-1]))
+        self._watch = servoed(self._watch, key, tracks.capture_ns, ids[seen], points[seen],
+                              velocity[-1])
         return velocity
-
-    def _judge_window(self, stage: int, ids: np.ndarray, points: np.ndarray) -> None:
-        key, then_ids, then_points, net = self._window
-        common, now_i, then_i = np.intersect1d(ids, then_ids, return_indices=True)
-        if common.size < 3:
-            self._window = (key, ids, points, 0.0)  # too few left to compare: start again
-            return
-        if abs(net) < self.params.rotation_watch.after_rad:
-            return
-        path = np.array([self._path_px.get(int(i), 0.0) for i in common])
-        scene = moving_with_the_scene(path, self.params.rotation_watch)
-        observed = pattern_rotation(then_points[then_i][scene], points[now_i][scene]) \
-            if scene.sum() >= 3 else float("nan")
-        judged = watch_rotation(self.rotation, net, observed, self.params.rotation_watch)
-        if judged is None:
-            return
-        self.rotation, self._window = judged, (key, ids, points, 0.0)
-        if judged.held:
-            self.held_stages += 1
-            self.log.info("stage %d: rotation held for the rest of the stage: its points "
-                          "turned %.2f of the %.2f rad sent", stage, judged.followed_rad,
-                          judged.commanded_rad)
 
     def _send(self, twist: list[float], capture_ns: int, frame_seq: int, reason: str) -> None:
         self.last_reason = reason

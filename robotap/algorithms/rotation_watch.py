@@ -37,14 +37,14 @@ import msgspec
 import numpy as np
 
 __all__ = ["RotationWatchParams", "RotationWatch", "pattern_rotation", "watch_rotation",
-           "moving_with_the_scene"]
+           "moving_with_the_scene", "WatchTrack", "follow_frame", "servoed"]
 
 
 class RotationWatchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """after_rad: the net rotation sent to the arm over a window (from a snapshot of the live
     points) at which the points' response is judged; 0 turns the watch off (the paper's
-    controller). min_ratio: the points'
-    rotation along the commanded one, as a fraction of it, below which rotation is held.
+    controller). min_ratio: the points' rotation along the commanded one, as a fraction of
+    it, below which rotation is held.
     still_fraction, still_after_px: once the stage's points have moved `still_after_px` (the
     90th percentile of their path lengths in the image), a point whose path is shorter than
     `still_fraction` of that rides with the camera and is left out (`moving_with_the_scene`)."""
@@ -128,3 +128,61 @@ def watch_rotation(state: RotationWatch, commanded_rad: float, observed_rad: flo
     followed = observed_rad * float(np.sign(commanded_rad))
     judged = RotationWatch(abs(commanded_rad), followed, False, state.windows + 1)
     return judged._replace(held=judged.ratio() < params.min_ratio)
+
+
+class WatchTrack(NamedTuple):
+    """What the watch keeps across the frames of one stage (`follow_frame`).
+
+    verdict: the last judged window (`RotationWatch`). last: the previous servoed frame,
+    (phase key, capture_ns, ids [V], points [V, 2] of its visible points, the rz it asked
+    for), or None. window: the open window, (phase key, ids, points of its snapshot, net rz
+    sent since, rad), or None. path_px: per point id, its image path in the stage (pixels).
+    """
+
+    verdict: RotationWatch = RotationWatch()
+    last: tuple | None = None
+    window: tuple | None = None
+    path_px: dict | None = None
+
+
+def follow_frame(track: WatchTrack, key: object, capture_ns: int, ids: np.ndarray,
+                 points: np.ndarray, sent_rz: float | None, max_gap_s: float,
+                 params: RotationWatchParams) -> tuple[WatchTrack, bool]:
+    """One servoed frame of a stage. key: the stage's phase (a new one restarts the window);
+    ids [V], points [V, 2]: the visible points; sent_rz: the action-frame rz the arm was last
+    sent (rad/s), or None to judge by what the servo itself asked for. Frames more than
+    `max_gap_s` apart restart the window (the arm did more than one command between them).
+    Returns the new track (its `last` still to be set by `servoed`) and whether this frame
+    began holding the rotation."""
+    path = dict(track.path_px or {})
+    last, window, verdict = track.last, track.window, track.verdict
+    gap_s = (capture_ns - last[1]) * 1e-9 if last is not None else 0.0
+    if last is None or last[0] != key or not 0.0 < gap_s <= max_gap_s:
+        return WatchTrack(verdict, last, None, path), False
+    common, now_i, then_i = np.intersect1d(ids, last[2], return_indices=True)
+    steps = np.linalg.norm(points[now_i] - last[3][then_i], axis=1)
+    for i, step in zip(common.tolist(), steps.tolist(), strict=True):
+        path[i] = path.get(i, 0.0) + step
+    rate = sent_rz if sent_rz is not None else last[4]
+    if window is None or window[0] != key:
+        return WatchTrack(verdict, last, (key, ids, points, 0.0), path), False
+    window = window[:3] + (window[3] + rate * gap_s,)
+    _, then_ids, then_points, net = window
+    common, now_i, then_i = np.intersect1d(ids, then_ids, return_indices=True)
+    if common.size < 3:
+        return WatchTrack(verdict, last, (key, ids, points, 0.0), path), False
+    if abs(net) < params.after_rad:
+        return WatchTrack(verdict, last, window, path), False
+    scene = moving_with_the_scene(np.array([path.get(int(i), 0.0) for i in common]), params)
+    observed = pattern_rotation(then_points[then_i][scene], points[now_i][scene]) \
+        if scene.sum() >= 3 else float("nan")
+    judged = watch_rotation(verdict, net, observed, params)
+    if judged is None:
+        return WatchTrack(verdict, last, window, path), False
+    return WatchTrack(judged, last, (key, ids, points, 0.0), path), judged.held and not verdict.held
+
+
+def servoed(track: WatchTrack, key: object, capture_ns: int, ids: np.ndarray,
+            points: np.ndarray, rz: float) -> WatchTrack:
+    """`track` with this frame as the previous servoed one (rz: what the servo asked for)."""
+    return track._replace(last=(key, capture_ns, ids, points, float(rz)))
