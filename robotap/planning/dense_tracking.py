@@ -96,6 +96,17 @@ def _cache_key(demo: Demo, fingerprint: str, queries: np.ndarray,
     return h.hexdigest()[:24]
 
 
+def _video_key(demo: Demo, fingerprint: str) -> str:
+    """A demo's video under one tracker's settings (its keypoint file's name). Every frame
+    counts (a grid of every 8th pixel of each): keypoints of another video would give wrong
+    tracks silently."""
+    h = hashlib.sha256(b"keypoints")
+    h.update(fingerprint.encode())
+    h.update(np.ascontiguousarray(demo.frames[:, ::8, ::8]).tobytes())
+    h.update(str(demo.frames.shape).encode())
+    return h.hexdigest()[:24]
+
+
 def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
@@ -160,7 +171,8 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     by_video = isinstance(tracker, VideoTracker) and not offline
     if by_video and anchors is None:
         anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
-    todo: dict[int, tuple] = {}  # demo -> (its cache file, track_video's arguments)
+    # demo -> (its cache file, track_video's arguments, its keypoint file)
+    todo: dict[int, tuple] = {}
     for d, demo in enumerate(demos):
         starts = start_frames(queries, anchors, d) if by_video else None
         own = queries[:, 0] == d if offline else None
@@ -176,7 +188,11 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         if by_video:
             # Own-demo points start exactly at their query; the others are searched for.
             own = (queries[:, 0] == d) & (starts == np.round(queries[:, 1]))
-            todo[d] = (cached, (demo.frames, features, starts, own))
+            # What the tracker detects in this demo is kept for its next tracking here (the
+            # plan builder's extra points come through the same frames).
+            keep = (cache_dir / "keypoints" / f"{_video_key(demo, tracker.fingerprint())}.npz"
+                    if cache_dir is not None else None)
+            todo[d] = (cached, (demo.frames, features, starts, own), keep)
             continue
         if offline:
             tracks[d], visible[d] = tracker.track_features_offline(
@@ -189,7 +205,7 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         done += len(demo.frames)
         if cached is not None:
             _save_npz_atomic(cached, tracks=tracks[d], visible=visible[d])
-    for d, (pts, vis) in _track_videos(tracker, {d: args for d, (_, args) in todo.items()},
+    for d, (pts, vis) in _track_videos(tracker, {d: job[1:] for d, job in todo.items()},
                                        workers or default_workers()):
         tracks[d], visible[d] = pts, vis
         done += len(demos[d].frames)
@@ -207,12 +223,13 @@ def default_workers() -> int:
 
 
 def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
-    """(demo, (points, visibility)) of every job, as each finishes: in this process with one
-    worker, else over `workers` processes (each demo's video tracking is independent of the
-    others and of where it runs: the same arrays either way)."""
+    """(demo, (points, visibility)) of every job (demo -> (track_video's arguments, its
+    keypoint file)), as each finishes: in this process with one worker, else over `workers`
+    processes (each demo's video tracking is independent of the others and of where it
+    runs: the same arrays either way)."""
     if workers <= 1 or len(jobs) <= 1:
-        for d, args in jobs.items():
-            yield d, tracker.track_video(*args)
+        for d, (args, keep) in jobs.items():
+            yield d, tracker.track_video(*args, keypoints=keep)
         return
     # Spawned, not forked: the parent may already run JAX's threads, which a fork would copy
     # in whatever state they are.
@@ -221,8 +238,9 @@ def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
                              mp_context=multiprocessing.get_context("spawn")) as pool:
         # The bound method travels with its tracker (which pickles as its config). Longest
         # video first: the last one to finish is then a short one.
-        order = sorted(jobs, key=lambda d: -len(jobs[d][0]))
-        futures = {pool.submit(tracker.track_video, *jobs[d]): d for d in order}
+        order = sorted(jobs, key=lambda d: -len(jobs[d][0][0]))
+        futures = {pool.submit(tracker.track_video, *jobs[d][0], keypoints=jobs[d][1]): d
+                   for d in order}
         for future in as_completed(futures):
             yield futures[future], future.result()
 

@@ -48,6 +48,7 @@ Measured accuracy and cost: docs/classical_tracker.md.
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import cv2
 import msgspec
@@ -55,6 +56,7 @@ import numpy as np
 
 from robotap.arrays import pack, unpack
 from robotap.tracking import classical_image as im
+from robotap.tracking.classical_keypoints import load_keypoints, save_keypoints
 from robotap.tracking.classical_points import PointSet
 from robotap.tracking.config_classical import ClassicalTrackerConfig
 from robotap.tracking.protocol import QueryFeatures
@@ -199,7 +201,7 @@ class ClassicalTracker:
         return tracks, occlusion, expected_dist
 
     def track_video(self, frames: np.ndarray, features: QueryFeatures, start_frames: np.ndarray,
-                    exact: np.ndarray, acquire_frames: int = 6
+                    exact: np.ndarray, acquire_frames: int = 6, *, keypoints: Path | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
         """Track query features through a whole recorded video, forward and backward from a
         start frame per point (dense demo tracking: a plan's targets come from this).
@@ -209,6 +211,9 @@ class ClassicalTracker:
         the point is at its query position in its start frame (the query's own video and
         frame), else it is looked for there by the context vote, and in the next
         `acquire_frames` frames of each direction until found.
+        keypoints: a file that keeps this video's SIFT keypoints between calls
+        (`classical_keypoints`): read if it exists, written when this call detected more.
+        The tracks are the same with or without it.
         Returns tracks [N, T, 2] (x, y) raster px, visibility [N, T] in [0, 1].
 
         Online tracking from frame 0 must find a point queried on a close-up in frames where its
@@ -223,18 +228,26 @@ class ClassicalTracker:
         if start.shape != (features.count,) or exact.shape != (features.count,):
             raise ValueError(f"start_frames {start.shape} and exact {exact.shape} must both be "
                              f"({features.count},)")
-        return self._track_both_ways(frames, features, start, exact, acquire_frames)
+        detections = load_keypoints(keypoints, t_count) if keypoints is not None else {}
+        stored = len(detections)
+        out = self._track_both_ways(frames, features, start, exact, acquire_frames,
+                                    detections=detections)
+        if keypoints is not None and len(detections) > stored:
+            save_keypoints(keypoints, detections)
+        return out
 
     def _track_both_ways(self, frames: np.ndarray, features: QueryFeatures, start: np.ndarray,
-                         exact: np.ndarray, acquire_frames: int = 6, windowed: bool = True
+                         exact: np.ndarray, acquire_frames: int = 6, windowed: bool = True,
+                         detections: dict[int, tuple[np.ndarray, ...]] | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
         """`track_video` without the checks; `windowed` False searches lost points in the
-        whole frame every frame (offline mode) instead of one window at a time."""
+        whole frame every frame (offline mode) instead of one window at a time.
+        detections: frame -> its SIFT keypoints, used where present and filled in."""
         t_count = frames.shape[0]
         tracks = np.zeros((features.count, t_count, 2), np.float32)
         visibility = np.zeros((features.count, t_count), np.float32)
         grays = [im.gray(f) for f in frames]
-        detect_at = self._frame_detectors(grays)
+        detect_at = self._frame_detectors(grays, {} if detections is None else detections)
 
         for direction in (1, -1):
             order = range(t_count) if direction == 1 else range(t_count - 1, -1, -1)
@@ -260,10 +273,11 @@ class ClassicalTracker:
 
     # -- Internals -----------------------------------------------------------------------------
 
-    def _frame_detectors(self, grays: list[np.ndarray]):
+    def _frame_detectors(self, grays: list[np.ndarray],
+                         detections: dict[int, tuple[np.ndarray, ...]]):
         """For a recorded video: `detectors(t)` is frame t's detector, its SIFT run once and
-        kept (both directions of a pass, and every search in the frame, share it)."""
-        detections: dict[int, tuple[np.ndarray, ...]] = {}
+        kept in `detections` (both directions of a pass, and every search in the frame,
+        share it)."""
 
         def detectors(t: int):
             def detect(_gray_unused: np.ndarray, roi: tuple[int, int, int, int] | None = None):

@@ -7,6 +7,7 @@ frame by frame in the live stream (cross-video queries, as TAPIR does).
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -61,10 +62,12 @@ class LogitTracker(Protocol):
 @runtime_checkable
 class VideoTracker(Protocol):
     def track_video(self, frames: np.ndarray, features: QueryFeatures, starts: np.ndarray,
-                    own: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    own: np.ndarray, *, keypoints: Path | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """Track a recorded video [T, H, W, 3], each point from its start frame `starts` [N]
         forward and backward (own [N] bool: the point was queried in this video). Returns
-        points [N, T, 2] and visibility [N, T]."""
+        points [N, T, 2] and visibility [N, T]. keypoints: a file where the tracker may keep
+        what it detected in this video for a later call on it (the same tracks either way)."""
         ...
 
 

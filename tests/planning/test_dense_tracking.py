@@ -58,3 +58,23 @@ def test_each_tracking_worker_runs_opencv_on_one_thread():
         _prepare_worker(object())  # a tracker without the hook is left alone
     finally:
         cv2.setNumThreads(before)
+
+
+def test_a_second_tracking_of_the_demos_reads_the_first_ones_keypoints(tmp_path):
+    # The plan builder's extra points go through the demos a second time: with a cache
+    # directory, the first pass's SIFT keypoints are kept per demo and the second pass (in
+    # worker processes) gives the tracks it gives without them.
+    demos = plane_demos(2)
+    first = DenseTrackingParams(points=64, query_frames=2, margin_px=16, seed=1)
+    extra = DenseTrackingParams(points=48, query_frames=2, margin_px=16, seed=2)
+    without = track_demos(demos, ClassicalTracker(), extra)
+    track_demos(demos, ClassicalTracker(), first, cache_dir=tmp_path, workers=2)
+    kept = sorted((tmp_path / "keypoints").glob("*.npz"))
+    assert len(kept) == 2  # one file per demo
+    again = track_demos(demos, ClassicalTracker(), extra, cache_dir=tmp_path, workers=2)
+    for a, b in zip(without.tracks + without.visible, again.tracks + again.visible, strict=True):
+        assert np.array_equal(a, b)
+    # Another tracker setting is another detector: its keypoints are not these.
+    track_demos(demos, ClassicalTracker(ClassicalTrackerConfig(sift_max_features=500)), extra,
+                cache_dir=tmp_path)
+    assert len(list((tmp_path / "keypoints").glob("*.npz"))) == 4

@@ -13,6 +13,7 @@ from robotap.tracking.classical import (
     ClassicalTrackerConfig,
     logits_from_visibility,
 )
+from robotap.tracking.classical_keypoints import load_keypoints
 from robotap.tracking.protocol import QueryFeatures, Tracker
 from robotap.tracking.video_io import plane_texture, synthetic_plane_video
 
@@ -76,6 +77,49 @@ def _two_recordings(frames, texture_seed, seed, gain, noise, t_demo):
     q = np.stack([np.full(keep.sum(), t_demo), demo.tracks[keep, t_demo, 1],
                   demo.tracks[keep, t_demo, 0]], axis=-1).astype(np.float32)
     return demo, other, keep, q
+
+
+def test_track_video_keeps_its_keypoints_for_the_next_tracking_of_the_video(tmp_path, caplog):
+    # The plan builder tracks each demo twice (its dense points, then extra ones): the second
+    # pass reads the first one's SIFT keypoints instead of detecting again, and gets the
+    # tracks it would have got detecting them.
+    demo, other, keep, q = _two_recordings(10, 5, 21, 0.85, 2.0, 4)
+    tracker = ClassicalTracker()
+    first, second = tracker.query_features(demo.frames, q[::2]), tracker.query_features(demo.frames, q[1::2])
+    start = lambda f: np.full(f.count, 3)  # noqa: E731
+    plain = [tracker.track_video(other.frames, f, start(f), np.zeros(f.count, bool))
+             for f in (first, second)]
+    store = tmp_path / "keypoints" / "other.npz"
+    stored = tracker.track_video(other.frames, first, start(first), np.zeros(first.count, bool),
+                                 keypoints=store)
+    with np.load(store) as z:
+        searched = len(z["frames"])  # the frames the first pass searched
+    assert searched > 0
+    detected = []
+    real_detect = tracker._detect
+    tracker._detect = lambda *a, **k: detected.append(1) or real_detect(*a, **k)
+    again = tracker.track_video(other.frames, second, start(second),
+                                np.zeros(second.count, bool), keypoints=store)
+    tracker._detect = real_detect
+    for (pts, vis), (pts_k, vis_k) in zip(plain, [stored, again], strict=True):
+        assert np.array_equal(pts, pts_k) and np.array_equal(vis, vis_k)
+    # Only frames the first pass never searched are detected, and then kept too.
+    with np.load(store) as z:
+        assert len(detected) == len(z["frames"]) - searched
+    assert len(detected) < other.frames.shape[0] - searched
+    # A damaged file is named, then detected again: the same tracks.
+    store.write_bytes(b"not an npz")
+    with caplog.at_level("WARNING"):
+        damaged = tracker.track_video(other.frames, second, start(second),
+                                      np.zeros(second.count, bool), keypoints=store)
+    assert "unreadable" in caplog.text and str(store) in caplog.text
+    assert np.array_equal(damaged[0], plain[1][0]) and np.array_equal(damaged[1], plain[1][1])
+    # A file whose frames lie outside the video does not fit it (read as none, named).
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert load_keypoints(store, other.frames.shape[0]) != {}
+        assert load_keypoints(store, 2) == {}
+    assert "do not fit a video of 2 frames" in caplog.text
 
 
 def test_online_cross_video_queries_are_found_in_another_video():
