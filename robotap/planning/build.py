@@ -483,6 +483,7 @@ def planning_settings(params: PlanningSection,
     settings.pop("min_demos", None)
     settings.pop("workers", None)
     settings.pop("compile_cache", None)
+    settings.pop("compile_cache_dir", None)
     # A setting added later, at its default, is left out: plans made before it existed (with
     # that same behaviour) are not rebuilt and keep their digests.
     if settings.get("final_clusters") is None:

@@ -52,10 +52,13 @@ class PlanningSection(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     # (the classical one), and clustering restarts fitted at once, each in its own thread;
     # 0 = one per CPU this process may use. The plan does not depend on it.
     workers: Annotated[int, msgspec.Meta(ge=0, le=256)] = 0
-    # Keep the clustering's compiled programs in `cache_dir`/xla (JAX's persistent
-    # compilation cache): a rebuild of a plan with the same problem sizes skips ~17 s of
-    # compiling. The programs are the same either way, so the plan does not depend on it.
+    # Keep the clustering's compiled programs (JAX's persistent compilation cache) in
+    # `compile_cache_dir`, or `cache_dir`/xla when that is empty: a later build whose
+    # problem sizes (points, frames, clusters) were compiled before skips ~16 s of compiling
+    # (docs/planning.md). The programs are the same either way, so the plan does not depend
+    # on either setting.
     compile_cache: bool = True
+    compile_cache_dir: str = ""
     # paper selection: the clustering and the thresholds (None: picked automatically from
     # the distribution of each thresholded quantity; or a preset of the paper's table).
     max_clusters: Annotated[int, msgspec.Meta(ge=1, le=16)] = 6

@@ -29,10 +29,11 @@ def cluster_dense(dense: DenseTracks, image_size: tuple[int, int], params: Plann
     (`robotap.progress`)."""
     from robotap.algorithms.clustering import assign_to_clusters
 
-    if params.compile_cache and cache_dir is not None:
+    if params.compile_cache and (params.compile_cache_dir or cache_dir is not None):
         from robotap.planning.compile_cache import keep_compiled_programs
 
-        keep_compiled_programs(cache_dir / "xla")
+        keep_compiled_programs(Path(params.compile_cache_dir) if params.compile_cache_dir
+                               else cache_dir / "xla")
     tracks = np.concatenate(dense.tracks, axis=1)
     visible = np.concatenate(dense.visible, axis=1) > 0.5
     n = len(tracks) if clustered_points is None else min(int(clustered_points), len(tracks))

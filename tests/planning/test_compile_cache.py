@@ -12,12 +12,12 @@ SCRIPT = textwrap.dedent("""
     import hashlib, json, sys
     import jax
     from jax import monitoring
-    hits = []
+    hits, asks = [], []
     monitoring.register_event_listener(
-        lambda name, **kw: hits.append(name) if name.endswith("/cache_hits") else None)
+        lambda name, **kw: hits.append(name) if name.endswith("/cache_hits")
+        else asks.append(name) if name.endswith("/compile_requests_use_cache") else None)
     from robotap.planning.compile_cache import keep_compiled_programs
     keep_compiled_programs(sys.argv[1])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # keep every program
     from robotap.algorithms.clustering import ClusterParams, cluster_tracks
     from robotap.algorithms.synthetic_scenes import make_rigid_scene
     scene = make_rigid_scene(3, 64, 30, seed=0)
@@ -25,7 +25,7 @@ SCRIPT = textwrap.dedent("""
                        ClusterParams(steps_per_phase=10, loss_frames=8, train_centroids=False),
                        seed=0)
     digest = hashlib.sha256(r.labels.tobytes() + r.sum_errors.tobytes()).hexdigest()
-    print(json.dumps({"hits": len(hits), "digest": digest}))
+    print(json.dumps({"hits": len(hits), "asks": len(asks), "digest": digest}))
 """)
 
 
@@ -41,5 +41,8 @@ def test_a_second_process_loads_the_programs_and_clusters_the_same(tmp_path):
     first = _cluster(folder)
     assert first["hits"] == 0 and any(folder.iterdir())
     second = _cluster(folder)
-    assert second["hits"] >= 2  # the phase program and the evaluation, at least
+    # Every program is loaded, the small ones too (JAX's own threshold would compile those
+    # of under a second again: most of the initialisation's).
+    assert second["asks"] == first["asks"] > 10
+    assert second["hits"] == second["asks"]
     assert second["digest"] == first["digest"]
