@@ -30,6 +30,11 @@ class DrivenClock(Clock, Protocol):
     async def run(self) -> None:
         ...
 
+    def hold(self) -> None:
+        """Stop the timeline where it is (a run's stop was requested); `run()` moves it no
+        more until it is run again."""
+        ...
+
 
 class MonotonicClock:
     """The real clock: `time.monotonic_ns` and asyncio sleeps."""

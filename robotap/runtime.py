@@ -155,7 +155,11 @@ async def _run(cfg: RuntimeConfig, actor_names: list[str], devices: Resources,
         ctx = ActorContext(bus, clock)
         devices.release_stop = devices.release_stop or asyncio.Event()
         actors: list[Actor] = [build_actor(name, ctx, cfg, devices) for name in actor_names]
-        sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer", "recorder"))
+        # A driven (simulated) timeline stops where the run's stop is requested: the end
+        # state must not depend on how long the actors take to wind down.
+        sup = Supervisor(bus, clock, actors, cfg.supervisor, finish_on=("sequencer", "recorder"),
+                         on_stop_requested=driven.hold if driven is not None and clock is driven
+                         else None)
         sup.install_signal_handlers(release_stop=devices.release_stop)
         seen: dict = {}
         background = [asyncio.create_task(status_printer(bus, sup, cfg.runtime.status_period_s, t0)),

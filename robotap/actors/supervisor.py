@@ -11,7 +11,9 @@ cancelled and its `on_stop()` runs (the arm actor commands zero velocity there).
 The tasks are cancelled by hand, in the actors' order and then the helpers', rather than by
 an `asyncio.TaskGroup`: a task group cancels in the order of a set of tasks, which changes
 from run to run, and what the actors do as they stop (the arm's last zero command, the
-sequencer's last status) must not, for a run to be reproducible.
+sequencer's last status) must not, for a run to be reproducible. For the same reason a
+simulated clock holds its time from the moment a stop is requested (`on_stop_requested`):
+the actors' winding down takes wall time, not simulated time.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
@@ -60,8 +63,11 @@ class ActorRecord:
 
 class Supervisor:
     def __init__(self, bus: Bus, clock: Clock, actors: list[Actor],
-                 policy: RestartPolicy | None = None, finish_on: tuple[str, ...] = ()) -> None:
-        """finish_on: actors whose normal end ends the run (the sequencer: the plan is done)."""
+                 policy: RestartPolicy | None = None, finish_on: tuple[str, ...] = (),
+                 on_stop_requested: Callable[[], None] | None = None) -> None:
+        """finish_on: actors whose normal end ends the run (the sequencer: the plan is done).
+        on_stop_requested: called once, at the moment the first stop is requested, before
+        any actor is cancelled (the simulator's clock holds its time there)."""
         names = [a.name for a in actors]
         if len(set(names)) != len(names):
             raise ValueError(f"actor names must be unique, got {names}")
@@ -71,6 +77,7 @@ class Supervisor:
         self.records = {a.name: ActorRecord(a) for a in actors}
         self.finish_on = set(finish_on)
         self._stop = asyncio.Event()
+        self._on_stop_requested = on_stop_requested
         self.stop_reason = ""
         self.protective_stops: list[str] = []
 
@@ -78,6 +85,8 @@ class Supervisor:
         if not self._stop.is_set():
             self.stop_reason = reason
             self._stop.set()
+            if self._on_stop_requested is not None:
+                self._on_stop_requested()
 
     def install_signal_handlers(self, release_stop: asyncio.Event | None = None) -> None:
         """SIGINT/SIGTERM end the run; SIGUSR1 sets `release_stop` (the local operator's

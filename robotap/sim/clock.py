@@ -27,6 +27,7 @@ class SimClock:
         self.realtime = False
         self._sleepers: list[tuple[int, int, asyncio.Future[None]]] = []
         self._order = itertools.count()
+        self._held = False
 
     def pace_realtime(self) -> None:
         """From now on run no faster than real time, with `now_ns()` on the system monotonic
@@ -53,6 +54,15 @@ class SimClock:
         heapq.heappush(self._sleepers, (t_ns, next(self._order), fut))
         await fut
 
+    def hold(self) -> None:
+        """Stop time where it is: `run()` steps no more physics and wakes no more sleepers
+        (until the next `run()`). The runtime calls this the moment a run's stop is
+        requested: what follows is bookkeeping (actors' `on_stop`, a recording flushed by
+        its thread), and physics stepped meanwhile for another sleeper (press_slide's
+        scoring observer) made the end state depend on how long that took in wall time.
+        `advance_to` still steps (the episode's settling, with the arm stopped)."""
+        self._held = True
+
     def advance_to(self, t_ns: int) -> None:
         """Step physics (synchronously) until `now_ns() >= t_ns`; wakes nobody."""
         self.physics.step_until(t_ns - self.offset_ns)
@@ -73,8 +83,14 @@ class SimClock:
         `until_ns` (or runs until cancelled). Physics with no sleeper waiting stops moving."""
         if self.realtime:
             self.catch_up_with_wall()
+        self._held = False
         while True:
             await self._drain()
+            if self._held:
+                if until_ns is not None:
+                    return
+                await asyncio.sleep(0.0005)  # the run is ending: wait to be cancelled
+                continue
             self._sleepers = [s for s in self._sleepers if not s[2].done()]
             heapq.heapify(self._sleepers)
             if not self._sleepers:

@@ -154,6 +154,50 @@ async def test_sim_clock_wakes_sleepers_in_order(world):
     assert clock.now_ns() - t0 >= 500_000_000
 
 
+async def test_a_held_sim_clock_steps_no_more_physics_while_the_run_winds_down(world):
+    # A run's stop is requested at t; an actor then takes wall time to wind down (a recording
+    # flushed by its thread) while another task still sleeps on sim time (press_slide's
+    # scoring observer). The physics must stay at t: before, it stepped on for as many
+    # control periods as the wind-down took in wall time, so the end state changed from run
+    # to run (press_slide seed 1000: 77.1 or 77.2 s, two state digests).
+    import time
+
+    from robotap.actors.supervisor import Supervisor
+    from robotap.bus import FakeBus
+
+    world.reset(0)
+    clock = world.clock
+    t0 = clock.now_ns()
+    period = 100_000_000
+    observed = []
+
+    async def observer():  # wakes every period, like `episodes._observe_task`
+        t = clock.now_ns()
+        while True:
+            t += period
+            await clock.sleep_until(t)
+            observed.append(clock.now_ns())
+
+    sup = Supervisor(FakeBus(), clock, [], on_stop_requested=clock.hold)
+    driver = asyncio.create_task(clock.run())
+    watcher = asyncio.create_task(observer())
+    await clock.sleep_until(t0 + 3 * period)
+    sup.request_stop("plan succeeded")
+    stopped_at = clock.now_ns()
+    wind_down = time.monotonic() + 0.2
+    while time.monotonic() < wind_down:  # the wall time an on_stop takes
+        await asyncio.sleep(0.005)
+    assert clock.now_ns() == stopped_at
+    assert not observed or observed[-1] <= stopped_at
+    sup.request_stop("again")  # one stop, one hold
+    watcher.cancel()
+    driver.cancel()
+    await asyncio.gather(watcher, driver, return_exceptions=True)
+    # The next run moves time again (the next episode).
+    await clock.run(until_ns=stopped_at + period)
+    assert clock.now_ns() >= stopped_at + period
+
+
 async def test_camera_frame_and_6dof_rejection(world):
     frame = await world.camera.read()
     assert frame.image.shape == (48, 64, 3) and frame.image.dtype == np.uint8
