@@ -13,7 +13,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NamedTuple
 
 import msgspec
 import numpy as np
@@ -171,12 +171,12 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
     by_video = isinstance(tracker, VideoTracker) and not offline
     if by_video and anchors is None:
         anchors = [np.array([0, len(demo.frames) - 1]) for demo in demos]
-    # demo -> (its cache file, track_video's arguments, its keypoint file)
-    todo: dict[int, tuple] = {}
+    todo: dict[int, tuple[Path | None, _VideoJob]] = {}  # demo -> (its cache file, its job)
+    fingerprint = tracker.fingerprint()
     for d, demo in enumerate(demos):
         starts = start_frames(queries, anchors, d) if by_video else None
         own = queries[:, 0] == d if offline else None
-        key = _cache_key(demo, tracker.fingerprint(), queries, starts, own)
+        key = _cache_key(demo, fingerprint, queries, starts, own)
         cached = cache_dir / f"{key}.npz" if cache_dir is not None else None
         if cached is not None and cached.exists():
             with np.load(cached) as z:
@@ -190,9 +190,9 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
             own = (queries[:, 0] == d) & (starts == np.round(queries[:, 1]))
             # What the tracker detects in this demo is kept for its next tracking here (the
             # plan builder's extra points come through the same frames).
-            keep = (cache_dir / "keypoints" / f"{_video_key(demo, tracker.fingerprint())}.npz"
+            keep = (cache_dir / "keypoints" / f"{_video_key(demo, fingerprint)}.npz"
                     if cache_dir is not None else None)
-            todo[d] = (cached, (demo.frames, features, starts, own), keep)
+            todo[d] = (cached, _VideoJob((demo.frames, features, starts, own), keep))
             continue
         if offline:
             tracks[d], visible[d] = tracker.track_features_offline(
@@ -205,7 +205,7 @@ def track_demos(demos: list[Demo], tracker: Tracker, params: DenseTrackingParams
         done += len(demo.frames)
         if cached is not None:
             _save_npz_atomic(cached, tracks=tracks[d], visible=visible[d])
-    for d, (pts, vis) in _track_videos(tracker, {d: job[1:] for d, job in todo.items()},
+    for d, (pts, vis) in _track_videos(tracker, {d: job for d, (_, job) in todo.items()},
                                        workers or default_workers()):
         tracks[d], visible[d] = pts, vis
         done += len(demos[d].frames)
@@ -222,14 +222,21 @@ def default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
-def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
-    """(demo, (points, visibility)) of every job (demo -> (track_video's arguments, its
-    keypoint file)), as each finishes: in this process with one worker, else over `workers`
-    processes (each demo's video tracking is independent of the others and of where it
-    runs: the same arrays either way)."""
+class _VideoJob(NamedTuple):
+    """One demo's `track_video` call: its positional arguments (frames first) and the file
+    that keeps its keypoints (None: none kept)."""
+
+    args: tuple
+    keypoints: Path | None
+
+
+def _track_videos(tracker: VideoTracker, jobs: dict[int, _VideoJob], workers: int):
+    """(demo, (points, visibility)) of every job, as each finishes: in this process with one
+    worker, else over `workers` processes (each demo's video tracking is independent of the
+    others and of where it runs: the same arrays either way)."""
     if workers <= 1 or len(jobs) <= 1:
-        for d, (args, keep) in jobs.items():
-            yield d, tracker.track_video(*args, keypoints=keep)
+        for d, job in jobs.items():
+            yield d, tracker.track_video(*job.args, keypoints=job.keypoints)
         return
     # Spawned, not forked: the parent may already run JAX's threads, which a fork would copy
     # in whatever state they are.
@@ -238,8 +245,8 @@ def _track_videos(tracker: VideoTracker, jobs: dict[int, tuple], workers: int):
                              mp_context=multiprocessing.get_context("spawn")) as pool:
         # The bound method travels with its tracker (which pickles as its config). Longest
         # video first: the last one to finish is then a short one.
-        order = sorted(jobs, key=lambda d: -len(jobs[d][0][0]))
-        futures = {pool.submit(tracker.track_video, *jobs[d][0], keypoints=jobs[d][1]): d
+        order = sorted(jobs, key=lambda d: -len(jobs[d].args[0]))
+        futures = {pool.submit(tracker.track_video, *jobs[d].args, keypoints=jobs[d].keypoints): d
                    for d in order}
         for future in as_completed(futures):
             yield futures[future], future.result()

@@ -32,7 +32,12 @@ def save_keypoints(path: Path, detections: dict[int, Keypoints]) -> None:
     whole numbers in 0..255)) to `path`, atomically."""
     frames = np.array(sorted(detections), np.int64)
     parts = [detections[int(t)] for t in frames]
-    desc = np.concatenate([p[3] for p in parts]) if parts else np.zeros((0, 128), np.float32)
+
+    def joined(i: int, shape: tuple[int, ...]) -> np.ndarray:
+        # A leading empty block keeps the shape and dtype when there are no frames.
+        return np.concatenate([np.zeros(shape, np.float32), *(p[i] for p in parts)])
+
+    desc = joined(3, (0, 128))
     as_bytes = desc.astype(np.uint8)
     if not np.array_equal(as_bytes, desc):
         raise ValueError("SIFT descriptors are not whole numbers in 0..255: they cannot be "
@@ -40,9 +45,7 @@ def save_keypoints(path: Path, detections: dict[int, Keypoints]) -> None:
     arrays = {
         "frames": frames,
         "counts": np.array([len(p[0]) for p in parts], np.int64),
-        "xy": np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, 2), np.float32),
-        "size": np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.float32),
-        "angle": np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.float32),
+        "xy": joined(0, (0, 2)), "size": joined(1, (0,)), "angle": joined(2, (0,)),
         "desc": as_bytes,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
