@@ -46,6 +46,9 @@ PAPER_CONSTANTS: tuple[PaperConstant, ...] = (
                   f"{_CONTROLLER}: the servo takes no force input (the Franka's reflex guards contact)"),
     PaperConstant("control.servo.rotation_watch.after_rad", 0.0,
                   f"{_CONTROLLER}: rz from the law whatever the points do"),
+    PaperConstant("control.ride_watch.after_m", 0.0,
+                  f"{_CONTROLLER}: every visible point servoed, whether or not it moves with "
+                  "the scene"),
     PaperConstant("control.targets.error_percentile", 30.0,
                   f"{_CONTROLLER}, Target selection: the 30th percentile"),
     PaperConstant("control.targets.final_error_percentile", 30.0,

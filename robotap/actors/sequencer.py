@@ -6,6 +6,11 @@ force, and publishes what the stage wants: the servo target and the tracker's qu
 It steps on every tracks message and, when tracks stop coming, on its own `period_s` tick, so
 stage timeouts fire even if the tracker is dead. When the plan ends it publishes the outcome
 (`StageStatus.outcome` succeeded/failed with the reason) and returns.
+
+With `control.ride_watch` on it also reads what the arm was sent, and leaves out of the stage
+(occluded to the stage machine, weight 0 in the servo target) the points that stayed put in
+the image while the camera moved sideways, far from their goals
+(`algorithms.ride_watch`).
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import numpy as np
 from robotap import messages as m
 from robotap import topics
 from robotap.actors.base import Actor, ActorContext, Select
+from robotap.algorithms.ride_watch import RideTrack, watch_riders, without_riders
 from robotap.algorithms.stage_machine import (
     Observation,
     StageMachine,
@@ -39,6 +45,10 @@ from robotap.motion_plan import (
 # Loop passes the sequencer gives the servo -> arm chain before stepping the stage machine
 # (measured in the sim at 320x240: 1 pass p99 6.0-7.0 ms, 4 passes 3.7-3.8 ms).
 YIELDS_BEFORE_STEP = 4
+# The longest time between two tracks messages over which the ride watch integrates the
+# arm's last command (s): two control periods at 10 Hz and a margin. A longer gap counts
+# as this long (the arm's watchdog stops it when commands stop).
+_RIDE_MAX_GAP_S = 0.25
 
 
 class SequencerConfig(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
@@ -65,7 +75,7 @@ def tare_stages(plan: MotionPlan) -> set[int]:
 
 
 class SequencerActor(Actor):
-    inputs = (topics.TRACKS, topics.GRIPPER_STATE, topics.WRENCH)
+    inputs = (topics.TRACKS, topics.GRIPPER_STATE, topics.WRENCH, topics.ARM_COMMAND)
     outputs = (topics.SERVO_TARGET, topics.TRACKER_QUERY, topics.STAGE_STATUS,
                topics.GRIPPER_COMMAND, topics.FORCE_PHASE, topics.MOTION_COMMAND, topics.FT_TARE)
 
@@ -87,10 +97,21 @@ class SequencerActor(Actor):
         self._tare_at = tare_stages(plan)
         self._tared: set[int] = set()
         self._warn = RateLimitedLog(self.log)
+        # The ride watch: its memory, the arm's commands (subscribed when it is on), the
+        # capture time of the last tracks it saw, the query set the tracker was last asked
+        # for, and the servo goals last published (stage, [N, 2] px).
+        self._rides = RideTrack()
+        self._arm = None
+        self._last_capture_ns: int | None = None
+        self._query_key: tuple = (0, 0, "stage")
+        self._goals: tuple[int, np.ndarray] | None = None
+        self.riders_found = 0  # points the ride watch left out, over the run
 
     async def run(self) -> None:
         gripper = self.subscribe(topics.GRIPPER_STATE)
         wrench = self.subscribe(topics.WRENCH)
+        if self.machine.params.ride_watch.after_m > 0:
+            self._arm = self.subscribe(topics.ARM_COMMAND)
         sel = Select(self.clock, tracks=self.subscribe(topics.TRACKS))
         period_ns = int(self.cfg.period_s * 1e9)
         self.publish(topics.TRACKER_QUERY, m.QuerySelection(
@@ -159,6 +180,8 @@ class SequencerActor(Actor):
             tracks = None
         if tracks is not None:
             points, vis, _ = tracks.arrays()
+            if self._arm is not None:
+                vis = self._watch_riders(tracks, points, vis)
             kw.update(points=points, visibility=vis, tracks_time_s=tracks.capture_ns / 1e9,
                       tracks_stage=tracks.stage)
         if grip is not None:
@@ -167,9 +190,34 @@ class SequencerActor(Actor):
             kw.update(force_z_n=float(wrench.force[2]))
         return Observation(time_s=self.now_ns() / 1e9, **kw)
 
+    def _watch_riders(self, tracks: m.PointTracks, points: np.ndarray,
+                      vis: np.ndarray) -> np.ndarray:
+        """Feed the ride watch these tracks; `vis` with the stage's riders occluded."""
+        sent = self._arm.latest() if self._arm is not None else None
+        last, self._last_capture_ns = self._last_capture_ns, tracks.capture_ns
+        gap_s = 0.0 if last is None else min(max(0.0, (tracks.capture_ns - last) * 1e-9),
+                                              _RIDE_MAX_GAP_S)
+        moved = np.zeros(2) if sent is None or len(sent.twist) < 2 else \
+            np.asarray(sent.twist[:2], np.float64) * gap_s
+        key = (tracks.stage,) + self._query_key[1:] if self._query_key[0] == tracks.stage \
+            else (tracks.stage, None, None)
+        goals = self._goals[1] if self._goals is not None and self._goals[0] == tracks.stage \
+            and self._goals[1].shape == points.shape else None
+        params = self.machine.params.ride_watch
+        self._rides, new = watch_riders(self._rides, key, points, vis >= 0.5, goals, moved,
+                                        params)
+        if new.any():
+            self.riders_found += int(new.sum())
+            self.log.info("stage %d: %d points ride with the camera (moved < %g px while it "
+                          "moved %g m sideways) %g px or more from their goals: left out of "
+                          "the stage", tracks.stage, int(new.sum()), params.still_px,
+                          params.after_m, params.min_error_px)
+        return without_riders(vis, self._rides, key)
+
     def _publish(self, out: StepOutputs, tracks: m.PointTracks | None) -> None:
         now = self.now_ns()
         seq = tracks.frame_seq if tracks is not None else -1
+        self._query_key = (self._query(out.query_stage), out.query_generation, out.query_set)
         self.publish(topics.TRACKER_QUERY, m.QuerySelection(
             stamp_ns=now, source=self.name, stage=self._query(out.query_stage),
             generation=out.query_generation, queries=out.query_set))
@@ -186,6 +234,10 @@ class SequencerActor(Actor):
             unseen = ~np.isfinite(goal).all(axis=1)
             goal = np.where(unseen[:, None], 0.0, goal).astype(np.float32)
             weight = np.where(unseen, 0.0, weight).astype(np.float32)
+            if self._arm is not None:
+                self._goals = (t.stage_index, np.where(unseen[:, None], np.nan, goal))
+                weight = without_riders(weight, self._rides,
+                                        (t.stage_index,) + self._query_key[1:])
             ids = stage.segment.arrays().point_ids if stage is not None else np.arange(len(goal))
             self.publish(topics.SERVO_TARGET, m.ServoTarget(
                 stamp_ns=now, frame_seq=seq, source=self.name, stage=t.stage_index,

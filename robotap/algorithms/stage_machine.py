@@ -41,6 +41,7 @@ from robotap.algorithms.force_control import (
 from robotap.algorithms.jacobian import camera_twist_from_action
 from robotap.algorithms.limits import ClampReport, ControlLimits, clamp_velocity
 from robotap.algorithms.look_around import SearchParams, search_command
+from robotap.algorithms.ride_watch import RideWatchParams
 from robotap.algorithms.servo import ServoParams, servo_velocity
 from robotap.algorithms.targets import (
     ServoProgress,
@@ -162,6 +163,9 @@ class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True
 
     max_track_age_s: tracks whose frame is older than this (observation time minus the frame's
         time) give no command: servoing on stale points drives past the goal.
+    ride_watch: an extension (off in the paper) that the sequencer actor applies to the
+        observations before this machine sees them: points that ride with the camera, far
+        from their goals, are occluded for the rest of the stage (`algorithms.ride_watch`).
     """
 
     servo: ServoParams = ServoParams()
@@ -174,6 +178,7 @@ class StageMachineParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True
     max_track_age_s: _Seconds = 0.5
     retry: RetryParams = RetryParams()
     search: SearchParams = SearchParams()
+    ride_watch: RideWatchParams = RideWatchParams()
 
 
 class Observation(msgspec.Struct, frozen=True, kw_only=True):

@@ -481,3 +481,29 @@ async def test_ft_actor_tares_when_asked():
     await clock.advance(100 * MS)
     await stop(task)
     assert sensor.zeros == 2 and actor.tares == 1
+
+
+@pytest.mark.parametrize("scene_moves,watch_on", [(False, True), (True, True), (False, False)])
+async def test_sequencer_leaves_out_points_that_ride_with_the_camera(scene_moves, watch_on):
+    # The arm is sent 0.1 m/s sideways; the tracked points, 40 px from their goals, either
+    # stay put in the image (they ride with the camera: the watch must occlude them and zero
+    # their servo weights) or move as scene points do (left alone). Off: the paper's.
+    from robotap.algorithms.ride_watch import RideWatchParams
+    bus, clock = FakeBus(), FakeClock(start_ns=1_000 * MS)
+    params = StageMachineParams(ride_watch=RideWatchParams(after_m=0.03 if watch_on else 0.0))
+    actor = SequencerActor("sequencer", ActorContext(bus, clock), plan(), params,
+                           SequencerConfig(period_s=0.1))
+    task = await start(actor)
+    for k in range(12):
+        bus.publish(topics.ARM_COMMAND, m.VelocityCommand(
+            stamp_ns=clock.now_ns(), source="arm", twist=[0.1, 0.0, 0.0, 0.0], frame="camera"))
+        shift = 40.0 + (3.0 * k if scene_moves else 0.0)
+        bus.publish(topics.TRACKS, tracks(grid() + shift, t=clock.now_ns()))
+        await clock.advance(100 * MS)
+    await stop(task)
+    riding = watch_on and not scene_moves
+    assert actor.riders_found == (16 if riding else 0)
+    weights = unpack(bus.sent(topics.SERVO_TARGET)[-1].weight)
+    # Riding: the servo gets no weight on any point (and the stage machine sees none of them
+    # visible, so it looks for them and fails the stage if they do not turn up).
+    assert not weights.any() if riding else weights.all()
