@@ -21,9 +21,13 @@ class SearchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     the view over the scene), sweeping +-`sweep_rad` (first one way, then the other, then
     back), until the points are in view or `StageTimeouts.select_s` runs out. yaw_rate 0
     (default): stand still, as the paper's controller does. While it turns, the camera also
-    backs away along its optical axis at `rise_speed` m/s for the first `rise_s` seconds: a
-    target beyond the image's edge, or under the held object near the image centre, is not
-    brought into view by turning about the centre, but is by a wider view.
+    backs away along its optical axis at `rise_speed` m/s for `rise_s` seconds, starting
+    `rise_after_s` into the look-around: a target beyond the image's edge, or under the held
+    object near the image centre, is not brought into view by turning about the centre, but
+    is by a wider view. Starting the rise after the first sweep (`rise_after_s` =
+    `sweep_rad` / `yaw_rate`) keeps the camera at the demos' height wherever turning finds
+    the points: a stage that starts its follow phase farther away than the demos were
+    follows at another image scale, which the classical tracker follows less well.
     """
 
     yaw_rate: Annotated[float, msgspec.Meta(ge=0.0, le=6.3)] = 0.0
@@ -31,6 +35,7 @@ class SearchParams(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     sweep_rad: Annotated[float, msgspec.Meta(gt=0.0, le=math.pi)] = math.pi / 2
     rise_speed: Annotated[float, msgspec.Meta(ge=0.0)] = 0.0
     rise_s: _NonNegSeconds = 0.0
+    rise_after_s: _NonNegSeconds = 0.0
 
 
 def search_command(waited_s: float, params: SearchParams, dof: int) -> np.ndarray | None:
@@ -41,7 +46,7 @@ def search_command(waited_s: float, params: SearchParams, dof: int) -> np.ndarra
         return None
     look = np.zeros(dof)
     look[-1] = yaw  # about the optical axis: the last entry, 4- or 6-DoF
-    if waited_s - params.after_s < params.rise_s:
+    if params.rise_after_s <= waited_s - params.after_s < params.rise_after_s + params.rise_s:
         look[2] = -params.rise_speed  # back away: a wider view
     return look
 
