@@ -199,8 +199,7 @@ class SequencerActor(Actor):
                                               _RIDE_MAX_GAP_S)
         moved = np.zeros(2) if sent is None or len(sent.twist) < 2 else \
             np.asarray(sent.twist[:2], np.float64) * gap_s
-        key = (tracks.stage,) + self._query_key[1:] if self._query_key[0] == tracks.stage \
-            else (tracks.stage, None, None)
+        key = self._ride_key(tracks.stage)
         goals = self._goals[1] if self._goals is not None and self._goals[0] == tracks.stage \
             and self._goals[1].shape == points.shape else None
         params = self.machine.params.ride_watch
@@ -213,6 +212,12 @@ class SequencerActor(Actor):
                           "the stage", tracks.stage, int(new.sum()), params.still_px,
                           params.after_m, params.min_error_px)
         return without_riders(vis, self._rides, key)
+
+    def _ride_key(self, stage: int) -> tuple:
+        """What the ride watch's memory of `stage` is for: the query set the tracker was
+        last asked for (stage, generation, set) when it is that stage's, else the stage alone
+        (the tracker switches a frame late)."""
+        return self._query_key if self._query_key[0] == stage else (stage, None, None)
 
     def _publish(self, out: StepOutputs, tracks: m.PointTracks | None) -> None:
         now = self.now_ns()
@@ -236,8 +241,7 @@ class SequencerActor(Actor):
             weight = np.where(unseen, 0.0, weight).astype(np.float32)
             if self._arm is not None:
                 self._goals = (t.stage_index, np.where(unseen[:, None], np.nan, goal))
-                weight = without_riders(weight, self._rides,
-                                        (t.stage_index,) + self._query_key[1:])
+                weight = without_riders(weight, self._rides, self._ride_key(t.stage_index))
             ids = stage.segment.arrays().point_ids if stage is not None else np.arange(len(goal))
             self.publish(topics.SERVO_TARGET, m.ServoTarget(
                 stamp_ns=now, frame_seq=seq, source=self.name, stage=t.stage_index,
