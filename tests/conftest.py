@@ -7,6 +7,7 @@ import os
 import shutil
 import socket
 import subprocess
+import tempfile
 import textwrap
 from pathlib import Path
 
@@ -18,13 +19,59 @@ REPO = Path(__file__).resolve().parents[1]
 # faulthandler prints every thread's stack and ends the process (under xdist the worker, which
 # is reported as crashed in that test, and replaced). The longest test takes ~7 minutes.
 HANG_S = float(os.environ.get("ROBOTAP_TEST_HANG_S", "1500"))
+# Where the stacks go: a file per test process in one folder that the run's summary reads
+# back. On stderr they were lost: pytest captures it during a test, and a worker that exits
+# takes its capture with it (session 23's hang in the taught cell left no trace).
+HANG_DIR_ENV = "ROBOTAP_TEST_HANG_DIR"
+
+
+def pytest_configure(config) -> None:
+    if not os.environ.get(HANG_DIR_ENV):
+        # Set before xdist starts its workers, which inherit it.
+        os.environ[HANG_DIR_ENV] = tempfile.mkdtemp(prefix="robotap-test-hangs-")
+        config._robotap_hang_dir = os.environ[HANG_DIR_ENV]
+
+
+def pytest_unconfigure(config) -> None:
+    made = getattr(config, "_robotap_hang_dir", None)
+    if made:
+        shutil.rmtree(made, ignore_errors=True)
+
+
+_hang_file = None
 
 
 @pytest.fixture(autouse=True)
-def _hang_guard():
-    faulthandler.dump_traceback_later(HANG_S, exit=True)
+def _hang_guard(request):
+    global _hang_file
+    if _hang_file is None:
+        folder = Path(os.environ.get(HANG_DIR_ENV) or tempfile.mkdtemp(prefix="robotap-test-hangs-"))
+        folder.mkdir(parents=True, exist_ok=True)
+        _hang_file = open(folder / f"stacks-{os.getpid()}.txt", "w")  # noqa: SIM115 (the process's)
+    # The test's name first: faulthandler writes only the stacks.
+    _hang_file.seek(0)
+    _hang_file.truncate()
+    _hang_file.write(f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
+    _hang_file.flush()
+    faulthandler.dump_traceback_later(HANG_S, exit=True, file=_hang_file)
     yield
     faulthandler.cancel_dump_traceback_later()
+    _hang_file.seek(0)
+    _hang_file.truncate()
+    _hang_file.flush()
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The stacks of every test process the hang guard ended (under xdist the master reads
+    its workers' files)."""
+    folder = os.environ.get(HANG_DIR_ENV)
+    if not folder or not Path(folder).is_dir():
+        return
+    for path in sorted(Path(folder).glob("stacks-*.txt")):
+        text = path.read_text(errors="replace")
+        if "Thread" in text or "Current thread" in text:
+            terminalreporter.section(f"hang guard: {path.name}")
+            terminalreporter.write(text)
 
 
 # The longest modules first (measured: `--durations`). `tasks.py test` runs two workers, a
