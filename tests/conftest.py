@@ -38,27 +38,29 @@ def pytest_unconfigure(config) -> None:
         shutil.rmtree(made, ignore_errors=True)
 
 
-_hang_file = None
+@pytest.fixture(scope="session")
+def _hang_stacks():
+    """This test process's file for the hang guard's stacks."""
+    folder = Path(os.environ.get(HANG_DIR_ENV) or tempfile.mkdtemp(prefix="robotap-test-hangs-"))
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / f"stacks-{os.getpid()}.txt", "w") as file:
+        yield file
 
 
 @pytest.fixture(autouse=True)
-def _hang_guard(request):
-    global _hang_file
-    if _hang_file is None:
-        folder = Path(os.environ.get(HANG_DIR_ENV) or tempfile.mkdtemp(prefix="robotap-test-hangs-"))
-        folder.mkdir(parents=True, exist_ok=True)
-        _hang_file = open(folder / f"stacks-{os.getpid()}.txt", "w")  # noqa: SIM115 (the process's)
-    # The test's name first: faulthandler writes only the stacks.
-    _hang_file.seek(0)
-    _hang_file.truncate()
-    _hang_file.write(f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
-    _hang_file.flush()
-    faulthandler.dump_traceback_later(HANG_S, exit=True, file=_hang_file)
+def _hang_guard(request, _hang_stacks):
+    # The test's name first (faulthandler writes only the stacks); emptied again when the
+    # test ends, so a file with more than this line is a hang.
+    _hang_stacks.seek(0)
+    _hang_stacks.truncate()
+    _hang_stacks.write(f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
+    _hang_stacks.flush()
+    faulthandler.dump_traceback_later(HANG_S, exit=True, file=_hang_stacks)
     yield
     faulthandler.cancel_dump_traceback_later()
-    _hang_file.seek(0)
-    _hang_file.truncate()
-    _hang_file.flush()
+    _hang_stacks.seek(0)
+    _hang_stacks.truncate()
+    _hang_stacks.flush()
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
@@ -69,7 +71,7 @@ def pytest_terminal_summary(terminalreporter) -> None:
         return
     for path in sorted(Path(folder).glob("stacks-*.txt")):
         text = path.read_text(errors="replace")
-        if "Thread" in text or "Current thread" in text:
+        if len(text.splitlines()) > 1:
             terminalreporter.section(f"hang guard: {path.name}")
             terminalreporter.write(text)
 
