@@ -40,27 +40,30 @@ def pytest_unconfigure(config) -> None:
 
 @pytest.fixture(scope="session")
 def _hang_stacks():
-    """This test process's file for the hang guard's stacks."""
-    folder = Path(os.environ.get(HANG_DIR_ENV) or tempfile.mkdtemp(prefix="robotap-test-hangs-"))
+    """This test process's file for the hang guard's stacks (in the folder `pytest_configure`
+    named, or the one the caller gave)."""
+    folder = Path(os.environ[HANG_DIR_ENV])
     folder.mkdir(parents=True, exist_ok=True)
     with open(folder / f"stacks-{os.getpid()}.txt", "w") as file:
         yield file
+
+
+def _rewrite(file, text: str) -> None:
+    file.seek(0)
+    file.truncate()
+    file.write(text)
+    file.flush()
 
 
 @pytest.fixture(autouse=True)
 def _hang_guard(request, _hang_stacks):
     # The test's name first (faulthandler writes only the stacks); emptied again when the
     # test ends, so a file with more than this line is a hang.
-    _hang_stacks.seek(0)
-    _hang_stacks.truncate()
-    _hang_stacks.write(f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
-    _hang_stacks.flush()
+    _rewrite(_hang_stacks, f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
     faulthandler.dump_traceback_later(HANG_S, exit=True, file=_hang_stacks)
     yield
     faulthandler.cancel_dump_traceback_later()
-    _hang_stacks.seek(0)
-    _hang_stacks.truncate()
-    _hang_stacks.flush()
+    _rewrite(_hang_stacks, "")
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
