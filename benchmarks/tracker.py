@@ -46,6 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
+from robotap.cli.launch import ALLOCATOR_TUNABLES
+
 REPO = Path(__file__).resolve().parents[1]
 FILES = {"causal_tapir": "causal_tapir_checkpoint.npy", "causal_bootstapir": "causal_bootstapir_checkpoint.npy"}
 
@@ -130,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference-size", type=int, default=256, metavar="S",
                     help="side by side on SxS frames (default 256; above it both models refine "
                          "at more resolutions, ours with [tracker.tapir] resolution = [S, S])")
+    ap.add_argument("--reference-allocator", choices=("system", "robotap"), default="system",
+                    help="the official code's memory allocator: as the system sets it (default, "
+                         "as it ships) or with robotap's settings (robotap.cli.launch)")
     ap.add_argument("--rounds", type=int, default=2,
                     help="side-by-side rounds: ours then the reference, --steps steps each (default 2)")
     args = ap.parse_args(argv)
@@ -205,10 +210,15 @@ def main(argv: list[str] | None = None) -> int:
 
     def online(tr, n: int, key: str) -> None:
         compile_s = start(tr, n, video)
+        faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         med, mn, cpu = timed(stepper(tr, video), args.steps)
+        # Minor page faults a step: memory the allocator handed back and maps in again.
+        faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / args.steps
         label = f"online step, {n} queries" + (" (bf16 mixer)" if key else "")
-        rows.append((label, f"median {med:.3f} s, min {mn:.3f} s, cpu {cpu:.3f} s, first call {compile_s:.2f} s"))
+        rows.append((label, f"median {med:.3f} s, min {mn:.3f} s, cpu {cpu:.3f} s, first call "
+                            f"{compile_s:.2f} s, {faults:.0f} page faults a step"))
         result[f"{key}online_s_{n}"] = round(med, 4)
+        result[f"{key}page_faults_{n}"] = round(faults)
         if n == 128 and not key:
             result["compile_s"] = round(compile_s, 2)
 
@@ -287,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rows.append(("peak RSS of this process", f"{peak:.0f} MB"))
     rows.append(("load average (1 min; other work on this CPU)", f"{os.getloadavg()[0]:.2f}"))
+    allocator = ("robotap" if set(ALLOCATOR_TUNABLES) <= set(os.environ.get("GLIBC_TUNABLES", "").split(":"))
+                 else "system")
+    rows.append(("memory allocator (robotap.cli.launch)", allocator))
+    result["allocator"] = allocator
     device = jax.devices()[0]
     rows.append(("device", f"{device.device_kind} ({jax.default_backend()}), {os.cpu_count()} cpus"))
     result["peak_rss_mb"] = round(peak, 1)
@@ -413,13 +427,18 @@ class ReferenceProcess:
     """The official code in its own interpreter (`benchmarks/_tapnet_worker.py`), one JSON
     line per request and answer."""
 
-    def __init__(self, python: Path, tapnet_dir: Path) -> None:
+    def __init__(self, python: Path, tapnet_dir: Path, allocator: str = "system") -> None:
         import subprocess
 
         worker = Path(__file__).resolve().parent / "_tapnet_worker.py"
         # Its own environment: nothing of this process's JAX settings or path leaks into it.
         # (JAX_PLATFORMS, set by --device, is kept: both run on the same device).
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+        # Its allocator is the system's unless asked for ours (robotap.cli.launch), so that
+        # the comparison says which settings each side ran with.
+        env = {k: v for k, v in os.environ.items()
+               if not k.startswith(("PYTHON", "VIRTUAL_ENV")) and k != "GLIBC_TUNABLES"}
+        if allocator == "robotap":
+            env["GLIBC_TUNABLES"] = ":".join(ALLOCATOR_TUNABLES)
         self.proc = subprocess.Popen([str(python), str(worker), str(tapnet_dir.resolve())],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                                      env=env, cwd=tempfile.gettempdir())
@@ -460,7 +479,8 @@ def side_by_side(args, checkpoint_path: Path, scratch: Path, video: np.ndarray, 
     result["reference_size"] = size
     video_npz = scratch / "reference_video.npz"
     np.savez(video_npz, video=video)
-    ref = ReferenceProcess(args.reference_python, args.reference_tapnet)
+    ref = ReferenceProcess(args.reference_python, args.reference_tapnet, args.reference_allocator)
+    result["reference_allocator"] = args.reference_allocator
     try:
         ref.ask(cmd="load", checkpoint=str(checkpoint_path), video=str(video_npz),
                 kwargs=REFERENCE_KWARGS[args.variant])
