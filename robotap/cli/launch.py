@@ -56,12 +56,17 @@ def reexec_with_allocator() -> None:
     """Replace this process by itself with `ALLOCATOR_TUNABLES` set, unless
     `allocator_environment` says to run as it is (then return)."""
     env = allocator_environment(os.environ, platform.libc_ver()[0])
-    if env is None:
+    if env is None or not sys.executable:
         return
     sys.stdout.flush()
     sys.stderr.flush()
-    # orig_argv is the command line as given (interpreter, script or -m/-c, arguments).
-    os.execve(sys.executable, list(sys.orig_argv), env)
+    try:
+        # orig_argv is the command line as given (interpreter, script or -m/-c, arguments).
+        os.execve(sys.executable, list(sys.orig_argv), env)
+    except OSError as e:
+        # The command still works with the system's allocator, only slower: say so and go on.
+        print(f"robotap: could not re-execute {sys.executable} with the allocator settings "
+              f"({e}); running with the system's", file=sys.stderr, flush=True)
 
 
 def _run(target: str) -> int:

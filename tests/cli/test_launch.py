@@ -46,16 +46,28 @@ def _clean_env(**extra: str) -> dict[str, str]:
 
 @glibc_only
 def test_reexecution_keeps_the_process_and_its_arguments():
+    # Each process prints its id to stderr before the re-execution: the first one, and the
+    # re-executed one (which runs the same code again).
     code = ("import os, sys, json; from robotap.cli.launch import reexec_with_allocator; "
-            "pid = os.getpid(); reexec_with_allocator(); "
-            "print(json.dumps([pid, sys.argv[1:], os.environ.get('GLIBC_TUNABLES')]))")
+            "print(os.getpid(), file=sys.stderr, flush=True); reexec_with_allocator(); "
+            "print(json.dumps([os.getpid(), sys.argv[1:], os.environ.get('GLIBC_TUNABLES')]))")
     out = subprocess.run([sys.executable, "-c", code, "a b", "--x"], capture_output=True,
                          text=True, env=_clean_env(), timeout=60, check=True)
     lines = out.stdout.splitlines()
     assert len(lines) == 1, out.stdout  # the first process printed nothing: it was replaced
     pid, args, tunables = json.loads(lines[0])
     assert args == ["a b", "--x"] and tunables == OURS
-    assert isinstance(pid, int)
+    assert [int(v) for v in out.stderr.split()] == [pid, pid]
+
+
+@glibc_only
+def test_an_opted_out_process_runs_as_it_is():
+    code = ("import os, sys; from robotap.cli.launch import reexec_with_allocator; "
+            "print('before', flush=True); reexec_with_allocator(); "
+            "print(os.environ.get('GLIBC_TUNABLES'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=_clean_env(**{OPT_OUT: "system"}), timeout=60, check=True)
+    assert out.stdout.splitlines() == ["before", "None"]
 
 
 # A program with a 134 MB temporary (the [1M, 32] product the second one reads), larger than
