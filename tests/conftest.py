@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import faulthandler
+import gc
 import os
 import shutil
 import socket
 import subprocess
 import tempfile
 import textwrap
+import threading
 from pathlib import Path
 
 import pytest
@@ -55,14 +57,38 @@ def _rewrite(file, text: str) -> None:
     file.flush()
 
 
+def _write_asyncio_tasks(file) -> None:
+    """Every task of every running asyncio loop, each with the line it waits at. faulthandler's
+    thread stacks cannot show these: a hung async test is its loop idle in `select`, waiting
+    on some task (session 25's hang in the taught cell showed only that)."""
+    import asyncio
+
+    loops = [o for o in gc.get_objects()
+             if isinstance(o, asyncio.AbstractEventLoop) and o.is_running()]
+    file.write(f"{len(loops)} running asyncio loop(s); their tasks:\n")
+    for loop in loops:
+        for task in asyncio.all_tasks(loop):
+            file.write(f"\n{task!r}\n")
+            task.print_stack(file=file)
+    file.write("\nevery thread's stack:\n")
+    file.flush()
+
+
 @pytest.fixture(autouse=True)
 def _hang_guard(request, _hang_stacks):
     # The test's name first (faulthandler writes only the stacks); emptied again when the
-    # test ends, so a file with more than this line is a hang.
-    _rewrite(_hang_stacks, f"{request.node.nodeid} ran over {HANG_S:.0f} s; every thread's stack:\n")
+    # test ends, so a file with more than this line is a hang. Shortly before faulthandler
+    # ends the process, a timer thread adds the asyncio tasks.
+    _rewrite(_hang_stacks, f"{request.node.nodeid} ran over {HANG_S:.0f} s\n")
+    tasks = threading.Timer(max(0.0, HANG_S - min(10.0, HANG_S / 10)), _write_asyncio_tasks,
+                            (_hang_stacks,))
+    tasks.daemon = True
+    tasks.start()
     faulthandler.dump_traceback_later(HANG_S, exit=True, file=_hang_stacks)
     yield
     faulthandler.cancel_dump_traceback_later()
+    tasks.cancel()
+    tasks.join()
     _rewrite(_hang_stacks, "")
 
 
