@@ -17,6 +17,7 @@ import concurrent.futures
 from collections.abc import Callable
 from typing import TypeVar
 
+from robotap.deadlines import within
 from robotap.drivers.errors import ArmFault
 
 T = TypeVar("T")
@@ -60,7 +61,7 @@ class BindingWorker:
                            "connection")
         fut = asyncio.get_running_loop().run_in_executor(self._executor, _capture(fn))
         try:
-            return await asyncio.wait_for(fut, self.timeout_s)
+            return await within(fut, self.timeout_s)
         except TimeoutError:
             raise ArmFault(self.device, f"{what}: the binding did not return within "
                            f"{self.timeout_s:g} s", "connection", False) from None
@@ -78,7 +79,7 @@ class BindingWorker:
         try:
             if last is not None:
                 fut = asyncio.get_running_loop().run_in_executor(executor, _capture(last))
-                await asyncio.wait_for(fut, self.timeout_s)
+                await within(fut, self.timeout_s)
         except TimeoutError:
             pass
         finally:

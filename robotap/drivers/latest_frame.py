@@ -12,6 +12,7 @@ import asyncio
 import threading
 import time
 
+from robotap.deadlines import within
 from robotap.drivers.errors import CameraStalled, DeviceDisconnected, DriverError
 from robotap.drivers.protocols import Frame
 
@@ -62,7 +63,7 @@ class LatestFrame:
             try:
                 if remaining <= 0:
                     raise TimeoutError
-                await asyncio.wait_for(fut, remaining)
+                await within(fut, remaining)
             except TimeoutError:
                 with self._lock:
                     self._waiters = [w for w in self._waiters if w[1] is not fut]

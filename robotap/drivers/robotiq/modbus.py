@@ -18,6 +18,7 @@ import logging
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
+from robotap.deadlines import within
 from robotap.drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, DriverError
 
 log = logging.getLogger(__name__)
@@ -132,7 +133,7 @@ class ModbusRtuLink:
         deadline = self.timeout_s * (self.retries + 1) + 1.0
         fut = asyncio.get_running_loop().run_in_executor(self._executor, _guarded(call))
         try:
-            result = await asyncio.wait_for(fut, deadline)
+            result = await within(fut, deadline)
         except TimeoutError:
             raise DeviceTimeout(self.name, f"{what}: transaction stuck", deadline) from None
         if isinstance(result, BaseException):
