@@ -22,7 +22,7 @@ import importlib
 import os
 import platform
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 # One arena: the XLA threads' large blocks come from the main heap, which glibc can grow
 # without mmap (a thread arena cannot hold a block above 64 MB and falls back to mmap).
@@ -75,33 +75,21 @@ def _run(target: str) -> int:
     return getattr(importlib.import_module(module), name)()
 
 
-def runtime() -> int:
-    return _run("robotap.cli.runtime:main")
+def _entry(target: str) -> Callable[[], int]:
+    """A console-script function: the allocator set-up, then `target` ("module:function"),
+    imported only after it."""
+    def main() -> int:
+        return _run(target)
+    main.__name__ = target.split(":")[0].rsplit(".", 1)[-1]
+    main.target = target  # type: ignore[attr-defined]
+    return main
 
 
-def bench() -> int:
-    return _run("robotap.cli.bench:main")
-
-
-def plan() -> int:
-    return _run("robotap.cli.plan:main")
-
-
-def evaluate() -> int:
-    return _run("robotap.cli.eval:main")
-
-
-def track() -> int:
-    return _run("robotap.cli.track:main")
-
-
-def replay() -> int:
-    return _run("robotap.cli.replay:main")
-
-
-def sim() -> int:
-    return _run("robotap.cli.sim:main")
-
-
-def record() -> int:
-    return _run("robotap.cli.record:main")
+runtime = _entry("robotap.cli.runtime:main")
+bench = _entry("robotap.cli.bench:main")
+plan = _entry("robotap.cli.plan:main")
+evaluate = _entry("robotap.cli.eval:main")
+track = _entry("robotap.cli.track:main")
+replay = _entry("robotap.cli.replay:main")
+sim = _entry("robotap.cli.sim:main")
+record = _entry("robotap.cli.record:main")
