@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robotap.cli.launch import ALLOCATOR_TUNABLES
+from robotap.cli.launch import ALLOCATOR_TUNABLES, allocator_in_effect
 
 REPO = Path(__file__).resolve().parents[1]
 FILES = {"causal_tapir": "causal_tapir_checkpoint.npy", "causal_bootstapir": "causal_bootstapir_checkpoint.npy"}
@@ -297,8 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rows.append(("peak RSS of this process", f"{peak:.0f} MB"))
     rows.append(("load average (1 min; other work on this CPU)", f"{os.getloadavg()[0]:.2f}"))
-    allocator = ("robotap" if set(ALLOCATOR_TUNABLES) <= set(os.environ.get("GLIBC_TUNABLES", "").split(":"))
-                 else "system")
+    allocator = "robotap" if allocator_in_effect(os.environ) else "system"
     rows.append(("memory allocator (robotap.cli.launch)", allocator))
     result["allocator"] = allocator
     device = jax.devices()[0]

@@ -42,14 +42,23 @@ def allocator_environment(environ: Mapping[str, str], libc: str) -> dict[str, st
         raise ValueError(f"{OPT_OUT}={choice!r}: expected 'robotap' (the default) or 'system'")
     if choice == "system" or libc != "glibc":
         return None
-    current = environ.get("GLIBC_TUNABLES", "")
-    have = set(current.split(":")) if current else set()
-    if all(t in have for t in ALLOCATOR_TUNABLES):
+    missing = _missing_tunables(environ)
+    if not missing:
         return None
-    missing = [t for t in ALLOCATOR_TUNABLES if t not in have]
+    current = environ.get("GLIBC_TUNABLES", "")
     env = dict(environ)
     env["GLIBC_TUNABLES"] = ":".join([current, *missing] if current else missing)
     return env
+
+
+def _missing_tunables(environ: Mapping[str, str]) -> list[str]:
+    have = set(environ.get("GLIBC_TUNABLES", "").split(":"))
+    return [t for t in ALLOCATOR_TUNABLES if t not in have]
+
+
+def allocator_in_effect(environ: Mapping[str, str]) -> bool:
+    """Whether a process started with `environ` runs with `ALLOCATOR_TUNABLES`."""
+    return not _missing_tunables(environ)
 
 
 def reexec_with_allocator() -> None:
@@ -80,7 +89,6 @@ def _entry(target: str) -> Callable[[], int]:
     imported only after it."""
     def main() -> int:
         return _run(target)
-    main.__name__ = target.split(":")[0].rsplit(".", 1)[-1]
     main.target = target  # type: ignore[attr-defined]
     return main
 

@@ -106,6 +106,7 @@ def test_the_settings_stop_xlas_temporaries_page_faulting_at_every_call():
     assert min(system) > 30_000, system
     assert min(ours) < 1_000 and sorted(ours)[1] < 1_000, ours
 
+
 def test_every_console_script_names_a_function_that_exists():
     scripts = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml")
                             .read_text())["project"]["scripts"]
